@@ -1,0 +1,6 @@
+"""MetaGrasp recording formats: schemas, episodes, MCAP logs, Zarr shards and the tools around them.
+
+Imports neither torch nor sapien; the torch Dataset lives in :mod:`mgdata.torchdata`.
+"""
+
+__version__ = "0.1.0"

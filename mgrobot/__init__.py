@@ -1,0 +1,1 @@
+"""MetaGrasp simulation: SAPIEN scene, gripper, object sets, the collector, evaluation and replay."""

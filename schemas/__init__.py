@@ -1,0 +1,1 @@
+"""Versioned JSON Schema files of the MetaGrasp record types (data, not code)."""
