@@ -1,0 +1,93 @@
+"""Which format a path holds, and one way to read or write episodes whatever the format."""
+
+from __future__ import annotations
+
+import os
+from typing import Iterable, Iterator
+
+from .errors import DataError
+from .records import Episode
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def kind(path: str) -> str:
+    """``"mcap"`` or ``"zarr"`` from the file's content (not its name); DataError otherwise."""
+    if "://" in path and not path.startswith("file://"):
+        return "zarr"
+    local = path[len("file://"):] if path.startswith("file://") else path
+    if os.path.isdir(local):
+        if os.path.exists(os.path.join(local, "zarr.json")):
+            return "zarr"
+        raise DataError(f"{path}: a folder but not a Zarr v3 store (no zarr.json)")
+    if not os.path.exists(local):
+        raise DataError(f"{path}: no such file or folder")
+    with open(local, "rb") as f:
+        head = f.read(len(MCAP_MAGIC))
+    if head == MCAP_MAGIC:
+        return "mcap"
+    raise DataError(f"{path}: neither an MCAP file nor a Zarr store")
+
+
+def iter_episodes(paths: str | list[str]) -> Iterator[Episode]:
+    """Every episode of one or many MCAP files / Zarr shards, in order."""
+    from .mcap_io import read_mcap
+    from .zarr_io import open_dataset
+
+    for path in [paths] if isinstance(paths, str) else paths:
+        if kind(path) == "mcap":
+            yield from read_mcap(path)
+        else:
+            yield from open_dataset([path]).iter_episodes()
+
+
+def write_episodes(path: str, episodes: Iterable[Episode], out_kind: str | None = None, **zarr_attrs) -> int:
+    """Write ``episodes`` to a new MCAP file or Zarr shard (chosen by ``out_kind`` or the suffix)."""
+    from .mcap_io import McapWriter
+    from .zarr_io import ZarrWriter
+
+    out_kind = out_kind or ("mcap" if path.endswith(".mcap") else "zarr")
+    local = path[len("file://"):] if path.startswith("file://") else path
+    if os.path.exists(local):
+        raise DataError(f"{path}: already exists; choose a new output path")
+    it = iter(episodes)
+    first = next(it, None)
+    if first is None:
+        raise DataError("no episodes to write")
+    remote = "://" in path and not path.startswith("file://")
+    target = path if remote else f"{local}.partial-{os.getpid()}"
+    n = 0
+    try:
+        if out_kind == "mcap":
+            with McapWriter(target) as w:
+                for ep in _chain(first, it):
+                    w.write(ep)
+                    n += 1
+        else:
+            with ZarrWriter(target, image_size=(first.camera.height, first.camera.width),
+                            has_depth=first.depth is not None, attrs=zarr_attrs or None) as w:
+                for ep in _chain(first, it):
+                    w.append(ep)
+                    n += 1
+    except BaseException:
+        if not remote:
+            _remove(target)
+        raise
+    if not remote:
+        os.replace(target, local)
+    return n
+
+
+def _remove(path: str) -> None:
+    """Delete a half-written output so a failed write leaves nothing behind."""
+    import shutil
+
+    if os.path.isdir(path):
+        shutil.rmtree(path, ignore_errors=True)
+    elif os.path.exists(path):
+        os.unlink(path)
+
+
+def _chain(first, rest):
+    yield first
+    yield from rest

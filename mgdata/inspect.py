@@ -1,0 +1,124 @@
+"""Dataset statistics and contact sheets: what a person checks before training on a dataset."""
+
+from __future__ import annotations
+
+import collections
+import math
+from dataclasses import dataclass, field
+from typing import Iterable
+
+import cv2
+import numpy as np
+
+from .records import Episode
+
+GREEN, RED = (40, 200, 40), (220, 40, 40)
+
+
+@dataclass
+class Stats:
+    episodes: int = 0
+    positives: int = 0
+    image_sizes: collections.Counter = field(default_factory=collections.Counter)
+    per_object: dict[str, list[int]] = field(default_factory=lambda: collections.defaultdict(lambda: [0, 0]))
+    reasons: collections.Counter = field(default_factory=collections.Counter)
+    collectors: collections.Counter = field(default_factory=collections.Counter)
+    ids: set[int] = field(default_factory=set)
+    duplicate_ids: int = 0
+
+    def add(self, ep: Episode) -> None:
+        self.episodes += 1
+        self.positives += ep.label
+        self.image_sizes[(ep.camera.width, ep.camera.height)] += 1
+        self.per_object[ep.objects[0].id][1 - ep.label] += 1
+        self.reasons[ep.grasp.reason] += 1
+        self.collectors[ep.collector] += 1
+        if ep.episode_id in self.ids:
+            self.duplicate_ids += 1
+        self.ids.add(ep.episode_id)
+
+    @property
+    def negatives(self) -> int:
+        return self.episodes - self.positives
+
+    def as_dict(self) -> dict:
+        return {
+            "episodes": self.episodes, "positives": self.positives, "negatives": self.negatives,
+            "image_sizes": {f"{w}x{h}": n for (w, h), n in self.image_sizes.items()},
+            "collectors": dict(self.collectors), "reasons": dict(self.reasons),
+            "duplicate_ids": self.duplicate_ids,
+            "per_object": {k: {"positives": p, "negatives": n} for k, (p, n) in sorted(self.per_object.items())},
+        }
+
+    def report(self) -> str:
+        share = self.positives / self.episodes if self.episodes else 0.0
+        sizes = ", ".join(f"{w}x{h} ({n})" for (w, h), n in self.image_sizes.items()) or "-"
+        lines = [
+            f"episodes      {self.episodes}",
+            f"positives     {self.positives} ({share:.1%})",
+            f"negatives     {self.negatives}",
+            f"image size    {sizes}",
+            f"collectors    {', '.join(f'{k} ({v})' for k, v in self.collectors.items()) or '-'}",
+            f"reasons       {', '.join(f'{k} ({v})' for k, v in self.reasons.most_common()) or '-'}",
+            f"objects       {len(self.per_object)}",
+        ]
+        if self.duplicate_ids:
+            lines.append(f"DUPLICATE ids {self.duplicate_ids}")
+        width = max((len(k) for k in self.per_object), default=6)
+        lines.append(f"  {'object':<{width}}  pos  neg")
+        for k, (p, n) in sorted(self.per_object.items()):
+            lines.append(f"  {k:<{width}}  {p:>3}  {n:>3}")
+        return "\n".join(lines)
+
+
+def collect_stats(episodes: Iterable[Episode]) -> Stats:
+    stats = Stats()
+    for ep in episodes:
+        stats.add(ep)
+    return stats
+
+
+def draw_grasp(rgb: np.ndarray, u: int, v: int, angle: float, label: int, half_width: float = 12.0) -> np.ndarray:
+    """The grasp as the paper draws it: closing line through the centre, coloured by outcome."""
+    img = np.ascontiguousarray(rgb).copy()
+    dx, dy = math.cos(angle) * half_width, math.sin(angle) * half_width
+    color = GREEN if label else RED
+    p1 = (int(round(u - dx)), int(round(v - dy)))
+    p2 = (int(round(u + dx)), int(round(v + dy)))
+    cv2.line(img, p1, p2, color, 2, cv2.LINE_AA)
+    for p in (p1, p2):
+        cv2.circle(img, p, 2, color, -1, cv2.LINE_AA)
+    cv2.circle(img, (int(u), int(v)), 3, (250, 220, 0), -1, cv2.LINE_AA)
+    return img
+
+
+def tile(ep: Episode, with_mask: bool = True) -> np.ndarray:
+    """One cell of a contact sheet: the training image with the grasp, mask outline and caption."""
+    s = ep.sample()
+    img = draw_grasp(s.rgb, s.u, s.v, s.angle, s.label)
+    if with_mask:
+        contours, _ = cv2.findContours(s.mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        cv2.drawContours(img, contours, -1, (255, 255, 255), 1)
+    caption = f"#{ep.episode_id} {ep.objects[0].id[:14]} {'ok' if s.label else ep.grasp.reason}"
+    cv2.putText(img, caption, (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 2, cv2.LINE_AA)
+    cv2.putText(img, caption, (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
+    return img
+
+
+def contact_sheet(episodes: list[Episode], columns: int = 8, cell: int = 160) -> np.ndarray:
+    """RGB grid of the episodes' training samples, grasp drawn (green success, red failure)."""
+    if not episodes:
+        return np.full((cell, cell, 3), 255, np.uint8)
+    rows = math.ceil(len(episodes) / columns)
+    sheet = np.full((rows * cell, columns * cell, 3), 255, np.uint8)
+    for k, ep in enumerate(episodes):
+        img = cv2.resize(tile(ep), (cell, cell), interpolation=cv2.INTER_AREA)
+        r, c = divmod(k, columns)
+        sheet[r * cell:(r + 1) * cell, c * cell:(c + 1) * cell] = img
+    return sheet
+
+
+def write_png(path: str, rgb: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+        from .errors import DataError
+        raise DataError(f"cannot write image {path}: unknown extension or folder missing")
