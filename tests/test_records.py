@@ -1,0 +1,86 @@
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from mgdata.errors import DataError, VersionError
+from mgdata.records import Episode, Grasp, SceneObject, Trajectory, episodes_equal, index_of_angle, angle_of_index
+from mgdata.schema import validate
+from mgdata.synthetic import synthetic_episode
+
+
+def _images(ep):
+    return dict(pre_rgb=ep.pre_rgb, pre_mask=ep.pre_mask, post_rgb=ep.post_rgb, post_mask=ep.post_mask, depth=ep.depth)
+
+
+def test_meta_round_trip_is_exact():
+    ep = synthetic_episode(5, depth=True)
+    back = Episode.from_meta(ep.meta(), _images(ep))
+    assert episodes_equal(ep, back)
+    validate("metagrasp.grasp_episode", ep.meta())
+
+
+def test_training_sample_follows_the_paper():
+    for i in range(10):
+        ep = synthetic_episode(i)
+        s = ep.sample()
+        expect = ep.post_rgb if ep.grasp.success else ep.pre_rgb
+        assert s.rgb is expect and s.label == int(ep.grasp.success)
+
+
+@pytest.mark.parametrize("change, field", [
+    (dict(pre_rgb=np.zeros((224, 224, 3), np.float32)), "pre_rgb: dtype"),
+    (dict(pre_mask=np.zeros((224, 223), bool)), "pre_mask: shape"),
+    (dict(post_mask=np.zeros((224, 224), np.uint8)), "post_mask: dtype"),
+    (dict(depth=np.zeros((224, 224), np.float64)), "depth"),
+])
+def test_bad_images_name_the_field(change, field):
+    ep = synthetic_episode(0)
+    with pytest.raises(DataError, match=field):
+        dataclasses.replace(ep, **change)
+
+
+def test_pixel_outside_image():
+    ep = synthetic_episode(0)
+    g = dataclasses.replace(ep.grasp, u=224)
+    with pytest.raises(DataError, match="outside the 224x224 image"):
+        dataclasses.replace(ep, grasp=g)
+
+
+@pytest.mark.parametrize("kw, msg", [
+    (dict(angle_index=16), "angle_index"), (dict(angle_index=-1), "angle_index"),
+    (dict(angle=7.0), "grasp.angle"), (dict(angle=math.nan), "grasp.angle"),
+    (dict(world_point=np.array([0, np.nan, 0])), "world_point"), (dict(reason="exploded"), "reason"),
+])
+def test_bad_grasp(kw, msg):
+    g = synthetic_episode(0).grasp
+    with pytest.raises(DataError, match=msg):
+        dataclasses.replace(g, **kw)
+
+
+def test_nan_pose_and_trajectory():
+    with pytest.raises(DataError, match="pose: contains NaN"):
+        SceneObject("a", "s", "h", 1.0, np.array([0, 0, 0, 1, 0, 0, np.nan]))
+    with pytest.raises(DataError, match="trajectory.pose"):
+        Trajectory(np.array([0, 1]), np.full((2, 7), np.inf), np.zeros(2))
+    with pytest.raises(DataError, match="non-decreasing"):
+        Trajectory(np.array([5, 1]), np.zeros((2, 7)), np.zeros(2))
+
+
+def test_schema_refuses_newer_major_and_names_migrate_for_older_minor():
+    meta = synthetic_episode(0).meta()
+    with pytest.raises(VersionError, match="newer"):
+        validate("metagrasp.grasp_episode", {**meta, "schema_version": "2.0"})
+    with pytest.raises(VersionError, match="metagrasp migrate"):
+        validate("metagrasp.grasp_episode", {**meta, "schema_version": "1.0"})
+    with pytest.raises(DataError, match="expected 'metagrasp.grasp_episode'"):
+        validate("metagrasp.grasp_episode", {**meta, "schema": "other"})
+    bad = {**meta, "grasp": {**meta["grasp"], "angle_index": 99}}
+    with pytest.raises(DataError, match="field grasp.angle_index"):
+        validate("metagrasp.grasp_episode", bad)
+
+
+def test_angle_bins():
+    assert [index_of_angle(angle_of_index(i)) for i in range(16)] == list(range(16))
+    assert index_of_angle(2 * math.pi - 0.01) == 0
