@@ -163,7 +163,15 @@ class Episode:
     def label(self) -> int:
         return int(self.grasp.success)
 
+    @property
+    def trainable(self) -> bool:
+        """False for a first success the confirming grasp did not repeat: neither label is true of
+        its images, so (as the authors' release) it yields no training sample."""
+        return self.grasp.reason != "unconfirmed"
+
     def sample(self) -> TrainingSample:
+        if not self.trainable:
+            raise DataError(f"episode {self.episode_id}: an unconfirmed grasp yields no training sample")
         rgb, mask = (self.post_rgb, self.post_mask) if self.grasp.success else (self.pre_rgb, self.pre_mask)
         g = self.grasp
         return TrainingSample(rgb, mask, g.u, g.v, g.angle, self.label)

@@ -17,7 +17,7 @@ def default_camera(size: int = 224) -> Camera:
     f = size / 2 / math.tan(math.radians(16))
     K = np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1.0]])
     T = np.eye(4)
-    T[:3, :3] = np.array([[0, -1, 0], [-1, 0, 0], [0, 0, -1.0]])
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])  # as mgrobot's camera: u → world +x, v → world −y, looking down
     T[2, 3] = 0.75
     return Camera(K, T, size, size)
 
