@@ -64,8 +64,9 @@ def write_episodes(path: str, episodes: Iterable[Episode], out_kind: str | None 
                     w.write(ep)
                     n += 1
         else:
+            attrs = {"shard": local.rstrip("/").rsplit("/", 1)[-1], **zarr_attrs}
             with ZarrWriter(target, image_size=(first.camera.height, first.camera.width),
-                            has_depth=first.depth is not None, attrs=zarr_attrs or None) as w:
+                            has_depth=first.depth is not None, attrs=attrs) as w:
                 for ep in _chain(first, it):
                     w.append(ep)
                     n += 1
