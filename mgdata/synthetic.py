@@ -22,9 +22,13 @@ def default_camera(size: int = 224) -> Camera:
     return Camera(K, T, size, size)
 
 
-def _draw(rng: np.random.Generator, size: int) -> tuple[np.ndarray, np.ndarray]:
-    rgb = np.full((size, size, 3), 128, np.uint8)
-    rgb += rng.integers(0, 3, rgb.shape, dtype=np.uint8)
+def _draw(rng: np.random.Generator, size: int, realistic: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    if realistic:  # smooth shading like a render: compresses as real images do
+        ramp = np.linspace(110, 140, size, dtype=np.float32)
+        rgb = np.repeat((ramp[:, None] + ramp[None, :] / 4)[..., None], 3, axis=2).astype(np.uint8)
+    else:  # pixel noise: the worst case for the compressors
+        rgb = np.full((size, size, 3), 128, np.uint8)
+        rgb += rng.integers(0, 3, rgb.shape, dtype=np.uint8)
     c = rng.uniform(0.3 * size, 0.7 * size, 2)
     wh = rng.uniform(0.08 * size, 0.25 * size, 2)
     box = cv2.boxPoints(((float(c[0]), float(c[1])), (float(wh[0]), float(wh[1])), float(rng.uniform(0, 180))))
@@ -36,11 +40,11 @@ def _draw(rng: np.random.Generator, size: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def synthetic_episode(episode_id: int, seed: int = 0, size: int = 224, depth: bool = False,
-                      shard: str = "synthetic-0", traj_len: int = 8) -> Episode:
+                      shard: str = "synthetic-0", traj_len: int = 8, realistic: bool = False) -> Episode:
     """A valid, deterministic episode: same (episode_id, seed) → same arrays."""
     rng = np.random.default_rng([seed, episode_id])
-    pre_rgb, pre_mask = _draw(rng, size)
-    post_rgb, post_mask = _draw(rng, size)
+    pre_rgb, pre_mask = _draw(rng, size, realistic)
+    post_rgb, post_mask = _draw(rng, size, realistic)
     vs, us = np.nonzero(pre_mask)
     k = int(rng.integers(len(us)))
     ai = int(rng.integers(16))

@@ -27,8 +27,8 @@ debian_archive() {
 }
 
 _archive_lines() {
-    local codename="$1" f
-    for f in /etc/apt/sources.list.d/*.sources; do
+    local codename="$1" f apt="${METAGRASP_APT_DIR:-/etc/apt}"
+    for f in "$apt"/sources.list.d/*.sources; do
         [ -f "$f" ] || continue
         awk -v suite="$codename" '
             BEGIN { RS=""; FS="\n" }
@@ -42,7 +42,7 @@ _archive_lines() {
                 if (uri != "" && index(suites, " " suite " ") > 0) { print uri "|" key; exit }
             }' "$f"
     done
-    for f in /etc/apt/sources.list /etc/apt/sources.list.d/*.list; do
+    for f in "$apt"/sources.list "$apt"/sources.list.d/*.list; do
         [ -f "$f" ] || continue
         awk -v suite="$codename" '$1 == "deb" {
                 i = 2; key = "";
@@ -112,5 +112,9 @@ ensure_venv() {
     echo "$want" > "$stamp"
 }
 
+if [ "${1:-}" = "--archive" ]; then  # for the tests: print what would serve ${2}-backports
+    debian_archive "$2"
+    exit
+fi
 ensure_vulkan
 ensure_venv
