@@ -105,10 +105,14 @@ ensure_venv() {
         return
     fi
     say "installing the Python dependencies (CPU torch: $TORCH_PIN)"
-    "$VENV/bin/python" -m pip install -q --upgrade pip
+    local log="$VENV/pip-install.log"
     # torch first and pinned, so that no dependency pulls a CUDA build.
-    "$VENV/bin/python" -m pip install -q "$TORCH_PIN"
-    "$VENV/bin/python" -m pip install -q -e "$ROOT[test]"
+    if ! { "$VENV/bin/python" -m pip install --upgrade pip &&
+           "$VENV/bin/python" -m pip install "$TORCH_PIN" &&
+           "$VENV/bin/python" -m pip install -e "$ROOT[test]"; } > "$log" 2>&1; then
+        tail -n 20 "$log" >&2
+        die "pip install failed (full log: $log)"
+    fi
     echo "$want" > "$stamp"
 }
 
