@@ -41,6 +41,11 @@ def _episode_1_0(doc: dict) -> dict:
     return {**doc, "scene": scene, "schema_version": "1.1"}
 
 
+@hop("metagrasp.grasp_episode", "1.1", "1.2", "trajectory gained object_pose (3D replay of the grasped object)")
+def _episode_1_1(doc: dict) -> dict:
+    return {**doc, "trajectory": {**doc["trajectory"], "object_pose": []}, "schema_version": "1.2"}
+
+
 @hop("metagrasp.dataset", "1.0", "1.1", "root gained next_episode_id (resume) and episode_schema_version")
 def _dataset_1_0(doc: dict) -> dict:
     # next_episode_id needs the episode_id array; the Zarr migrator fills it in after this hop.

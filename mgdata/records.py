@@ -95,12 +95,15 @@ class Trajectory:
     t_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     pose: np.ndarray = field(default_factory=lambda: np.zeros((0, 7), np.float64))
     width: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float64))
+    object_pose: np.ndarray = field(default_factory=lambda: np.zeros((0, 7), np.float64))  # empty: not tracked
 
     def __post_init__(self):
         self.t_ns = np.asarray(self.t_ns, dtype=np.int64).reshape(-1)
         n = len(self.t_ns)
         self.pose = _finite("trajectory.pose", np.asarray(self.pose, np.float64).reshape(-1, 7), (n, 7))
         self.width = _finite("trajectory.width", self.width, (n,))
+        obj = np.asarray(self.object_pose, np.float64).reshape(-1, 7)
+        self.object_pose = _finite("trajectory.object_pose", obj, (n if len(obj) else 0, 7))
         if n and (np.any(np.diff(self.t_ns) < 0) or self.t_ns[0] < 0):
             raise DataError("trajectory.t_ns: times must be non-negative and non-decreasing")
 
@@ -201,13 +204,14 @@ class Episode:
                       "world_point": g.world_point.tolist(), "approach_height": float(g.approach_height),
                       "width": float(g.width), "success": g.success, "reason": g.reason},
             "images": {"has_depth": self.depth is not None},
-            "trajectory": {"t_ns": t.t_ns.tolist(), "pose": t.pose.tolist(), "width": t.width.tolist()},
+            "trajectory": {"t_ns": t.t_ns.tolist(), "pose": t.pose.tolist(), "width": t.width.tolist(),
+                           "object_pose": t.object_pose.tolist()},
         }
 
     @classmethod
     def from_meta(cls, meta: dict, images: dict[str, np.ndarray], where: str = "episode") -> "Episode":
         """Rebuild an episode from schema-valid metadata and its image arrays."""
-        validate(EPISODE_SCHEMA, meta, where)
+        validate(EPISODE_SCHEMA, _structure(meta), where)
         s, c, g, t = meta["scene"], meta["camera"], meta["grasp"], meta["trajectory"]
         if meta["images"]["has_depth"] != (images.get("depth") is not None):
             raise DataError(f"{where}: images.has_depth does not match the stored depth image")
@@ -222,13 +226,28 @@ class Episode:
                 grasp=Grasp(g["u"], g["v"], g["angle_index"], g["angle"], np.array(g["world_point"]),
                             g["approach_height"], g["width"], g["success"], g["reason"]),
                 trajectory=Trajectory(np.array(t["t_ns"], np.int64), np.array(t["pose"], np.float64).reshape(-1, 7),
-                                      np.array(t["width"], np.float64)),
+                                      np.array(t["width"], np.float64),
+                                      np.array(t["object_pose"], np.float64).reshape(-1, 7)),
                 **{k: images[k] for k in IMAGE_FIELDS}, depth=images.get("depth"),
             )
         except KeyError as e:
             raise DataError(f"{where}: image {e.args[0]} is missing") from None
         except DataError as e:
             raise DataError(f"{where}: {e}") from None
+
+
+def _structure(meta: dict) -> dict:
+    """``meta`` with the trajectory's long arrays cut to two rows for jsonschema.
+
+    jsonschema walks every pose of a trajectory (≈ 10 ms for a 100-step one); their shapes and
+    values are checked in bulk by :class:`Trajectory` with numpy instead, so the schema checks
+    the structure on a sample and numpy the numbers.
+    """
+    traj = meta.get("trajectory")
+    if not isinstance(traj, dict):
+        return meta
+    head = {k: (v[:2] if isinstance(v, list) else v) for k, v in traj.items()}
+    return {**meta, "trajectory": head}
 
 
 def angle_of_index(i: int) -> float:

@@ -17,7 +17,7 @@ from .errors import DataError, VersionError
 
 #: The version this code writes, per record type.
 CURRENT = {
-    "metagrasp.grasp_episode": "1.1",
+    "metagrasp.grasp_episode": "1.2",
     "metagrasp.dataset": "1.1",
     "metagrasp.augmented_sample": "1.0",
 }

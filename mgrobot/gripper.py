@@ -52,7 +52,7 @@ class GripperConfig:
     raise_fraction: float = 0.5  # "lifted" = raised by more than this fraction of lift_height
     blocked_error: float = 0.003  # palm tracking error that means a finger landed on something
     place_clearance: float = 0.005
-    record_every: int = 4  # trajectory samples every 4 steps (60 Hz at 1/240 s)
+    record_every: int = 12  # trajectory samples every 12 steps (20 Hz at 1/240 s): enough to replay, small JSON
     home: tuple[float, float, float] = (1.0, 0.0, 0.3)  # out of the camera's view
 
     @classmethod
@@ -167,7 +167,7 @@ class Gripper:
         x, y, _ = scene.pixel_to_world(u, v, seen)
         return np.array([x, y, tip]), top + c.clearance, top
 
-    def execute_grasp(self, u: int, v: int, angle: float) -> GraspOutcome:
+    def execute_grasp(self, u: int, v: int, angle: float, track=None) -> GraspOutcome:
         """One grasp at pixel (u, v), closing along image direction (cos angle, sin angle).
 
         Teleport above, descend, close, lift, hold, judge; then put the object back down, open,
@@ -179,7 +179,7 @@ class Gripper:
         obs = scene.observe()
         point, start_z, _ = self.approach(obs, u, v, angle)
         yaw = -angle  # image v points along world −y, so image angles turn the other way
-        rec = _Recorder(self, c.record_every, dt)
+        rec = _Recorder(self, c.record_every, dt, track)
         self._teleport([point[0], point[1], start_z], yaw)
         rec.sample(force=True)
         depth = start_z - point[2]
@@ -265,12 +265,12 @@ class Gripper:
 
 
 class _Recorder:
-    """Samples the fingertip pose and opening every few physics steps."""
+    """Samples the fingertip pose and opening (and the tracked object's pose) every few physics steps."""
 
-    def __init__(self, gripper: Gripper, every: int, dt: float):
-        self.g, self.every, self.dt = gripper, every, dt
+    def __init__(self, gripper: Gripper, every: int, dt: float, track=None):
+        self.g, self.every, self.dt, self.track = gripper, every, dt, track
         self.steps = 0
-        self.t, self.pose, self.width = [], [], []
+        self.t, self.pose, self.width, self.object_pose = [], [], [], []
 
     def sample(self, force: bool = False):
         if not force:
@@ -280,6 +280,9 @@ class _Recorder:
         self.t.append(int(round(self.steps * self.dt * 1e9)))
         self.pose.append(self.g._tcp7())
         self.width.append(self.g.gap)
+        if self.track is not None:
+            self.object_pose.append(self.track.pose7)
 
     def trajectory(self) -> Trajectory:
-        return Trajectory(np.array(self.t, np.int64), np.array(self.pose).reshape(-1, 7), np.array(self.width))
+        return Trajectory(np.array(self.t, np.int64), np.array(self.pose).reshape(-1, 7), np.array(self.width),
+                          np.array(self.object_pose).reshape(-1, 7))

@@ -42,7 +42,8 @@ def _visible(scene: GraspScene, obj: PlacedObject, rng: np.random.Generator):
 
 def _chain(first: Trajectory, second: Trajectory, offset_ns: int) -> Trajectory:
     return Trajectory(np.concatenate([first.t_ns, second.t_ns + offset_ns]),
-                      np.concatenate([first.pose, second.pose]), np.concatenate([first.width, second.width]))
+                      np.concatenate([first.pose, second.pose]), np.concatenate([first.width, second.width]),
+                      np.concatenate([first.object_pose, second.object_pose]))
 
 
 def run_trial(scene: GraspScene, gripper: Gripper, obj: PlacedObject, rng: np.random.Generator,
@@ -68,14 +69,14 @@ def run_trial(scene: GraspScene, gripper: Gripper, obj: PlacedObject, rng: np.ra
         index = int(rng.integers(N_ANGLES))
         angle = angle_of_index(index)
 
-    first: GraspOutcome = gripper.execute_grasp(u, v, angle)
+    first: GraspOutcome = gripper.execute_grasp(u, v, angle, track=obj)
     success, reason, trajectory = first.success, first.reason, first.trajectory
     post_rgb, post_mask = obs.rgb, pre_mask
     if collector == "cgs" and first.success:
         corrected = scene.observe()
         post_rgb, post_mask = corrected.rgb, corrected.mask(obj)
         if confirm:
-            again = gripper.execute_grasp(u, v, angle)
+            again = gripper.execute_grasp(u, v, angle, track=obj)
             dt_ns = int(round(scene.config.physics.timestep * 1e9))
             trajectory = _chain(trajectory, again.trajectory, first.steps * dt_ns)
             if not again.success:

@@ -67,12 +67,14 @@ def test_centred_grasp_lifts_a_narrow_box(sim):
     box = scene.set_object(make_box((0.04, 0.10, 0.05)))
     scene.place_object(box, np.random.default_rng(1), xy=(0.0, 0.05), yaw=0.0)
     u, v = centre_pixel(scene.render(box)[1])
-    out = gripper.execute_grasp(u, v, 0.0)  # close along image u = world x, across the 4 cm side
+    out = gripper.execute_grasp(u, v, 0.0, track=box)  # close along image u = world x, across the 4 cm side
     assert out.success and out.reason == "ok" and out.lifted == box.model.id
     assert out.width == pytest.approx(0.04, abs=0.003)
     tcp_z = out.trajectory.pose[:, 2]
     assert tcp_z.max() - out.world_point[2] > 0.14  # a real 15 cm lift
-    assert len(out.trajectory.t_ns) > 50 and np.all(np.diff(out.trajectory.t_ns) >= 0)
+    assert len(out.trajectory.t_ns) > 20 and np.all(np.diff(out.trajectory.t_ns) >= 0)
+    obj_z = out.trajectory.object_pose[:, 2]
+    assert len(obj_z) == len(tcp_z) and obj_z.max() - obj_z[0] > 0.14  # the box itself went up with the fingers
     assert box.pose7[2] == pytest.approx(0.025, abs=0.003)  # put back down on the table
     gripper_ids = [link.entity.per_scene_id for link in gripper.art.links]
     assert not np.isin(scene.observe().seg, gripper_ids).any()  # retracted out of view

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Write the frozen schema-1.0 fixtures in tests/fixtures/v1_0/ (an MCAP file and a Zarr shard).
 
-Version 1.0 episodes had no scene.texture_id / scene.lighting_id, and 1.0 shards had no
+Version 1.0 episodes had no scene.texture_id / scene.lighting_id (nor 1.2's trajectory.object_pose), and 1.0 shards had no
 next_episode_id / episode_schema_version. The files are committed; this script documents how
 they were made and is not run by the tests.
 """
@@ -25,7 +25,8 @@ from mgdata.zarr_io import ZarrWriter
 
 def downgrade_episode(doc: dict) -> dict:
     scene = {k: v for k, v in doc["scene"].items() if k not in ("texture_id", "lighting_id")}
-    return {**doc, "scene": scene, "schema_version": "1.0"}
+    trajectory = {k: v for k, v in doc["trajectory"].items() if k != "object_pose"}
+    return {**doc, "scene": scene, "trajectory": trajectory, "schema_version": "1.0"}
 
 
 def main(out: str = "tests/fixtures/v1_0") -> None:
