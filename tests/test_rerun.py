@@ -1,0 +1,63 @@
+"""Rerun recordings, read back with rerun-sdk's own RRD reader."""
+
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+
+from mgdata.synthetic import synthetic_episode
+from mgrobot.rerun_log import replay, view
+
+
+def entity_rows(path):
+    rows = {}
+    for chunk in RrdReader(str(path)).stream():
+        rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    return rows
+
+
+def test_view_writes_every_entity(tmp_path):
+    eps = [synthetic_episode(i, size=64) for i in range(5)]
+    out = tmp_path / "view.rrd"
+    assert view(eps, save=str(out)) == 5
+    rows = entity_rows(out)
+    for entity in ("/pre/rgb", "/pre/rgb/mask", "/pre/rgb/grasp", "/pre/rgb/centre", "/post/rgb", "/post/rgb/mask",
+                   "/episode", "/episode/summary"):
+        assert rows.get(entity, 0) >= 5, (entity, sorted(rows))
+
+
+def test_view_limit(tmp_path):
+    out = tmp_path / "v.rrd"
+    assert view((synthetic_episode(i, size=32) for i in range(50)), save=str(out), limit=3) == 3
+    assert entity_rows(out)["/pre/rgb"] == 3
+
+
+@pytest.mark.sim
+def test_replay_of_a_real_trial(tmp_path):
+    from mgrobot.gripper import Gripper
+    from mgrobot.objects import object_set
+    from mgrobot.scene import GraspScene, SceneConfig
+    from mgrobot.trial import run_trial
+
+    scene = GraspScene(SceneConfig(image_size=96))
+    gripper = Gripper(scene)
+    model = object_set("blocks")[0]
+    obj = scene.set_object(model)
+    rng = np.random.default_rng(4)
+    scene.place_object(obj, rng)
+    from mgdata.mcap_io import McapWriter, read_mcap
+
+    with McapWriter(tmp_path / "trials.mcap") as w:
+        for i in range(3):
+            w.write(run_trial(scene, gripper, obj, rng, episode_id=i, stamp_ns=0))
+    eps = list(read_mcap(tmp_path / "trials.mcap"))  # replay what was recorded, not what is in memory
+    assert len(eps) == 3 and all(len(e.trajectory.object_pose) for e in eps)
+    out = tmp_path / "replay.rrd"
+    maps = {eps[0].episode_id: np.random.default_rng(0).random((16, 3, 96, 96)).astype(np.float32)}
+    assert replay(eps, save=str(out), maps=maps) == 3
+    rows = entity_rows(out)
+    for ep in eps:
+        base = f"/trial_{ep.episode_id}"
+        assert rows[f"{base}/gripper"] == len(ep.trajectory.t_ns)
+        assert rows[f"{base}/objects/{model.id}/mesh"] == 1
+        assert rows[f"{base}/objects/{model.id}"] == 1 + len(ep.trajectory.object_pose)
+    assert rows["/affordance/angle_00"] == 1 and rows["/affordance/angle_15"] == 1
