@@ -92,13 +92,25 @@ def draw_grasp(rgb: np.ndarray, u: int, v: int, angle: float, label: int, half_w
     return img
 
 
-def tile(ep: Episode, with_mask: bool = True) -> np.ndarray:
-    """One cell of a contact sheet: the training image with the grasp, mask outline and caption."""
-    s = ep.sample()
-    img = draw_grasp(s.rgb, s.u, s.v, s.angle, s.label)
+def pixels_per_metre(ep: Episode) -> float:
+    """Scale on the table plane, from the top-down camera's focal length and height."""
+    height = float(ep.camera.world_T_camera[2, 3])
+    return float(ep.camera.K[0, 0]) / height if height > 0 else ep.camera.width / ep.workspace_size
+
+
+def tile(ep: Episode, with_mask: bool = True, window: int = 112, opening: float = 0.085) -> np.ndarray:
+    """One cell of a contact sheet: a window around the grasp of the training sample, with the
+    open fingers' span drawn to scale, the mask outline and a caption."""
+    s = ep.sample() if ep.trainable else ep.sample_pre()
+    img = draw_grasp(s.rgb, s.u, s.v, s.angle, s.label, half_width=opening / 2 * pixels_per_metre(ep))
     if with_mask:
         contours, _ = cv2.findContours(s.mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         cv2.drawContours(img, contours, -1, (255, 255, 255), 1)
+    h, w = img.shape[:2]
+    if window < min(h, w):
+        x0 = int(np.clip(s.u - window // 2, 0, w - window))
+        y0 = int(np.clip(s.v - window // 2, 0, h - window))
+        img = np.ascontiguousarray(img[y0:y0 + window, x0:x0 + window])
     caption = f"#{ep.episode_id} {ep.objects[0].id[:14]} {'ok' if s.label else ep.grasp.reason}"
     cv2.putText(img, caption, (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 2, cv2.LINE_AA)
     cv2.putText(img, caption, (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
@@ -112,7 +124,7 @@ def contact_sheet(episodes: list[Episode], columns: int = 8, cell: int = 160) ->
     rows = math.ceil(len(episodes) / columns)
     sheet = np.full((rows * cell, columns * cell, 3), 255, np.uint8)
     for k, ep in enumerate(episodes):
-        img = cv2.resize(tile(ep), (cell, cell), interpolation=cv2.INTER_AREA)
+        img = cv2.resize(tile(ep), (cell, cell), interpolation=cv2.INTER_LINEAR)
         r, c = divmod(k, columns)
         sheet[r * cell:(r + 1) * cell, c * cell:(c + 1) * cell] = img
     return sheet

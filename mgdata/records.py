@@ -179,6 +179,11 @@ class Episode:
         g = self.grasp
         return TrainingSample(rgb, mask, g.u, g.v, g.angle, self.label)
 
+    def sample_pre(self) -> TrainingSample:
+        """The pre-grasp view (φ, p, C, I; label), whatever the outcome: the random rule's sample."""
+        g = self.grasp
+        return TrainingSample(self.pre_rgb, self.pre_mask, g.u, g.v, g.angle, self.label)
+
     def meta(self) -> dict:
         """The schema-shaped metadata (everything but the images)."""
         g, c, t = self.grasp, self.camera, self.trajectory
