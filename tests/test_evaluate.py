@@ -1,0 +1,350 @@
+"""Evaluation: Wilson intervals, the four policies, the scenarios' bookkeeping, results and the verb.
+
+Real SAPIEN on lavapipe at 96² with the fast motion profile, real (untrained) networks; the file
+stays well under a minute on two cores, most of it the one-off shader compile.
+"""
+
+import argparse
+import json
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.sim
+
+sapien = pytest.importorskip("sapien")
+torch = pytest.importorskip("torch")
+
+import metagrasp.cli as metagrasp_cli  # noqa: E402
+from mgdata.mcap_io import McapReader, McapWriter  # noqa: E402
+from mgmodel.nets import build_model  # noqa: E402
+from mgrobot.evaluate import (EvalResult, Rate, _wilson_closed_form, evaluate, format_table,  # noqa: E402
+                              register_evaluate, wilson_interval, write_results)
+from mgrobot.objects import make_box, object_set  # noqa: E402
+from mgrobot.policies import (AntipodalPolicy, GraspPlan, NetworkPolicy, Policy, PolicyObservation,  # noqa: E402
+                              RandomPolicy, make_policy)
+from mgrobot.scenarios import (Attempt, Round, ScenarioConfig, _place_apart, _Workspace,  # noqa: E402
+                               counted_failures)
+
+KIT = Path(__file__).resolve().parents[2] / "shared" / "objects" / "kit"
+SIZE = 96
+FAST = ScenarioConfig(grasps=2, rounds=1, image_size=SIZE, profile="fast", seed=3)
+
+
+@pytest.fixture(scope="module")
+def blocks():
+    return object_set("blocks")
+
+
+@pytest.fixture(scope="module")
+def small_net():
+    torch.manual_seed(0)
+    return build_model("metagrasp", "small")
+
+
+# ---------------------------------------------------------------- statistics (no simulation)
+
+
+@pytest.mark.parametrize("k, n, low, high", [  # Newcombe (1998), Stat. Med. 17:857, Table I, method 3
+    (81, 263, 0.2553, 0.3662), (15, 148, 0.0624, 0.1605), (0, 20, 0.0, 0.1611), (1, 29, 0.0061, 0.1718)])
+def test_wilson_interval_matches_published_values(k, n, low, high):
+    assert wilson_interval(k, n) == pytest.approx((low, high), abs=5e-5)
+    assert _wilson_closed_form(k, n, 0.95) == pytest.approx((low, high), abs=5e-5)
+
+
+def test_wilson_edge_cases_and_cells():
+    assert all(math.isnan(x) for x in wilson_interval(0, 0))
+    assert wilson_interval(20, 20)[1] == pytest.approx(1.0)
+    with pytest.raises(ValueError):
+        wilson_interval(3, 2)
+    assert Rate(93, 100).cell() == "93.0 % [86.3, 96.6]"
+    assert Rate(0, 0).cell() == "–"
+
+
+def _attempt(policy, set_name, obj, success, scenario="singular", texture="grey"):
+    return Attempt(policy, scenario, set_name, obj, success, "ok" if success else "slipped", 1, 2, 0.0, 0, 0.5,
+                   texture, 0, None, 0.03, 0.001, 0.04)
+
+
+def test_table_has_sets_as_rows_and_policies_as_columns():
+    results = []
+    for policy, k in (("random", 1), ("antipodal", 3)):
+        for set_name in ("household", "adversarial"):
+            atts = [_attempt(policy, set_name, f"o{i % 2}", i < k) for i in range(4)]
+            results.append(EvalResult(policy, "singular", set_name, FAST, atts, objects=2))
+    text = format_table(results).splitlines()
+    header = [c.strip() for c in text[1].split("|")]
+    assert header == ["Set", "random", "antipodal"]
+    rows = {line.split("|")[0].strip(): [c.strip() for c in line.split("|")[1:]] for line in text[3:5]}
+    assert rows["household"] == [Rate(1, 4).cell(), Rate(3, 4).cell()]
+    assert list(rows) == ["household", "adversarial"]
+    r = results[1]
+    assert r.per_object() == {"o0": Rate(1, 2), "o1": Rate(0, 2)}
+    assert r.attempts_per_object == 2.0
+
+
+def test_texture_columns_and_declutter():
+    atts = [_attempt("antipodal", "blocks", "a", s, "texture", t) for t, s in
+            (("checker", True), ("checker", False), ("wood", True))]
+    r = EvalResult("antipodal", "texture", "blocks", FAST, atts)
+    assert r.columns() == {"antipodal checker": Rate(1, 2), "antipodal wood": Rate(1, 1)}
+    c = EvalResult("random", "clutter", "blocks", FAST, atts,
+                   rounds=[Round("grey", 0, 10, 7, 1, 9, "failures"), Round("grey", 1, 9, 9, 0, 9, "empty")])
+    assert c.declutter == Rate(16, 19)
+    assert c.attempts_per_object == pytest.approx(3 / 19)
+    assert "Declutter rate" in format_table([c])
+
+
+# ---------------------------------------------------------------- policies
+
+
+@pytest.fixture(scope="module")
+def two_object_view(blocks):
+    """A scene with a 9 × 2.5 cm beam (long side along x) and a cube, and its observation."""
+    ws = _Workspace(FAST, "grey")
+    beam = ws.scene.add_object(make_box((0.09, 0.025, 0.03), "beam"))
+    cube = ws.scene.add_object(blocks[1])
+    rng = np.random.default_rng(0)
+    ws.scene.place_object(beam, rng, xy=(-0.08, 0.05), yaw=0.0, settle=False)
+    ws.scene.place_object(cube, rng, xy=(0.09, -0.07), yaw=0.3)
+    return ws, PolicyObservation.from_scene(ws.scene)
+
+
+def _policies(small_net):
+    return [RandomPolicy(1), AntipodalPolicy(1), NetworkPolicy(small_net, "network", 1),
+            NetworkPolicy(build_model("mag", "small"), "mag", 1)]
+
+
+def test_every_policy_plans_a_valid_grasp(two_object_view, small_net):
+    _, obs = two_object_view
+    assert set(obs.masks) == {"beam", "blocks-01-cube4"} and obs.mask.sum() > 50
+    for policy in _policies(small_net):
+        plan = policy.plan(obs)
+        assert isinstance(plan, GraspPlan), policy.name
+        assert 0 <= plan.u < SIZE and 0 <= plan.v < SIZE, policy.name
+        assert 0 <= plan.angle_index < 16 and plan.angle == pytest.approx(plan.angle_index * math.pi / 8)
+        if policy.name in ("random", "antipodal"):
+            assert obs.mask[plan.v, plan.u], policy.name
+        else:
+            assert 0.0 <= plan.score <= 1.0
+            assert len(plan.extras["world_point"]) == 3
+
+
+def test_policies_are_seeded(two_object_view):
+    _, obs = two_object_view
+    for cls in (RandomPolicy, AntipodalPolicy):
+        a = [cls(7).plan(obs) for _ in range(2)]
+        assert (a[0].u, a[0].v, a[0].angle) == (a[1].u, a[1].v, a[1].angle)
+        policy = cls(7)
+        first = [(p.u, p.v, p.angle) for p in (policy.plan(obs) for _ in range(5))]
+        policy.reset(7)
+        assert [(p.u, p.v, p.angle) for p in (policy.plan(obs) for _ in range(5))] == first
+    randoms = {(p.u, p.v, p.angle_index) for p in (RandomPolicy(s).plan(obs) for s in range(8))}
+    assert len(randoms) > 4
+
+
+def test_antipodal_closes_across_the_narrow_side(two_object_view):
+    _, obs = two_object_view
+    only_beam = PolicyObservation(obs.rgb, obs.depth, {"beam": obs.masks["beam"]}, obs.masks["beam"], obs.camera,
+                                  obs.metres_per_pixel, obs.pixel_to_world)
+    for seed in range(3):
+        plan = AntipodalPolicy(seed).plan(only_beam)
+        assert abs(math.sin(plan.angle)) > 0.9, plan  # the 9 cm side lies along image u: close along v
+        assert plan.extras["quality"] > math.cos(math.radians(15))
+        assert plan.extras["width_m"] < 0.085
+
+
+def test_network_policies_refuse_the_wrong_architecture(small_net):
+    with pytest.raises(Exception, match="arch"):
+        NetworkPolicy(small_net, "mag")
+    with pytest.raises(Exception, match="checkpoint"):
+        make_policy("network")
+
+
+# ---------------------------------------------------------------- scenarios
+
+
+class _TableGrasper(Policy):
+    """Always grasps the bare table far from the object: every attempt fails."""
+
+    name = "table"
+
+    def __init__(self, seed):
+        self.seen = []
+        super().__init__(seed)
+
+    def plan(self, obs):
+        self.seen.append(obs.mask.copy())
+        vs, us = np.nonzero(~obs.mask)
+        far = np.argmax((us - np.nonzero(obs.mask)[1].mean()) ** 2 + (vs - np.nonzero(obs.mask)[0].mean()) ** 2)
+        return GraspPlan(int(us[far]), int(vs[far]), 0.0, 0.0)
+
+
+def test_singular_counts_and_failure_guard(blocks):
+    models, episodes = blocks[:2], []
+    cfg = ScenarioConfig(grasps=3, image_size=SIZE, profile="fast")
+    r = evaluate(AntipodalPolicy(0), "singular", models, config=cfg, on_episode=episodes.append)
+    assert len(r.attempts) == len(episodes) == 6
+    assert {k: v.attempts for k, v in r.per_object().items()} == {m.id: 3 for m in models}
+    assert r.overall.successes == sum(a.success for a in r.attempts) > 0
+    assert all(a.scenario == "singular" and a.set == "blocks" and a.policy == "antipodal" for a in r.attempts)
+    for k in (0, 1, 3, 4):  # a success re-places the object: the next image is not the after-grasp one
+        assert np.array_equal(episodes[k + 1].pre_mask, episodes[k].post_mask) != r.attempts[k].success
+
+    policy = _TableGrasper(0)
+    cfg = ScenarioConfig(grasps=4, replace_after_failures=2, image_size=SIZE, profile="fast")
+    failing = evaluate(policy, "singular", models[:1], config=cfg)
+    assert [a.success for a in failing.attempts] == [False] * 4
+    assert {a.reason for a in failing.attempts} == {"empty"}
+    moved = [not np.array_equal(a, b) for a, b in zip(policy.seen, policy.seen[1:])]
+    assert moved == [False, True, False], "a failure leaves the object; the 2nd failure in a row re-places it"
+
+
+def test_texture_runs_singular_on_each_texture_from_the_same_poses(blocks):
+    cfg = ScenarioConfig(grasps=2, textures=("checker", "wood"), image_size=SIZE, profile="fast")
+    r = evaluate(RandomPolicy(0), "texture", blocks[:1], config=cfg)
+    assert [a.texture for a in r.attempts] == ["checker"] * 2 + ["wood"] * 2
+    assert set(r.columns()) == {"random checker", "random wood"}
+    paired = [(a.u, a.v, a.angle, a.success) for a in r.attempts]
+    assert paired[:2] == paired[2:], "a mask-based policy is blind to the texture: same poses, same grasps"
+
+
+def test_round_budgets_count_all_failures_or_failures_in_a_row():
+    history = [False, True, False]
+    assert counted_failures(history, consecutive=False) == 2  # isolated: a budget over the round
+    assert counted_failures(history, consecutive=True) == 1  # clutter: only since the last success
+    assert counted_failures(history + [False], consecutive=True) == 2
+    assert counted_failures([], consecutive=True) == 0
+
+
+def test_isolated_objects_are_placed_apart(blocks):
+    ws = _Workspace(FAST, "grey")
+    _place_apart(ws.scene, blocks[:6], np.random.default_rng(5))
+    obs = PolicyObservation.from_scene(ws.scene)
+    assert len(obs.masks) == 6 and all(m.sum() > 5 for m in obs.masks.values())
+    import cv2
+
+    grow = np.ones((5, 5), np.uint8)  # 2 px ≈ 1 cm at 96²
+    masks = [cv2.dilate(m.astype(np.uint8), grow) for m in obs.masks.values()]
+    assert all(not (a & b).any() for i, a in enumerate(masks) for b in masks[i + 1:])
+
+
+@pytest.mark.parametrize("scenario", ["isolated", "clutter"])
+def test_multi_object_rounds_remove_what_was_lifted(blocks, scenario):
+    episodes = []
+    cfg = ScenarioConfig(rounds=1, isolated_objects=4, clutter_objects=5, image_size=SIZE, profile="fast", seed=1)
+    r = evaluate(AntipodalPolicy(0), scenario, blocks, config=cfg, on_episode=episodes.append)
+    (rnd,) = r.rounds
+    wins = [a for a in r.attempts if a.success]
+    assert rnd.placed == 4 if scenario == "isolated" else 1 <= rnd.placed <= 5
+    assert rnd.removed == len(wins) and rnd.attempts == len(r.attempts) == len(episodes)
+    assert r.declutter == Rate(rnd.removed, rnd.placed)
+    for k, a in enumerate(r.attempts):  # a lifted object is gone from every later scene
+        assert a.success == episodes[k].grasp.success
+        if a.success:
+            assert a.lifted in {o.id for o in episodes[k].objects}
+            assert all(a.lifted not in {o.id for o in e.objects} for e in episodes[k + 1:])
+    if rnd.ended == "empty":
+        assert rnd.removed + rnd.lost == rnd.placed
+    else:
+        budget = 2 if scenario == "clutter" else cfg.isolated_failures
+        fails = [a.success for a in r.attempts][-budget:]
+        assert rnd.ended == "failures" and fails == [False] * budget
+    assert all(e.collector == "eval" and e.pre_mask.any() for e in episodes)
+
+
+# ---------------------------------------------------------------- end to end
+
+
+def test_untrained_network_end_to_end_with_results_and_mcap(tmp_path, blocks, small_net):
+    episodes = []
+    cfg = ScenarioConfig(grasps=1, image_size=SIZE, profile="fast")
+    r = evaluate(NetworkPolicy(small_net), "singular", blocks[:2], config=cfg, on_episode=episodes.append)
+    assert len(r.attempts) == 2 and all(0 <= a.score <= 1 and a.policy == "network" for a in r.attempts)
+    with McapWriter(tmp_path / "eval.mcap") as w:
+        for e in episodes:
+            w.write(e)
+    back = list(McapReader(tmp_path / "eval.mcap").episodes())
+    assert [(e.grasp.u, e.grasp.v, e.grasp.success, e.collector) for e in back] == \
+        [(a.u, a.v, a.success, "eval") for a in r.attempts]
+
+    json_path, png = write_results([r], tmp_path / "out")
+    doc = json.loads(json_path.read_text())
+    assert doc["results"][0]["success"]["attempts"] == 2
+    assert set(doc["results"][0]["per_object"]) == {m.id for m in blocks[:2]}
+    assert len(doc["results"][0]["attempts"]) == 2
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+
+
+def _main(argv, monkeypatch):
+    def build():
+        parser = argparse.ArgumentParser(prog="metagrasp")
+        register_evaluate(parser.add_subparsers(dest="verb"))
+        return parser
+
+    monkeypatch.setattr(metagrasp_cli, "build_parser", build)
+    try:
+        return metagrasp_cli.main(argv)
+    except SystemExit as e:
+        return e.code
+
+
+def test_registering_the_verb_does_not_start_the_simulator():
+    code = ("import argparse, sys; from mgrobot.evaluate import register_evaluate; "
+            "register_evaluate(argparse.ArgumentParser().add_subparsers()); "
+            "print(sorted(m for m in ('sapien', 'torch', 'trimesh') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
+def test_help_works(monkeypatch, capsys):
+    assert _main(["--help"], monkeypatch) == 0
+    assert "evaluate" in capsys.readouterr().out
+    assert _main(["evaluate", "--help"], monkeypatch) == 0
+    assert "--policy" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--policy", "network"], "needs a checkpoint"),
+    (["--policy", "mag", "--checkpoint", "/nonexistent/mag.pt"], "no such file"),
+    (["--policy", "random", "--checkpoint", "x.pt"], "no such --policy"),
+    (["--policy", "greedy"], "invalid choice"),
+    (["--policy", "random", "--grasps", "0"], "must be ≥ 1"),
+    (["--policy", "random", "--objects", "/nonexistent"], "not a set"),
+    (["--policy", "random", "--scenario", "texture", "--textures", "marble"], "--textures: ['marble'] not among"),
+])
+def test_bad_flags_are_one_line_errors(argv, needle, monkeypatch, capsys):
+    code = _main(["evaluate", *argv], monkeypatch)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and needle in err[0], err
+
+
+def test_cli_prints_the_table_and_writes_results(tmp_path, monkeypatch, capsys, small_net):
+    from mgmodel.checkpoint import make_checkpoint, save_checkpoint
+
+    checkpoint = save_checkpoint(tmp_path / "untrained.pt", make_checkpoint(
+        model_config=small_net.config, model_state=small_net.state_dict(), optimizer_state={}, scheduler_state={},
+        scaler_state=None, step=0, epoch=0, batch_in_epoch=0, train_config={}, data={}, best=None, metrics=None))
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    for name in sorted(p.name for p in KIT.glob("*.obj"))[:2]:
+        shutil.copy(KIT / name, meshes / name)
+    code = _main(["evaluate", "--policy", "random", "antipodal", "network", "--checkpoint", str(checkpoint),
+                  "--objects", "blocks", str(meshes), "--grasps", "1", "--image-size", str(SIZE), "--profile", "fast",
+                  "--out", str(tmp_path / "o"), "--record", str(tmp_path / "eval.mcap")], monkeypatch)
+    out = capsys.readouterr().out
+    assert code == 0, out
+    header = [c.strip() for c in out.splitlines()[1].split("|")]
+    assert header == ["Set", "random", "antipodal", "network"]
+    assert any(line.startswith("meshes ") for line in out.splitlines())
+    doc = json.loads((tmp_path / "o" / "results.json").read_text())
+    assert [(x["policy"], x["set"], x["success"]["attempts"]) for x in doc["results"]] == [
+        (p, s, n) for s, n in (("blocks", 8), ("meshes", 2)) for p in ("random", "antipodal", "network")]
+    assert doc["results"][2]["checkpoint"] == str(checkpoint)
+    assert (tmp_path / "o" / "success_rate.png").is_file()
+    assert McapReader(tmp_path / "eval.mcap").count() == 30
