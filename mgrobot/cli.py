@@ -1,0 +1,81 @@
+"""The verbs mgrobot owns: collect."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+#: Flags that shape the dataset; with --resume they default to what the folder was collected with.
+_CONFIG_FLAGS = ("objects", "samples", "workers", "collector", "seed", "confirm", "image_size", "profile",
+                 "continuous_angle", "block")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "collect", help="collect grasp episodes in simulation (CGS or random rule)",
+        description="Run simulated grasp trials in parallel worker processes and record one episode per sample: "
+                    "each worker writes its Zarr shard DIR/shard-WWW.zarr and MCAP logs DIR/shard-WWW.part-KKK.mcap. "
+                    "The same --seed gives the same dataset. A killed run loses at most the episodes in flight: "
+                    "run the same command with --resume to finish it.")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder of the collection (new, or with --resume)")
+    p.add_argument("--objects", metavar="SET|DIR",
+                   help="object set (train, household, adversarial, blocks) or a folder of .obj/.stl/.glb meshes "
+                        "(default train)")
+    p.add_argument("--samples", type=_at_least(1), metavar="N", help="episodes to collect (default 6370, the paper's)")
+    p.add_argument("--workers", type=_at_least(1), metavar="N", help="worker processes (default 1)")
+    p.add_argument("--collector", choices=("cgs", "random"),
+                   help="cgs: corrective grasp strategy (default); random: the No-CGS ablation")
+    p.add_argument("--seed", type=_at_least(0), metavar="S", help="seed of the whole run (default 0)")
+    p.add_argument("--no-confirm", dest="confirm", action="store_const", const=False,
+                   help="keep a CGS success without re-running it on the corrected pose")
+    p.add_argument("--profile", choices=("default", "fast"),
+                   help="physics and motion profile; fast ≈ 30 %% less physics per trial (default: default)")
+    p.add_argument("--image-size", type=_at_least(16), metavar="PX", help="square image side (default 224)")
+    p.add_argument("--continuous-angle", action="store_const", const=True,
+                   help="draw the grasp angle uniformly instead of from the 16 bins")
+    p.add_argument("--block", type=_at_least(1), metavar="N",
+                   help="samples per Zarr shard file and commit (default 64)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the collection in DIR (recovering episodes a killed run logged), "
+                        "with the settings it was started with")
+    p.set_defaults(func=_collect)
+    p.error = lambda message: _one_line_error(p, message)
+
+
+def _one_line_error(parser: argparse.ArgumentParser, message: str):
+    """argparse would print the whole usage block first; the flag, the problem and --help is enough."""
+    print(f"{parser.prog}: error: {message} (see {parser.prog} --help)", file=sys.stderr)
+    sys.exit(2)
+
+
+def _at_least(low: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be ≥ {low}, got {value}")
+        return value
+    return parse
+
+
+def _collect(args) -> int:
+    from mgdata.errors import DataError
+
+    from .collector import CollectConfig, collect, stored_config
+
+    given = {name: getattr(args, name) for name in _CONFIG_FLAGS if getattr(args, name) is not None}
+    base = stored_config(args.out) if args.resume else None
+    try:
+        config = CollectConfig(**{**(base.to_dict() if base else {}), **given, "out": args.out})
+    except DataError as e:  # "workers: ..." → "--workers: ...": name the flag the user typed
+        name, sep, rest = str(e).partition(": ")
+        raise DataError(f"--{name.replace('_', '-')}: {rest}" if sep and name in _CONFIG_FLAGS else str(e)) from None
+    try:
+        summary = collect(config, resume=args.resume)
+    except KeyboardInterrupt:
+        print(f"metagrasp collect: stopped; run it again with --resume to finish {args.out}", file=sys.stderr)
+        raise
+    print(summary.report())
+    return 0

@@ -1,0 +1,226 @@
+"""The collector: exact, valid, deterministic shards and logs; kill and --resume; the CLI's refusals.
+
+Real SAPIEN workers (spawned processes). Small images and sample counts keep the file under a
+minute and a half on two cores; most of it is each worker process's first render.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.sim
+
+sapien = pytest.importorskip("sapien")
+
+from metagrasp.cli import main  # noqa: E402
+from mgdata.mcap_io import McapReader, mcap_summary  # noqa: E402
+from mgdata.records import IMAGE_FIELDS, episodes_equal  # noqa: E402
+from mgdata.zarr_io import COLUMNS, ZarrShard  # noqa: E402
+from mgrobot.collector import COLLECT_FILE, CollectConfig, collect  # noqa: E402
+
+N, WORKERS, SIZE, BLOCK, SEED = 80, 2, 96, 8, 5
+FLAGS = ["--samples", str(N), "--workers", str(WORKERS), "--image-size", str(SIZE), "--block", str(BLOCK),
+         "--seed", str(SEED)]
+REPO = Path(__file__).resolve().parents[1]
+
+
+def config(out: Path) -> CollectConfig:
+    return CollectConfig(samples=N, workers=WORKERS, image_size=SIZE, block=BLOCK, seed=SEED, out=str(out))
+
+
+def cli(*args: str, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "metagrasp.cli", "collect", *args], cwd=REPO, capture_output=True,
+                          text=True, timeout=120, **kw)
+
+
+def read_logs(path: Path) -> list:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a killed session's part is truncated by design
+        return list(McapReader(path).episodes())
+
+
+def logged_count(out: Path) -> int:
+    """Episodes the MCAP parts in ``out`` hold right now (while a collector may be writing them)."""
+    total = 0
+    for part in out.glob("*.mcap"):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                total += mcap_summary(part)["episodes"]
+        except Exception:  # caught mid-write: look again next time
+            pass
+    return total
+
+
+def check_run(out: Path) -> tuple[list[ZarrShard], list]:
+    """Every shard and log part of ``out`` is valid and together they hold ids 0..N-1 exactly once."""
+    cfg = config(out)
+    shards = [ZarrShard(out / f"shard-{w:03d}.zarr") for w in range(WORKERS)]
+    episodes = []
+    for w, shard in enumerate(shards):
+        ids = cfg.worker_ids(w)
+        assert len(shard) == len(ids) and shard.episode_ids().tolist() == list(ids)
+        assert shard.attrs["collector"]["worker"] == w and shard.attrs["collector"]["seed"] == SEED
+        from_shard = list(shard.iter_episodes())  # each one schema-checked on the way in
+        logged = [e for part in sorted(out.glob(f"shard-{w:03d}.part-*.mcap")) for e in read_logs(part)]
+        assert [e.episode_id for e in logged] == list(ids)  # the logs hold the same ids, once each
+        for a, b in zip(from_shard, logged):
+            assert episodes_equal(a, b), f"episode {a.episode_id}: the shard and the log differ"
+            assert a.trainable and a.shard == f"shard-{w:03d}" and a.collector == "cgs"
+        episodes += from_shard
+    assert sorted(e.episode_id for e in episodes) == list(range(N))
+    return shards, episodes
+
+
+def live_group_members(pgid: int) -> list[int]:
+    """Processes of group ``pgid`` that still run (zombies waiting for a reaper do not count)."""
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] not in "ZX":
+            pids.append(int(stat.parent.name))
+    return pids
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """The same configuration collected twice."""
+    outs = [tmp_path_factory.mktemp("collect") / name for name in ("a", "b")]
+    return [(out, collect(config(out), show_progress=False)) for out in outs]
+
+
+def test_collect_writes_exact_valid_shards_and_logs(runs):
+    out, summary = runs[0]
+    assert sorted(p.name for p in out.iterdir()) == [
+        COLLECT_FILE, "shard-000.part-000.mcap", "shard-000.zarr", "shard-001.part-000.mcap", "shard-001.zarr"]
+    _, episodes = check_run(out)
+    for part in out.glob("*.mcap"):
+        assert mcap_summary(part)["truncated"] is False  # closed with its summary and footer
+    labels = [e.label for e in episodes]
+    assert summary.total("episodes") == N and summary.total("positives") == sum(labels)
+    assert 0 < sum(labels) < N
+    assert summary.total("trials") == N + summary.total("dropped_unconfirmed")
+    record = json.loads((out / COLLECT_FILE).read_text())
+    assert CollectConfig.from_dict({**record["config"], "out": str(out)}) == config(out)
+    assert record["sessions"][-1]["episodes"] == N
+
+
+def test_same_seed_gives_the_same_dataset(runs):
+    (a, _), (b, _) = runs
+    for w in range(WORKERS):
+        sa, sb = ZarrShard(a / f"shard-{w:03d}.zarr"), ZarrShard(b / f"shard-{w:03d}.zarr")
+        names = [*IMAGE_FIELDS, *COLUMNS]
+        da, db = sa.block(0, len(sa), names), sb.block(0, len(sb), names)
+        for name in names:
+            assert np.array_equal(da[name], db[name]), f"shard {w}: {name} differs between two runs"
+        for ma, mb in zip(sa.metas(), sb.metas()):
+            ma.pop("stamp_ns"), mb.pop("stamp_ns")  # wall-clock time of the recording
+            assert ma == mb
+
+
+def test_killed_collect_resumes_to_the_exact_dataset(tmp_path, runs):
+    out = tmp_path / "killed"
+    log = open(tmp_path / "collect.log", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "metagrasp.cli", "collect", *FLAGS, "--out", str(out)], cwd=REPO,
+                            stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 90
+        while logged_count(out) < 3 * BLOCK and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        assert proc.poll() is None, "the collection ended before it could be killed"
+        os.kill(proc.pid, signal.SIGKILL)  # the parent only: its workers must follow it by themselves
+        proc.wait()
+        deadline = time.monotonic() + 15
+        while live_group_members(proc.pid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not live_group_members(proc.pid), "workers outlived the killed collect command"
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        log.close()
+    committed = sum(len(ZarrShard(p)) for p in out.glob("*.zarr") if (p / "zarr.json").exists())
+    assert committed < N
+
+    done = cli("--out", str(out), "--resume")
+    assert done.returncode == 0, done.stderr
+    assert f"collected {N} episodes" in done.stdout
+    shards, episodes = check_run(out)
+    parts = len(list(out.glob("*.mcap")))
+    assert WORKERS < parts <= 2 * WORKERS  # a new part for each worker that had work left
+    want = {e.episode_id: e for e in check_run(runs[0][0])[1]}
+    for e in episodes:  # the same trials as the uninterrupted run of the same configuration
+        w = want[e.episode_id]
+        assert (e.label, e.grasp.u, e.grasp.v, e.grasp.angle_index) == (w.label, w.grasp.u, w.grasp.v,
+                                                                          w.grasp.angle_index)
+        assert np.array_equal(e.pre_rgb, w.pre_rgb)
+    again = cli("--out", str(out), "--resume")  # nothing left to do: no new part, no new episode
+    assert again.returncode == 0 and f"collected {N} episodes" in again.stdout
+    assert len(list(out.glob("*.mcap"))) == parts
+
+
+def test_existing_folder_needs_resume(runs):
+    out, _ = runs[0]
+    before = sorted((p.name, p.stat().st_mtime_ns) for p in out.iterdir())
+    result = cli(*FLAGS, "--out", str(out))
+    assert result.returncode == 2
+    assert result.stderr.count("\n") == 1 and "--resume" in result.stderr and "Traceback" not in result.stderr
+    assert sorted((p.name, p.stat().st_mtime_ns) for p in out.iterdir()) == before  # nothing touched
+
+
+@pytest.mark.parametrize("args,says", [
+    (["--samples", "0"], "--samples"),
+    (["--samples", "many"], "--samples"),
+    (["--workers", "3", "--samples", "2"], "--workers"),
+    (["--collector", "greedy"], "--collector"),
+    (["--profile", "turbo"], "--profile"),
+    (["--image-size", "8"], "--image-size"),
+    (["--objects", "no-such-set"], "no-such-set"),
+    ([], "--out"),
+])
+def test_bad_flags_are_one_line_errors(tmp_path, capsys, args, says):
+    argv = ["collect", *args] + ([] if not args else ["--out", str(tmp_path / "new")])
+    with pytest.raises(SystemExit) as exit_info:
+        sys.exit(main(argv))
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and says in err
+    assert not (tmp_path / "new").exists()
+
+
+def test_resume_keeps_the_recorded_settings(runs, capsys):
+    out, _ = runs[0]
+    assert main(["collect", "--out", str(out), "--resume", "--seed", "6"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"seed={SEED}" in err
+
+
+def test_a_failing_worker_is_one_line_and_stops_the_run(runs, tmp_path):
+    out = tmp_path / "swapped"
+    shutil.copytree(runs[0][0], out)
+    shutil.rmtree(out / "shard-000.zarr")
+    shutil.copytree(out / "shard-001.zarr", out / "shard-000.zarr")  # worker 0 finds worker 1's ids
+    result = cli("--out", str(out), "--resume")
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert result.stderr.count("\n") == 1 and "worker 0:" in result.stderr and "other settings" in result.stderr
+
+
+def test_workers_split_the_ids_into_contiguous_ranges():
+    cfg = CollectConfig(samples=10, workers=3)
+    assert [cfg.worker_ids(w) for w in range(3)] == [range(0, 4), range(4, 7), range(7, 10)]
+    assert CollectConfig.from_dict(cfg.to_dict()) == cfg

@@ -1,0 +1,154 @@
+"""Collector throughput: the bare simulator loop against the full collector with recording.
+
+Both run in the same warm worker processes, interleaved round by round (bare, full, then full,
+bare, ...) on the same episode ids, so they run the very same trials and the machine's drift
+(up to 2x over minutes here) hits both alike. "bare" is :meth:`Collector.episode` alone (trials,
+unconfirmed ones re-drawn, nothing written); "full" is the collector's own loop
+(:func:`mgrobot.collector.fill`) into one MCAP log and one Zarr shard per worker, kept open
+across rounds as in a real session. Worker processes that a worker count leaves out sit idle.
+
+    .venv/bin/python tools/bench_collect.py                 # 1 and 2 workers, 224 px
+    .venv/bin/python tools/bench_collect.py --workers 2 --trials 96 --rounds 4
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from mgrobot.collector import CollectConfig, Collector, ShardSink, WorkerStats, fill, shard_name  # noqa: E402
+
+
+def _worker(conn, config: dict, worker: int, out: str) -> None:
+    """A warm worker: builds its scene and its sink once, then runs (mode, count) commands until told to stop.
+
+    "full" records the next ``count`` ids of its range; "bare" runs the ``count`` ids that "full"
+    records next ("bare-next") or has just recorded ("bare-last"), so both run the same trials.
+    """
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    cfg = CollectConfig.from_dict(config)
+    collector = Collector(cfg, shard_name(worker))
+    conn.send({"warm_up_s": collector.warm_up()})
+    ids = range(worker * 10**6, (worker + 1) * 10**6)
+    with ShardSink(out, worker, ids, cfg) as sink:
+        while (command := conn.recv()) is not None:
+            mode, count = command
+            stats, before = WorkerStats(), collector.sim_totals()
+            cpu, t = time.process_time(), time.perf_counter()
+            if mode == "full":
+                before_positives = sink.positives
+                fill(collector, sink, stats, stop=sink.done + count)
+                positives = sink.positives - before_positives
+            else:
+                first = sink.done if mode == "bare-next" else sink.done - count
+                episodes = [collector.episode(i, stats) for i in ids[first:first + count]]
+                positives = sum(e.label for e in episodes)
+            wall, cpu = time.perf_counter() - t, time.process_time() - cpu
+            after = collector.sim_totals()
+            conn.send({"trials": stats.trials, "positives": positives, "wall_s": wall, "cpu_s": cpu,
+                       "physics_s": after["physics_s"] - before["physics_s"],
+                       "render_s": after["render_s"] - before["render_s"], "record_s": stats.record_s})
+    conn.close()
+
+
+def _round(conns, mode: str, count: int) -> dict:
+    """All ``conns`` run ``count`` episodes in ``mode`` at once; wall time measured here."""
+    t = time.perf_counter()
+    for conn in conns:
+        conn.send((mode, count))
+    replies = [conn.recv() for conn in conns]
+    total = {k: sum(r[k] for r in replies) for k in replies[0]}
+    total["round_wall_s"] = time.perf_counter() - t
+    return total
+
+
+def _add(into: dict, more: dict) -> None:
+    for k, v in more.items():
+        into[k] = into.get(k, 0) + v
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="Trials/s of the bare simulator loop and of the full collector "
+                                             "(MCAP + Zarr), interleaved in one run, per worker count.")
+    ap.add_argument("--workers", default="1,2", help="comma-separated worker counts (default 1,2)")
+    ap.add_argument("--trials", type=int, default=48, help="episodes per worker per round and mode (default 48)")
+    ap.add_argument("--rounds", type=int, default=3, help="bare/full pairs per worker count (default 3)")
+    ap.add_argument("--image-size", type=int, default=224)
+    ap.add_argument("--profile", choices=("default", "fast"), default="default")
+    ap.add_argument("--objects", default="train")
+    ap.add_argument("--collector", choices=("cgs", "random"), default="cgs")
+    ap.add_argument("--block", type=int, default=CollectConfig.block)
+    args = ap.parse_args(argv)
+    counts = sorted({int(x) for x in args.workers.split(",")})
+    config = CollectConfig(objects=args.objects, samples=10**9, workers=max(counts), collector=args.collector,
+                           image_size=args.image_size, profile=args.profile, block=args.block).to_dict()
+
+    ctx = mp.get_context("spawn")
+    pipes = [ctx.Pipe() for _ in range(max(counts))]
+    out = Path(tempfile.mkdtemp(prefix="bench-collect-"))
+    procs = [ctx.Process(target=_worker, args=(child, config, w, str(out)), daemon=True)
+             for w, (_, child) in enumerate(pipes)]
+    for p in procs:
+        p.start()
+    conns = [parent for parent, _ in pipes]
+    warm = [conn.recv()["warm_up_s"] for conn in conns]
+    load0 = os.getloadavg()
+    print(f"{os.cpu_count()} cores, load average {load0[0]:.2f} at start; image {args.image_size} px, "
+          f"profile {args.profile}, collector {args.collector}, block {args.block}; "
+          f"first render (shader compile) {max(warm):.1f} s per process, not counted")
+    rows = []
+    try:
+        for n in counts:
+            totals, ratios = {"bare": {}, "full": {}}, []
+            for r in range(args.rounds):
+                order = (("bare-next", "bare"), ("full", "full")) if r % 2 == 0 else \
+                    (("full", "full"), ("bare-last", "bare"))
+                pair = {}
+                for mode, kind in order:
+                    pair[kind] = _round(conns[:n], mode, args.trials)
+                    _add(totals[kind], pair[kind])
+                ratios.append((pair["full"]["round_wall_s"] / pair["bare"]["round_wall_s"],
+                               pair["full"]["cpu_s"] / pair["bare"]["cpu_s"]))
+            rows.append((n, totals, ratios))
+    finally:
+        for conn in conns:
+            conn.send(None)
+        for p in procs:
+            p.join()
+        shutil.rmtree(out, ignore_errors=True)
+
+    head = (f"{'workers':>7} {'mode':>5} {'trials':>6} {'wall s':>7} {'trials/s':>8} {'/core':>6} {'cpu ms':>7} "
+            f"{'physics':>7} {'render':>7} {'record':>7} {'wall +':>7} {'cpu +':>7}")
+    print(head)
+    print("-" * len(head))
+    for n, totals, ratios in rows:
+        for mode in ("bare", "full"):
+            t = totals[mode]
+            rate = t["trials"] / t["round_wall_s"]
+            per = 1e3 / t["trials"]
+            over = ["", ""]
+            if mode == "full":
+                over = [f"{100 * (statistics.median(r[k] for r in ratios) - 1):+.1f}%" for k in (0, 1)]
+            print(f"{n:>7} {mode:>5} {t['trials']:>6} {t['round_wall_s']:>7.1f} {rate:>8.1f} {rate / n:>6.1f} "
+                  f"{t['cpu_s'] * per:>7.1f} {t['physics_s'] * per:>7.1f} {t['render_s'] * per:>7.1f} "
+                  f"{t['record_s'] * per:>7.1f} {over[0]:>7} {over[1]:>7}")
+    load1 = os.getloadavg()
+    print("ms per trial: cpu = worker process CPU (all its threads), physics/render = GraspScene.stats, record = "
+          "MCAP + Zarr writes in the loop. wall + / cpu +: what recording adds to the bare loop's wall time / "
+          "CPU time over the same trials, median over the rounds (CPU time is the steadier figure on a shared "
+          "machine)")
+    print(f"load average {load1[0]:.2f} at the end (1 min), {load1[1]:.2f} (5 min)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
