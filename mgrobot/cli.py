@@ -1,4 +1,4 @@
-"""The verbs mgrobot owns: collect."""
+"""The verbs mgrobot owns: collect, evaluate, view, replay (and demo)."""
 
 from __future__ import annotations
 
@@ -41,6 +41,30 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_collect)
     p.error = lambda message: _one_line_error(p, message)
 
+    from .evaluate import register_evaluate
+
+    register_evaluate(sub)
+
+    p = sub.add_parser("view", help="show episodes in the Rerun viewer (or save an .rrd)",
+                       description="One episode per step of the 'episode' timeline: pre/post images, masks as "
+                                   "segmentation images, the grasp (closing line and centre), label and object id.")
+    p.add_argument("paths", nargs="+", metavar="PATH", help="MCAP file(s) or Zarr shard(s)")
+    p.add_argument("--save", metavar="OUT.rrd", help="write a recording file instead of opening the viewer")
+    p.add_argument("--limit", type=_at_least(1), metavar="N", help="only the first N episodes")
+    p.set_defaults(func=_view)
+    p.error = lambda message, p=p: _one_line_error(p, message)
+
+    p = sub.add_parser("replay", help="play recorded trials back in 3D in Rerun (or save an .rrd)",
+                       description="Rebuild each recorded trial in 3D — table, camera, the object's mesh following "
+                                   "its recorded pose, the gripper following its trajectory and opening — beside its "
+                                   "images and, for network policies, the 16 affordance maps. RUN is an MCAP file "
+                                   "(`metagrasp evaluate --record FILE.mcap`, or a collection log) or a folder of them.")
+    p.add_argument("run", metavar="RUN", help="MCAP file or folder with *.mcap")
+    p.add_argument("--save", metavar="OUT.rrd", help="write a recording file instead of opening the viewer")
+    p.add_argument("--trials", type=_at_least(1), default=20, metavar="N", help="replay the first N trials (default 20)")
+    p.set_defaults(func=_replay)
+    p.error = lambda message, p=p: _one_line_error(p, message)
+
 
 def _one_line_error(parser: argparse.ArgumentParser, message: str):
     """argparse would print the whole usage block first; the flag, the problem and --help is enough."""
@@ -78,4 +102,41 @@ def _collect(args) -> int:
         print(f"metagrasp collect: stopped; run it again with --resume to finish {args.out}", file=sys.stderr)
         raise
     print(summary.report())
+    return 0
+
+
+def _view(args) -> int:
+    from mgdata.formats import iter_episodes
+
+    from .rerun_log import view
+
+    n = view(iter_episodes(args.paths), save=args.save, limit=args.limit)
+    print(f"logged {n} episodes" + (f" to {args.save}" if args.save else " to the Rerun viewer"))
+    return 0
+
+
+def _replay(args) -> int:
+    import itertools
+    from pathlib import Path
+
+    import numpy as np
+
+    from mgdata.errors import DataError
+    from mgdata.formats import iter_episodes
+
+    from .evaluate import maps_path
+    from .rerun_log import replay
+
+    run = Path(args.run)
+    files = sorted(run.glob("*.mcap")) if run.is_dir() else [run]
+    if not files:
+        raise DataError(f"{run}: no .mcap files to replay")
+    episodes = list(itertools.islice(iter_episodes([str(f) for f in files]), args.trials))
+    maps = {}
+    for f in files:
+        if maps_path(f).is_file():
+            with np.load(maps_path(f)) as z:
+                maps.update({k: z[k].astype(np.float32) for k in z.files})
+    n = replay(episodes, save=args.save, maps=maps)
+    print(f"replayed {n} trials" + (f" to {args.save}" if args.save else " in the Rerun viewer"))
     return 0

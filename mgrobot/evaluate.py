@@ -361,7 +361,11 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=_at_least(0), default=0, metavar="S", help="seed of scenes and policies (default 0)")
     p.add_argument("--out", metavar="DIR", help="write results.json and the plot here")
     p.add_argument("--record", metavar="FILE.mcap",
-                   help="also log every attempt as an episode (collector 'eval') to this MCAP file")
+                   help="also log every attempt as an episode (collector 'eval') to this MCAP file, and the "
+                        "network policies' 16 affordance maps of the first --record-maps attempts to FILE.maps.npz; "
+                        "play them back with `metagrasp replay FILE.mcap`")
+    p.add_argument("--record-maps", type=_at_least(0), default=8, metavar="N",
+                   help="attempts per network policy whose maps are kept (default 8; float16, ~5 MB each at 224²)")
     p.set_defaults(func=_evaluate)
     p.error = lambda message: _one_line_error(p, message)
 
@@ -381,6 +385,12 @@ def _at_least(low: int):
             raise argparse.ArgumentTypeError(f"must be ≥ {low}, got {value}")
         return value
     return parse
+
+
+def maps_path(record: str | Path) -> Path:
+    """Where a recording evaluation keeps the affordance maps beside its MCAP file."""
+    record = Path(record)
+    return record.with_name(record.stem + ".maps.npz")
 
 
 def _checkpoints(policies: list[str], given: list[str]) -> dict[str, str]:
@@ -435,16 +445,28 @@ def _evaluate(args) -> int:
         name, sep, rest = str(e).partition(": ")
         raise DataError(f"--{name.replace('_', '-')}: {rest}" if sep else str(e)) from None
     writer = None
+    maps: dict[str, object] = {}
     if args.record:
         from mgdata.mcap_io import McapWriter
 
         writer = McapWriter(args.record)
+
+    def record(policy, episode):
+        from .rerun_log import trial_key
+
+        writer.write(episode)
+        kept = getattr(policy, "last_maps", None)
+        if kept is not None and sum(k.startswith(episode.shard + "/") for k in maps) < args.record_maps:
+            maps[trial_key(episode)] = kept.astype("float16")
+
     results = []
     try:
         for scenario in dict.fromkeys(args.scenario):
             for set_name, set_models in sets:
                 for name in dict.fromkeys(args.policy):
                     policy = make_policy(name, args.seed, model=models.get(name))
+                    if writer is not None and hasattr(policy, "keep_maps"):
+                        policy.keep_maps = args.record_maps > 0
                     total = len(set_models) * config.grasps * (len(config.textures) if scenario == "texture" else 1)
                     bar = tqdm(total=total if scenario in ("singular", "texture") else None, unit="grasp",
                                desc=f"{name} {scenario} {set_name}", leave=True, disable=None, file=sys.stderr)
@@ -452,10 +474,14 @@ def _evaluate(args) -> int:
                         results.append(evaluate(policy, scenario, set_models, config=config, set_name=set_name,
                                                 checkpoint=paths.get(name),
                                                 on_attempt=lambda a, bar=bar: bar.update(1),
-                                                on_episode=writer.write if writer else None))
+                                                on_episode=(lambda ep, p=policy: record(p, ep)) if writer else None))
     finally:
         if writer is not None:
             writer.close()
+            if maps:
+                import numpy as np
+
+                np.savez_compressed(maps_path(args.record), **maps)
     print(format_table(results))
     if args.out:
         json_path, plot_path = write_results(results, args.out, {k: v for k, v in vars(args).items() if k != "func"})

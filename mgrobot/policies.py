@@ -265,6 +265,8 @@ class NetworkPolicy(Policy):
             raise DataError(f"policy {name!r} needs a checkpoint of arch {' or '.join(NETWORK_POLICIES[name])}, "
                             f"got a {arch!r} model")
         self.model, self.name = model, name
+        self.keep_maps = False  # set by a recording evaluation: the 16 maps of the last plan stay in last_maps
+        self.last_maps = None
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, name: str = "network", seed: int | list[int] = 0) -> "NetworkPolicy":
@@ -273,7 +275,8 @@ class NetworkPolicy(Policy):
     def plan(self, obs: PolicyObservation) -> GraspPlan:
         from mgmodel.infer import predict
 
-        pred = predict(self.model, obs.rgb, return_maps=False)
+        pred = predict(self.model, obs.rgb, return_maps=self.keep_maps)
+        self.last_maps = pred.maps if self.keep_maps else None
         world = obs.world_point(pred.u, pred.v)
         return GraspPlan(pred.u, pred.v, pred.angle, pred.score,
                          {"world_point": [float(x) for x in world], "on_object": bool(obs.mask[pred.v, pred.u])})

@@ -138,7 +138,7 @@ def log_trial_3d(rec: rr.RecordingStream, ep: Episode, meshes: dict[str, tuple[n
         rec.set_time("trial_time", duration=0.0)
         for k in range(len(maps)):
             img = (np.clip(np.moveaxis(maps[k], 0, -1)[..., [1, 0, 2]], 0, 1) * 255).astype(np.uint8)
-            rec.log(f"affordance/angle_{k:02d}", rr.Image(img))
+            rec.log(f"{prefix}/affordance/angle_{k:02d}", rr.Image(img))
 
 
 def object_meshes(episodes: Iterable[Episode]) -> dict[str, tuple[np.ndarray, np.ndarray, tuple]]:
@@ -159,16 +159,24 @@ def object_meshes(episodes: Iterable[Episode]) -> dict[str, tuple[np.ndarray, np
     return out
 
 
-def replay(episodes: list[Episode], save: str | None = None, maps: dict[int, np.ndarray] | None = None) -> int:
-    """Each trial in 3D, one after another (entity prefix ``trial_<id>``), plus its 2D images."""
+def trial_key(ep: Episode) -> str:
+    """A trial's name: evaluation ids restart for each policy, scenario and set (its shard)."""
+    return f"{ep.shard}/{ep.episode_id}"
+
+
+def replay(episodes: list[Episode], save: str | None = None, maps: dict[str, np.ndarray] | None = None) -> int:
+    """Each trial in 3D, one after another (entity prefix ``<shard>/trial_<id>``), plus its 2D images.
+
+    ``maps`` maps :func:`trial_key` → the policy's (16, 3, H, W) affordance maps for that trial.
+    """
     if not episodes:
         raise DataError("no trials to replay")
     rec = open_recording("replay", save)
     meshes = object_meshes(episodes)
     for step, ep in enumerate(episodes):
         log_episode(rec, ep, step)
-        log_trial_3d(rec, ep, meshes, prefix=f"trial_{ep.episode_id}",
-                     maps=None if maps is None else maps.get(ep.episode_id))
+        log_trial_3d(rec, ep, meshes, prefix=f"{rr.escape_entity_path_part(ep.shard)}/trial_{ep.episode_id}",
+                     maps=None if maps is None else maps.get(trial_key(ep)))
     rec.flush()
     rec.disconnect()
     return len(episodes)

@@ -345,12 +345,15 @@ class ScenarioRun:
         if not (0 <= plan.u < w and 0 <= plan.v < h):
             raise DataError(f"policy {self.policy.name!r} planned pixel ({plan.u}, {plan.v}) "
                             f"outside the {w}x{h} image")
-        before = [o.record() for o in ws.in_play()]
+        nearest = _nearest_object(obs, plan.u, plan.v)
+        in_play = ws.in_play()
+        track = next((o for o in in_play if o.model.id == nearest), None)
+        # the object the grasp aims at goes first: its pose is tracked over the trial for replay
+        before = [o.record() for o in sorted(in_play, key=lambda o: o is not track)]
         start = time.perf_counter()
-        outcome = ws.gripper.execute_grasp(plan.u, plan.v, plan.angle)
+        outcome = ws.gripper.execute_grasp(plan.u, plan.v, plan.angle, track=track)
         grasp_s = time.perf_counter() - start
-        object_id = base_id(target or (outcome.lifted if outcome.success else None)
-                            or _nearest_object(obs, plan.u, plan.v))
+        object_id = base_id(target or (outcome.lifted if outcome.success else None) or nearest)
         attempt = Attempt(self.policy.name, self.scenario, self.set_name, object_id, bool(outcome.success),
                           outcome.reason, plan.u, plan.v, plan.angle, plan.angle_index, plan.score, ws.texture,
                           index, outcome.lifted, outcome.width, plan_s, grasp_s, plan.extras)

@@ -5,7 +5,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from mgdata.synthetic import synthetic_episode
-from mgrobot.rerun_log import replay, view
+from mgrobot.rerun_log import replay, trial_key, view
 
 
 def entity_rows(path):
@@ -48,16 +48,40 @@ def test_replay_of_a_real_trial(tmp_path):
 
     with McapWriter(tmp_path / "trials.mcap") as w:
         for i in range(3):
-            w.write(run_trial(scene, gripper, obj, rng, episode_id=i, stamp_ns=0))
+            w.write(run_trial(scene, gripper, obj, rng, episode_id=i, stamp_ns=0, shard="eval-test"))
     eps = list(read_mcap(tmp_path / "trials.mcap"))  # replay what was recorded, not what is in memory
     assert len(eps) == 3 and all(len(e.trajectory.object_pose) for e in eps)
     out = tmp_path / "replay.rrd"
-    maps = {eps[0].episode_id: np.random.default_rng(0).random((16, 3, 96, 96)).astype(np.float32)}
+    maps = {trial_key(eps[0]): np.random.default_rng(0).random((16, 3, 96, 96)).astype(np.float32)}
     assert replay(eps, save=str(out), maps=maps) == 3
     rows = entity_rows(out)
     for ep in eps:
-        base = f"/trial_{ep.episode_id}"
+        base = f"/eval-test/trial_{ep.episode_id}"
         assert rows[f"{base}/gripper"] == len(ep.trajectory.t_ns)
         assert rows[f"{base}/objects/{model.id}/mesh"] == 1
         assert rows[f"{base}/objects/{model.id}"] == 1 + len(ep.trajectory.object_pose)
-    assert rows["/affordance/angle_00"] == 1 and rows["/affordance/angle_15"] == 1
+    maps_at = f"/eval-test/trial_{eps[0].episode_id}/affordance"
+    assert rows[f"{maps_at}/angle_00"] == 1 and rows[f"{maps_at}/angle_15"] == 1
+    assert not any(k.startswith(f"/eval-test/trial_{eps[1].episode_id}/affordance") for k in rows)
+
+
+@pytest.mark.sim
+def test_evaluate_record_then_replay_cli(tmp_path):
+    import subprocess
+    import sys
+
+    def run(*args):
+        proc = subprocess.run([sys.executable, "-m", "metagrasp.cli", *map(str, args)], capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stderr
+        return proc
+
+    trials = tmp_path / "trials.mcap"
+    run("evaluate", "--policy", "random", "--scenario", "singular", "--objects", "blocks", "--grasps", "1",
+        "--image-size", "96", "--record", trials, "--out", tmp_path)
+    assert (tmp_path / "results.json").is_file() and (tmp_path / "success_rate.png").is_file()
+    run("replay", trials, "--save", tmp_path / "r.rrd", "--trials", "3")
+    rows = entity_rows(tmp_path / "r.rrd")
+    trial0 = [k for k in rows if k.endswith("/trial_0/gripper")]
+    assert len(trial0) == 1 and rows[trial0[0]] > 5
+    moving = [k for k in rows if "/trial_0/objects/" in k and not k.endswith("/mesh")]
+    assert any(rows[k] > 1 for k in moving), "the aimed-at object's pose is replayed over time"
