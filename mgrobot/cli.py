@@ -41,9 +41,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_collect)
     p.error = lambda message: _one_line_error(p, message)
 
+    from .demo import register_demo
     from .evaluate import register_evaluate
 
     register_evaluate(sub)
+    register_demo(sub, _at_least)
 
     p = sub.add_parser("view", help="show episodes in the Rerun viewer (or save an .rrd)",
                        description="One episode per step of the 'episode' timeline: pre/post images, masks as "
