@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from mgdata.cliargs import at_least, one_line_errors
+
 #: Flags that shape the dataset; with --resume they default to what the folder was collected with.
 _CONFIG_FLAGS = ("objects", "samples", "workers", "collector", "seed", "confirm", "image_size", "profile",
                  "continuous_angle", "block")
@@ -21,40 +23,40 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--objects", metavar="SET|DIR",
                    help="object set (train, household, adversarial, blocks) or a folder of .obj/.stl/.glb meshes "
                         "(default train)")
-    p.add_argument("--samples", type=_at_least(1), metavar="N", help="episodes to collect (default 6370, the paper's)")
-    p.add_argument("--workers", type=_at_least(1), metavar="N", help="worker processes (default 1)")
+    p.add_argument("--samples", type=at_least(1), metavar="N", help="episodes to collect (default 6370, the paper's)")
+    p.add_argument("--workers", type=at_least(1), metavar="N", help="worker processes (default 1)")
     p.add_argument("--collector", choices=("cgs", "random"),
                    help="cgs: corrective grasp strategy (default); random: the No-CGS ablation")
-    p.add_argument("--seed", type=_at_least(0), metavar="S", help="seed of the whole run (default 0)")
+    p.add_argument("--seed", type=at_least(0), metavar="S", help="seed of the whole run (default 0)")
     p.add_argument("--no-confirm", dest="confirm", action="store_const", const=False,
                    help="keep a CGS success without re-running it on the corrected pose")
     p.add_argument("--profile", choices=("default", "fast"),
                    help="physics and motion profile; fast ≈ 30 %% less physics per trial (default: default)")
-    p.add_argument("--image-size", type=_at_least(16), metavar="PX", help="square image side (default 224)")
+    p.add_argument("--image-size", type=at_least(16), metavar="PX", help="square image side (default 224)")
     p.add_argument("--continuous-angle", action="store_const", const=True,
                    help="draw the grasp angle uniformly instead of from the 16 bins")
-    p.add_argument("--block", type=_at_least(1), metavar="N",
+    p.add_argument("--block", type=at_least(1), metavar="N",
                    help="samples per Zarr shard file and commit (default 64)")
     p.add_argument("--resume", action="store_true",
                    help="continue the collection in DIR (recovering episodes a killed run logged), "
                         "with the settings it was started with")
     p.set_defaults(func=_collect)
-    p.error = lambda message: _one_line_error(p, message)
+    one_line_errors(p)
 
     from .demo import register_demo
     from .evaluate import register_evaluate
 
     register_evaluate(sub)
-    register_demo(sub, _at_least)
+    register_demo(sub)
 
     p = sub.add_parser("view", help="show episodes in the Rerun viewer (or save an .rrd)",
                        description="One episode per step of the 'episode' timeline: pre/post images, masks as "
                                    "segmentation images, the grasp (closing line and centre), label and object id.")
     p.add_argument("paths", nargs="+", metavar="PATH", help="MCAP file(s) or Zarr shard(s)")
     p.add_argument("--save", metavar="OUT.rrd", help="write a recording file instead of opening the viewer")
-    p.add_argument("--limit", type=_at_least(1), metavar="N", help="only the first N episodes")
+    p.add_argument("--limit", type=at_least(1), metavar="N", help="only the first N episodes")
     p.set_defaults(func=_view)
-    p.error = lambda message, p=p: _one_line_error(p, message)
+    one_line_errors(p)
 
     p = sub.add_parser("replay", help="play recorded trials back in 3D in Rerun (or save an .rrd)",
                        description="Rebuild each recorded trial in 3D — table, camera, the object's mesh following "
@@ -63,27 +65,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "(`metagrasp evaluate --record FILE.mcap`, or a collection log) or a folder of them.")
     p.add_argument("run", metavar="RUN", help="MCAP file or folder with *.mcap")
     p.add_argument("--save", metavar="OUT.rrd", help="write a recording file instead of opening the viewer")
-    p.add_argument("--trials", type=_at_least(1), default=20, metavar="N", help="replay the first N trials (default 20)")
+    p.add_argument("--trials", type=at_least(1), default=20, metavar="N", help="replay the first N trials (default 20)")
     p.set_defaults(func=_replay)
-    p.error = lambda message, p=p: _one_line_error(p, message)
+    one_line_errors(p)
 
 
-def _one_line_error(parser: argparse.ArgumentParser, message: str):
-    """argparse would print the whole usage block first; the flag, the problem and --help is enough."""
-    print(f"{parser.prog}: error: {message} (see {parser.prog} --help)", file=sys.stderr)
-    sys.exit(2)
 
 
-def _at_least(low: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"must be ≥ {low}, got {value}")
-        return value
-    return parse
 
 
 def _collect(args) -> int:

@@ -16,7 +16,9 @@ import time
 from pathlib import Path
 
 
-def register_demo(sub: argparse._SubParsersAction, at_least) -> None:
+def register_demo(sub: argparse._SubParsersAction) -> None:
+    from mgdata.cliargs import at_least, one_line_errors
+
     p = sub.add_parser("demo", help="the whole pipeline in one command (≈ 10–20 min on 2 cores)",
                        description="Collect a small dataset on the embedded train set, train the small network with "
                                    "augmentation, evaluate it on household against the random and antipodal baselines, "
@@ -29,6 +31,7 @@ def register_demo(sub: argparse._SubParsersAction, at_least) -> None:
     p.add_argument("--workers", type=at_least(1), default=2, metavar="N", help="collector processes (default 2)")
     p.add_argument("--seed", type=at_least(0), default=0, metavar="S", help="seed of every step (default 0)")
     p.set_defaults(func=run_demo)
+    one_line_errors(p)
 
 
 def _step(title: str, argv: list[str]) -> None:

@@ -26,6 +26,7 @@ from pathlib import Path
 from mgdata.errors import DataError
 
 from .scenarios import SCENARIOS, UNSEEN_TEXTURES, Attempt, Round, ScenarioConfig
+from mgdata.cliargs import at_least, one_line_errors
 
 RESULTS_SCHEMA = "metagrasp.eval_results"
 RESULTS_VERSION = "1.0"
@@ -348,43 +349,30 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--objects", nargs="+", default=["household"], metavar="SET|DIR",
                    help="embedded object sets (household, adversarial, blocks, train) or folders of .obj/.stl/.glb "
                         "meshes (default household)")
-    p.add_argument("--grasps", type=_at_least(1), default=20, metavar="N",
+    p.add_argument("--grasps", type=at_least(1), default=20, metavar="N",
                    help="singular/texture: attempts per object (default 20, the paper's)")
-    p.add_argument("--rounds", type=_at_least(1), default=10, metavar="N",
+    p.add_argument("--rounds", type=at_least(1), default=10, metavar="N",
                    help="isolated/clutter: rounds (default 10, the paper's)")
     p.add_argument("--textures", nargs="+", default=list(UNSEEN_TEXTURES), metavar="TEXTURE",
                    help=f"texture scenario: workspace textures (default {' '.join(UNSEEN_TEXTURES)})")
-    p.add_argument("--image-size", type=_at_least(32), metavar="PX",
+    p.add_argument("--image-size", type=at_least(32), metavar="PX",
                    help="square image side (default: the network checkpoint's input size, else 224)")
     p.add_argument("--profile", choices=("default", "fast"), default="default",
                    help="physics and motion profile (default: default)")
-    p.add_argument("--seed", type=_at_least(0), default=0, metavar="S", help="seed of scenes and policies (default 0)")
+    p.add_argument("--seed", type=at_least(0), default=0, metavar="S", help="seed of scenes and policies (default 0)")
     p.add_argument("--out", metavar="DIR", help="write results.json and the plot here")
     p.add_argument("--record", metavar="FILE.mcap",
                    help="also log every attempt as an episode (collector 'eval') to this MCAP file, and the "
                         "network policies' 16 affordance maps of the first --record-maps attempts to FILE.maps.npz; "
                         "play them back with `metagrasp replay FILE.mcap`")
-    p.add_argument("--record-maps", type=_at_least(0), default=8, metavar="N",
+    p.add_argument("--record-maps", type=at_least(0), default=8, metavar="N",
                    help="attempts per network policy whose maps are kept (default 8; float16, ~5 MB each at 224²)")
     p.set_defaults(func=_evaluate)
-    p.error = lambda message: _one_line_error(p, message)
+    one_line_errors(p)
 
 
-def _one_line_error(parser: argparse.ArgumentParser, message: str):
-    print(f"{parser.prog}: error: {message} (see {parser.prog} --help)", file=sys.stderr)
-    sys.exit(2)
 
 
-def _at_least(low: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"must be ≥ {low}, got {value}")
-        return value
-    return parse
 
 
 def maps_path(record: str | Path) -> Path:
