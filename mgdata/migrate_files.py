@@ -23,9 +23,13 @@ DATASET_SCHEMA = "metagrasp.dataset"
 def migrate_path(path: str, out: str | None = None, dry_run: bool = False) -> Iterator[str]:
     """Upgrade ``path`` (in place, or into ``out``), yielding one line per step for the user."""
     fmt = kind(path)
-    version = _mcap_version(path) if fmt == "mcap" else _zarr_attrs(path).get("schema_version", "?")
-    name = EPISODE_SCHEMA if fmt == "mcap" else DATASET_SCHEMA
-    hops = chain(name, str(version))
+    if fmt == "mcap":
+        hops = chain(EPISODE_SCHEMA, _mcap_version(path))
+        name = EPISODE_SCHEMA
+    else:  # a shard's root and its episode records carry versions of their own
+        attrs = _zarr_attrs(path)
+        hops = chain(DATASET_SCHEMA, str(attrs.get("schema_version", "?"))) + chain(EPISODE_SCHEMA, _zarr_episode_version(path))
+        name = DATASET_SCHEMA
     if not hops:
         yield f"{path}: already at {name} v{CURRENT[name]}, nothing to do"
         if out:
@@ -145,6 +149,17 @@ def _zarr_attrs(path: str) -> dict:
     if attrs.get("schema") != DATASET_SCHEMA:
         raise DataError(f"{path}: schema is {attrs.get('schema')!r}, expected {DATASET_SCHEMA!r}")
     return attrs
+
+
+def _zarr_episode_version(path: str) -> str:
+    """The episode schema version of a shard, from its first episode record (current when empty)."""
+    import zarr
+
+    group = zarr.open_group(path, mode="r", zarr_format=3)
+    count = int(group.attrs.get("count", 0))
+    if not count or "meta" not in group:
+        return CURRENT[EPISODE_SCHEMA]
+    return str(json.loads(str(group["meta"][:1][0])).get("schema_version", "?"))
 
 
 def _migrate_zarr(path: str) -> None:

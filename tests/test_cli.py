@@ -246,6 +246,23 @@ def test_migrate_chain_from_fixture(tmp_path, name):
     assert "nothing to do" in cli("migrate", old, check=0).stdout
 
 
+def test_migrate_shard_whose_episodes_alone_are_old(tmp_path):
+    from mgdata.migrate import HOPS
+
+    write_episodes(str(tmp_path / "a.zarr"), [synthetic_episode(i, size=32) for i in range(3)])
+    g = zarr.open_group(str(tmp_path / "a.zarr"), mode="r+", zarr_format=3)
+    old = []
+    for s in g["meta"][:3]:
+        doc = json.loads(s)
+        doc["trajectory"].pop("object_pose")
+        old.append(json.dumps({**doc, "schema_version": "1.1"}))
+    g["meta"][:3] = np.array(old, dtype=object)
+    assert ("metagrasp.grasp_episode", "1.1") in HOPS
+    assert "metagrasp migrate" in cli("validate", tmp_path / "a.zarr").stdout
+    assert "v1.1 → v1.2" in cli("migrate", tmp_path / "a.zarr", check=0).stdout
+    assert cli("validate", tmp_path / "a.zarr", check=0).stdout.startswith("ok")
+
+
 # --- a writer killed mid-stream ------------------------------------------------------------------
 
 WRITER = textwrap.dedent("""
