@@ -16,6 +16,12 @@ import time
 from pathlib import Path
 
 
+#: What trains from scratch at 224² in minutes. The paper's plain SGD at lr 1e-3 with the official
+#: probability clip stalls here: the clip gives the few confident-background segment pixels zero
+#: gradient, so the loss locks at their clipped value (measured on the 6,370 collection).
+TRAIN_RECIPE = ("--momentum", "0.9", "--lr", "0.01", "--no-clip")
+
+
 def register_demo(sub: argparse._SubParsersAction) -> None:
     from mgdata.cliargs import at_least, one_line_errors
 
@@ -59,7 +65,7 @@ def run_demo(args) -> int:
     resume = ["--resume"] if (run / "last.pt").exists() else []
     _step("3/6 train the affordance interpreter network (small preset, 22× augmentation on the fly)",
           ["train", "--data", *shards, "--out", str(run), "--preset", "small", "--arch", "metagrasp",
-           "--steps", str(args.steps), "--augment", "random", "--seed", str(args.seed), *resume])
+           "--steps", str(args.steps), "--augment", "random", "--seed", str(args.seed), *TRAIN_RECIPE, *resume])
     checkpoint = run / "best.pt" if (run / "best.pt").exists() else run / "last.pt"
     image = _held_out_image(data, checkpoint, out / "held_out.png")
     if image is not None:
