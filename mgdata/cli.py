@@ -1,10 +1,12 @@
-"""The verbs mgdata owns: validate, inspect, convert, migrate."""
+"""The verbs mgdata owns: validate, inspect, convert, migrate, augment."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+
+from .cliargs import at_least, one_line_errors
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -13,16 +15,18 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "array shapes, counts, bad rows. Exit code 0 only when all is valid.")
     p.add_argument("paths", nargs="+", metavar="PATH", help="MCAP file or Zarr shard (path or fsspec URL)")
     p.set_defaults(func=_validate)
+    one_line_errors(p)
 
     p = sub.add_parser("inspect", help="dataset statistics and a contact sheet",
                        description="Totals, positives/negatives, per object, image sizes; --grid writes a contact "
                                    "sheet of random samples with the grasp drawn (green success, red failure).")
     p.add_argument("paths", nargs="+", metavar="PATH", help="MCAP file(s) or Zarr shard(s)")
     p.add_argument("--grid", metavar="OUT.png", help="write a contact sheet of samples to this PNG")
-    p.add_argument("-n", "--samples", type=_positive, default=64, help="samples on the contact sheet (default 64)")
+    p.add_argument("-n", "--samples", type=at_least(1), default=64, help="samples on the contact sheet (default 64)")
     p.add_argument("--seed", type=int, default=0, help="which random samples go on the sheet")
     p.add_argument("--json", action="store_true", help="print the statistics as JSON")
     p.set_defaults(func=_inspect)
+    one_line_errors(p)
 
     p = sub.add_parser("convert", help="MCAP ↔ Zarr, or several inputs into one",
                        description="Copy every episode of the inputs into one new output. The output kind comes "
@@ -30,6 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("paths", nargs="+", metavar="SRC... DST", help="inputs then the new output")
     p.add_argument("--to", choices=("mcap", "zarr"), help="output format (default: from DST's name)")
     p.set_defaults(func=_convert)
+    one_line_errors(p)
 
     p = sub.add_parser("migrate", help="bring an older file to the current schema version",
                        description="Upgrade an MCAP file or Zarr shard written with an older schema version, "
@@ -38,13 +43,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", metavar="NEW", help="write the migrated copy here and leave PATH as it is")
     p.add_argument("--dry-run", action="store_true", help="only print the hops that would run")
     p.set_defaults(func=_migrate)
+    one_line_errors(p)
 
-
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be ≥ 1, got {value}")
-    return value
+    p = sub.add_parser("augment", help="write the 22 augmented variants of every sample into a new Zarr shard",
+                       description="Materialize the augmented training set: every trainable sample of the episode "
+                                   "shards under the 22 variants (vertical flip × −5…+5°), with provenance, into a "
+                                   "new local shard of kind 'augmented'. Written into DST.partial and renamed when "
+                                   "complete; untrainable episodes and variants that would move the grasp out of "
+                                   "the image are counted and listed in the shard's attributes, never written.")
+    p.add_argument("paths", nargs="+", metavar="SRC... DST", help="episode shards (paths or URLs) then the new output")
+    p.add_argument("--block", type=at_least(1), default=64, help="samples per shard file (default 64)")
+    p.add_argument("--workers", type=at_least(1), help="worker processes (default: one per core)")
+    p.add_argument("--codec", choices=("lz4", "zstd"), default="lz4",
+                   help="image compressor (default lz4: fastest to read; zstd: smaller, slower)")
+    p.set_defaults(func=_augment)
 
 
 def _validate(args) -> int:
@@ -106,4 +118,24 @@ def _migrate(args) -> int:
 
     for line in migrate_path(args.path, out=args.out, dry_run=args.dry_run):
         print(line)
+    return 0
+
+
+def _augment(args) -> int:
+    import time
+
+    from .augmented import materialize
+    from .errors import DataError
+
+    if len(args.paths) < 2:
+        raise DataError("augment needs at least one SRC and one DST")
+    *sources, dest = args.paths
+    t0 = time.perf_counter()
+    shard = materialize(sources, dest, block=args.block, workers=args.workers, codec=args.codec)
+    seconds = time.perf_counter() - t0
+    attrs, (stored, raw) = shard.attrs, shard.nbytes()
+    print(f"wrote {len(shard)} samples ({attrs['source_samples']} sources × {len(attrs['variants'])} variants) to "
+          f"{dest} in {seconds:.1f} s: {stored / 2**20:.1f} MiB, {raw / max(stored, 1):.1f}× compression; "
+          f"left out: {attrs['untrainable']} untrainable episodes, {len(attrs['skipped_outside'])} variants whose "
+          f"grasp would leave the image")
     return 0

@@ -54,7 +54,7 @@ class LabelConfig:
     w_bg: float = 0.1
     median: int = 3
     on_border: str = "clip"
-    align: str = "exact"
+    align: str = "bin"
 
     def __post_init__(self):
         if self.segment < 1 or self.segment % 2 == 0:

@@ -121,10 +121,12 @@ def _open_group(location, read_only: bool) -> zarr.Group | None:
         raise DataError(f"{location}: not a Zarr v3 group ({type(e).__name__}); expected a metagrasp shard") from None
 
 
-def _check_attrs(attrs: dict, where: str) -> None:
+def _check_attrs(attrs: dict, where: str, kind: str = KIND) -> None:
     validate(DATASET_SCHEMA, attrs, where)
-    if attrs["kind"] != KIND:
-        raise DataError(f"{where}: kind is {attrs['kind']!r}, expected {KIND!r} (an episode shard)")
+    if attrs["kind"] != kind:
+        what = "an episode shard" if kind == KIND else f"a shard of kind {kind!r}"
+        hint = "; open it with mgdata.augmented.AugmentedShard" if attrs["kind"] == "augmented" else ""
+        raise DataError(f"{where}: kind is {attrs['kind']!r}, expected {kind!r} ({what}){hint}")
 
 
 def _open_arrays(group: zarr.Group, attrs: dict, where: str, allow_missing: bool) -> dict[str, zarr.Array]:

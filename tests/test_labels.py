@@ -63,7 +63,7 @@ def test_segment_classes_and_weights(u, v, angle, label, seed, segment):
 def test_quarter_turns_match_an_explicit_pixel_mapping(quarter):
     ep = synthetic_episode(4)
     u, v = 100, 120
-    lab = label_map(ep.pre_rgb, ep.pre_mask, u, v, quarter * math.pi / 2, 1, LabelConfig(median=0))
+    lab = label_map(ep.pre_rgb, ep.pre_mask, u, v, quarter * math.pi / 2, 1, LabelConfig(median=0, align="exact"))
     # A source offset (x, y) from the grasp turns by −θ: right stays right at θ=0, down becomes right at θ=π/2.
     c, s = round(math.cos(quarter * math.pi / 2)), round(math.sin(quarter * math.pi / 2))
     Y, X = np.mgrid[0:H, 0:W] - np.array([v, u])[:, None, None]
