@@ -1,0 +1,359 @@
+"""Training, checkpoints, resume and the train/predict verbs, on tiny synthetic 64² shards."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import cv2
+import pytest
+import torch
+
+import mgdata
+from metagrasp.cli import main
+from mgdata.records import TrainingSample
+from mgdata.synthetic import synthetic_episode
+from mgdata.zarr_io import ZarrShard, ZarrWriter
+from mgmodel.checkpoint import FORMAT, load_checkpoint, save_checkpoint
+from mgmodel.data import open_training_data
+from mgmodel.loss import model_loss
+from mgmodel.nets import ModelConfig
+from mgmodel.train import amp_dtype, grasp_score, pick_device, segment_distance, DistEnv
+
+SIZE = 64
+FAST = ["--batch", "4", "--predict-episodes", "2", "--no-progress"]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Small convolutions on one thread: two OpenMP threads on a shared 2-core box spin-wait each
+    other into 10× slower steps (measured here); the results are the same."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    """Two shards of 24 episodes over 7 box objects (box-0…box-6)."""
+    root = tmp_path_factory.mktemp("shards")
+    paths = []
+    for k in range(2):
+        path = root / f"shard-{k:03d}.zarr"
+        with ZarrWriter(path, image_size=(SIZE, SIZE), block=8) as w:
+            for i in range(24 * k, 24 * (k + 1)):
+                w.append(synthetic_episode(i, seed=3, size=SIZE, traj_len=2, shard=f"shard-{k:03d}"))
+        paths.append(str(path))
+    return paths
+
+
+def _train(shards, out, *extra) -> int:
+    return main(["train", "--data", *shards, "--out", str(out), *FAST, *extra])
+
+
+def _records(run, kind="train"):
+    return [r for r in map(json.loads, (run / "metrics.jsonl").read_text().splitlines()) if r["kind"] == kind]
+
+
+@pytest.fixture(scope="module")
+def run(shards, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "run"
+    assert _train(shards, out, "--steps", "4", "--eval-every", "2") == 0
+    return out
+
+
+# ---------------------------------------------------------------- train verb, checkpoint contents
+
+def test_train_writes_checkpoints_a_metrics_file_and_a_curve_plot(run, shards):
+    assert [r["step"] for r in _records(run)] == [1, 2, 3, 4]
+    assert all(math.isfinite(r["loss"]) and r["lr"] < 1e-3 for r in _records(run))
+    val = _records(run, "val")
+    assert [r["step"] for r in val] == [2, 4]
+    for key in ("val_loss", "acc_graspable", "acc_ungraspable", "acc_background", "grasp_point_precision",
+                "rot_point_r3", "rot_precision_r3", "rot_samples"):
+        assert key in val[-1]
+    assert val[-1]["rot_samples"] == 2
+    png = cv2.imread(str(run / "curves.png"))
+    assert png is not None and png.shape[0] > 200 and png.shape[1] > 600
+    for name in ("last.pt", "best.pt"):
+        assert (run / name).stat().st_size > 10_000
+
+
+def test_checkpoint_carries_config_states_rng_data_and_code_versions(run, shards):
+    raw = torch.load(run / "last.pt", weights_only=True)  # plain containers only: nothing executes on load
+    assert raw["format"] == FORMAT and raw["format_version"].startswith("1.")
+    assert raw["model_config"]["arch"] == "metagrasp" and raw["model_config"]["input_size"] == SIZE
+    assert ModelConfig.from_dict(raw["model_config"]).preset == "small"
+    assert raw["step"] == 4 and raw["scheduler_state"]["last_epoch"] == 4
+    assert raw["optimizer_state"]["param_groups"][0]["lr"] == pytest.approx(1e-3 * 0.77 ** (4 / 200_000))
+    assert {"torch", "numpy", "python"} <= raw["rng"].keys() and len(raw["rng_ranks"]) == 1
+    attrs = ZarrShard(shards[0]).attrs
+    assert raw["data"]["schema"] == attrs["schema"] and raw["data"]["schema_version"] == attrs["schema_version"]
+    assert raw["data"]["shards"] == shards
+    assert raw["code"]["mgdata"] == mgdata.__version__ and "git" in raw["code"]
+    assert raw["train_config"]["batch"] == 4 and raw["train_config"]["lr"] == 1e-3
+    best = torch.load(run / "best.pt", weights_only=True)
+    assert raw["best"]["step"] == best["step"] in (2, 4) and raw["best"]["metric"] == "grasp_point_precision_r3"
+    val = {r["step"]: r for r in _records(run, "val")}
+    other = 6 - best["step"]
+    assert (val[best["step"]]["grasp_point_precision_r3"], -val[best["step"]]["val_loss"]) >= \
+        (val[other]["grasp_point_precision_r3"], -val[other]["val_loss"])
+
+
+def test_train_and_val_objects_are_disjoint_and_cover_the_data(shards):
+    data = open_training_data(shards, val_fraction=0.3, seed=0, batch=4)
+    train_obj, val_obj = set(data.info["train_objects"]), set(data.info["val_objects"])
+    assert train_obj and val_obj and not train_obj & val_obj
+    objects = {}
+    for p in shards:
+        s = ZarrShard(p)
+        objects.update(zip(s.episode_ids().tolist(), [ids[0] for ids in s.object_ids()]))
+    assert train_obj | val_obj == set(objects.values())
+    seen = {"train": set(), "val": set()}
+    for side, ds in (("train", data.train), ("val", data.val)):
+        ds.set_epoch(0)
+        for batch in ds:
+            seen[side].update(objects[int(e)] for e in batch["episode_id"])
+    assert seen["train"] <= train_obj and seen["val"] <= val_obj
+    assert seen["val"] == val_obj  # every held-out object is validated
+    assert data.info["val_items"] == sum(o in val_obj for o in objects.values())
+
+
+def test_materialized_augmented_shards_train_and_validate_on_their_unaugmented_sources(shards, tmp_path):
+    import shutil
+    import warnings
+
+    from mgdata.augmented import materialize
+
+    sources = [str(tmp_path / os.path.basename(p)) for p in shards]
+    for a, b in zip(shards, sources):
+        shutil.copytree(a, b)
+    aug = tmp_path / "aug.zarr"
+    materialize(sources, aug, block=32, workers=1, progress=False)
+    data = open_training_data([aug], batch=4)
+    assert data.info["kind"] == "augmented" and data.info["validation_shards"] == sources
+    plain = open_training_data(sources, batch=4)
+    assert data.info["val_objects"] == plain.info["val_objects"] and data.info["val_items"] == plain.info["val_items"]
+    assert data.info["train_items"] == 22 * plain.info["train_items"] - _skipped(aug, plain.info["val_objects"])
+    assert len(data.predict_samples(3)) == 3
+    for p in sources:
+        shutil.rmtree(p)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        gone = open_training_data([aug], batch=4)
+    assert any("not reachable" in str(w.message) for w in caught)
+    assert gone.info["val_items"] > data.info["val_items"]  # every variant of the held-out objects
+    s = gone.predict_samples(2)
+    assert len(s) == 2 and all(x.label == 1 for x in s)
+    with pytest.warns(UserWarning, match="not reachable"):
+        assert main(["train", "--data", str(aug), "--out", str(tmp_path / "run"), "--steps", "2", *FAST]) == 0
+
+
+def _skipped(aug, val_objects) -> int:
+    """Variants of training-object samples left out because the grasp would leave the image."""
+    from mgdata.augmented import AugmentedShard
+
+    attrs = AugmentedShard(aug).attrs
+    objects = {}
+    for src in attrs["sources"]:
+        shard = ZarrShard(src["path"])
+        objects.update(zip(shard.episode_ids().tolist(), [ids[0] for ids in shard.object_ids()]))
+    return sum(objects[eid] not in val_objects for eid, *_ in attrs["skipped_outside"])
+
+
+# ---------------------------------------------------------------- resume
+
+def test_resume_continues_the_run_exactly(shards, tmp_path):
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    noisy = ["--save-every", "100", "--input-noise", "0.05"]  # the loop draws from the global RNG
+    assert _train(shards, straight, "--steps", "12", *noisy) == 0
+    assert _train(shards, split, "--steps", "5", *noisy) == 0
+    with (split / "metrics.jsonl").open("a") as f:  # what a run killed after its checkpoint leaves behind
+        f.write(json.dumps({"kind": "train", "step": 6, "epoch": 0, "loss": 99.0}) + "\n")
+        f.write('{"kind": "train", "st')
+    assert main(["train", "--out", str(split), "--steps", "12", "--resume", "--no-progress"]) == 0
+    a, b = _records(straight), _records(split)
+    assert [r["step"] for r in b] == list(range(1, 13))
+    assert [(r["step"], r["epoch"], r["loss"]) for r in a] == [(r["step"], r["epoch"], r["loss"]) for r in b]
+    assert a[-1]["epoch"] >= 1  # the resumed half crossed an epoch boundary
+    assert _records(split, "val")[-1]["rot_samples"] == 2  # options left out came from the checkpoint
+    ca, cb = (torch.load(p / "last.pt", weights_only=True) for p in (straight, split))
+    assert ca["step"] == cb["step"] == 12 and (ca["epoch"], ca["batch_in_epoch"]) == (cb["epoch"], cb["batch_in_epoch"])
+    for k, t in ca["model_state"].items():
+        assert torch.equal(t, cb["model_state"][k]), k
+
+
+def test_resume_refuses_another_arch_a_newer_format_or_changed_options(run, tmp_path, capsys):
+    capsys.readouterr()
+    assert main(["train", "--out", str(run), "--resume", "--arch", "mag"]) == 2
+    assert "checkpoint is arch 'metagrasp', asked for 'mag'" in _one_line(capsys)
+    assert main(["train", "--out", str(run), "--resume", "--lr", "0.01"]) == 2
+    assert "--lr 0.01 differs from the checkpoint's 0.001" in _one_line(capsys)
+    newer = tmp_path / "newer"
+    ckpt = torch.load(run / "last.pt", weights_only=True)
+    ckpt["format_version"] = "2.0"
+    save_checkpoint(newer / "last.pt", ckpt)
+    assert main(["train", "--out", str(newer), "--resume"]) == 2
+    assert "checkpoint format 2.0 is newer than this code reads" in _one_line(capsys)
+    with pytest.raises(mgdata.errors.DataError, match="newer"):
+        load_checkpoint(newer / "last.pt")
+    ckpt["format_version"] = "1.7"  # a newer minor only adds keys: it loads
+    save_checkpoint(newer / "last.pt", ckpt)
+    assert load_checkpoint(newer / "last.pt")["step"] == 4
+
+
+# ---------------------------------------------------------------- predict verb
+
+@pytest.fixture(scope="module")
+def image(shards, tmp_path_factory):
+    ep = ZarrShard(shards[1]).episode(3)
+    path = tmp_path_factory.mktemp("img") / "scene.png"
+    cv2.imwrite(str(path), cv2.cvtColor(ep.pre_rgb, cv2.COLOR_RGB2BGR))
+    return path
+
+
+def test_predict_writes_the_maps_and_prints_the_grasp(run, image, tmp_path, capsys):
+    capsys.readouterr()
+    out = tmp_path / "maps.png"
+    assert main(["predict", str(image), "--checkpoint", str(run / "best.pt"), "--out", str(out), "--json"]) == 0
+    g = json.loads(capsys.readouterr().out)
+    assert 0 <= g["u"] < SIZE and 0 <= g["v"] < SIZE and 0 <= g["angle_index"] < 16 and 0 < g["score"] <= 1
+    assert g["angle_deg"] == pytest.approx(22.5 * g["angle_index"])
+    pic = cv2.imread(str(out))
+    assert pic is not None and pic.shape[1] > 2 * pic.shape[0] * 0.8  # input and maps side by side
+    grid = tmp_path / "grid.png"
+    assert main(["predict", str(image), "--checkpoint", str(run / "last.pt"), "--out", str(grid), "--grid"]) == 0
+    assert capsys.readouterr().out.startswith("u ")
+    assert cv2.imread(str(grid)).shape[:2] == (4 * (SIZE + 4), 4 * (SIZE + 4))
+
+
+def test_predict_resizes_only_when_asked_and_maps_the_grasp_back(run, image, tmp_path, capsys):
+    big = tmp_path / "big.png"
+    cv2.imwrite(str(big), cv2.resize(cv2.imread(str(image)), (2 * SIZE, 2 * SIZE), interpolation=cv2.INTER_NEAREST))
+    ckpt, out = str(run / "last.pt"), str(tmp_path / "m.png")
+    capsys.readouterr()
+    assert main(["predict", str(big), "--checkpoint", ckpt, "--out", out]) == 2
+    assert "image is 128x128, the network was trained on 64x64 images" in _one_line(capsys)
+    assert main(["predict", str(image), "--checkpoint", ckpt, "--out", out, "--json"]) == 0
+    small = json.loads(capsys.readouterr().out)
+    assert main(["predict", str(big), "--checkpoint", ckpt, "--out", out, "--json", "--size-mismatch", "resize"]) == 0
+    resized = json.loads(capsys.readouterr().out)
+    assert resized["resized"] and resized["angle_index"] == small["angle_index"]
+    assert abs(resized["u"] - (2 * small["u"] + 0.5)) <= 1 and abs(resized["v"] - (2 * small["v"] + 0.5)) <= 1
+
+
+# ---------------------------------------------------------------- bad input: one line, exit 2
+
+def _one_line(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("metagrasp "), err
+    return err
+
+
+@pytest.mark.parametrize("case", ["no-shard", "not-a-shard", "odd-balanced", "run-exists", "no-run", "one-object"])
+def test_bad_train_input_is_one_line(case, shards, run, tmp_path, capsys):
+    fresh = str(tmp_path / "new")
+    one = tmp_path / "one.zarr"
+    if case == "one-object":
+        with ZarrWriter(one, image_size=(SIZE, SIZE), block=8) as w:
+            for i in range(0, 70, 7):  # ids 0, 7, 14…: all box-0
+                w.append(synthetic_episode(i, seed=3, size=SIZE, traj_len=2))
+    argv = {"no-shard": ["--data", str(tmp_path / "missing.zarr"), "--out", fresh],
+            "not-a-shard": ["--data", str(tmp_path), "--out", fresh],
+            "odd-balanced": ["--data", *shards, "--out", fresh, "--balanced", "--batch", "3"],
+            "run-exists": ["--data", *shards, "--out", str(run)],
+            "no-run": ["--out", fresh, "--resume"],
+            "one-object": ["--data", str(one), "--out", fresh]}[case]
+    capsys.readouterr()
+    assert main(["train", *argv, "--steps", "1", "--no-progress"]) == 2
+    message = _one_line(capsys)
+    assert {"no-shard": "missing.zarr", "not-a-shard": "shard", "odd-balanced": "even",
+            "run-exists": "--resume", "no-run": "no last.pt", "one-object": "two objects"}[case] in message
+    assert not (tmp_path / "new" / "last.pt").exists()
+
+
+@pytest.mark.parametrize("case", ["missing", "not-image", "folder", "bad-ckpt", "ckpt-folder", "bad-out"])
+def test_bad_predict_input_is_one_line(case, run, image, tmp_path, capsys):
+    junk = tmp_path / "junk.png"
+    junk.write_text("not an image")
+    img, ckpt, out = str(image), str(run / "last.pt"), str(tmp_path / "o.png")
+    img, ckpt, out = {"missing": (str(tmp_path / "nope.png"), ckpt, out), "not-image": (str(junk), ckpt, out),
+                      "folder": (str(tmp_path), ckpt, out), "bad-ckpt": (img, str(junk), out),
+                      "ckpt-folder": (img, str(run), out), "bad-out": (img, ckpt, str(tmp_path / "x" / "o.png"))}[case]
+    capsys.readouterr()
+    assert main(["predict", img, "--checkpoint", ckpt, "--out", out]) == 2
+    assert {"missing": "no such image", "not-image": "not a readable image", "folder": "is a folder",
+            "bad-ckpt": "not a checkpoint", "ckpt-folder": "is a folder",
+            "bad-out": "does not exist"}[case] in _one_line(capsys)
+
+
+# ---------------------------------------------------------------- metrics, devices
+
+def test_segment_distance_and_grasp_score_by_hand():
+    # angle 0 closes along +x: the segment runs vertically through (10, 10), rows 7..13
+    assert segment_distance(10, 13, 10, 10, 0.0) == 0
+    assert segment_distance(10, 15, 10, 10, 0.0) == pytest.approx(2)
+    assert segment_distance(12, 10, 10, 10, 0.0) == pytest.approx(2)
+    assert segment_distance(13, 10, 10, 10, math.pi / 2) == 0  # closing along +y: the segment is horizontal
+    s = TrainingSample(None, None, 10, 10, 2 * math.pi / 16 * 3, 1)
+    assert grasp_score(8, 11, 3, s, radius=1) == (True, True, True)  # 2.2 px along the segment
+    assert grasp_score(8, 11, 11, s, radius=1) == (True, True, False)  # k + 8: the same grasp, fingers swapped
+    assert grasp_score(8, 11, 4, s, radius=1) == (True, False, False)
+    assert grasp_score(10, 12, 3, s, radius=1) == (False, False, False)  # 1.8 px across it
+    assert grasp_score(20, 10, 3, s, radius=3) == (False, False, False)
+
+
+def test_cpu_runs_without_autocast_and_cuda_is_refused_without_a_gpu():
+    cpu = torch.device("cpu")
+    assert amp_dtype("auto", cpu) is None and amp_dtype("off", cpu) is None
+    with pytest.raises(mgdata.errors.DataError, match="needs CUDA"):
+        amp_dtype("fp16", cpu)
+    assert pick_device("cpu", DistEnv()) == cpu
+    if not torch.cuda.is_available():
+        assert pick_device("auto", DistEnv()) == cpu
+        with pytest.raises(mgdata.errors.DataError, match="no CUDA"):
+            pick_device("cuda", DistEnv())
+
+
+# ---------------------------------------------------------------- DDP (gloo, 2 processes on the CPU)
+
+def test_ddp_on_two_processes_takes_the_single_process_gradient_step(shards, tmp_path):
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m",
+           "metagrasp.cli", "train", "--data", *shards, "--out", str(out), "--steps", "1", "--device", "cpu",
+           "--lr", "0.5", "--threads", "1", *FAST]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert [r["step"] for r in _records(out)] == [1]  # rank 0 alone writes
+    ckpt = torch.load(out / "last.pt", weights_only=True)
+    assert len(ckpt["rng_ranks"]) == 2 and ckpt["step"] == 1
+    # The reference: one process, the same first global batch, each rank's half through batch norm on
+    # its own (as DDP runs it), the mean of the two losses, one SGD step.
+    data = open_training_data(shards, batch=4)
+    data.train.set_epoch(0)
+    items = next(iter(data.train))
+    torch.manual_seed(0)
+    model = ModelConfig.from_preset("small", "metagrasp", input_size=SIZE).build()
+    losses = []
+    for r in range(2):
+        x, t, w = data.batch_to({k: items[k][r::2] for k in ("image", "cls", "weight")}, torch.device("cpu"))
+        losses.append(model_loss(model, model(x), t, w))
+    loss = (losses[0] + losses[1]) / 2
+    loss.backward()
+    assert _records(out)[0]["loss"] == pytest.approx(loss.item(), rel=1e-5)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            assert torch.allclose(p - 0.5 * p.grad, ckpt["model_state"][name], atol=1e-6), name
+
+
+# ---------------------------------------------------------------- layering
+
+def test_mgmodel_cli_imports_no_torch_and_mgmodel_no_mgrobot():
+    code = ("import sys; import mgmodel.cli; assert 'torch' not in sys.modules, 'torch'; "
+            "import mgmodel.train, mgmodel.checkpoint, mgmodel.data; "
+            "bad = [m for m in sys.modules if m.startswith('mgrobot')]; assert not bad, bad")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr[-1000:]
