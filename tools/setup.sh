@@ -56,7 +56,10 @@ ensure_vulkan() {
     if [ "${METAGRASP_SKIP_VULKAN:-0}" = "1" ]; then say "skipping the Vulkan check (METAGRASP_SKIP_VULKAN=1)"; return; fi
     local have
     have="$(mesa_version || true)"
-    if [ -n "$have" ] && version_ge "$have" "$MIN_MESA" && ldconfig -p 2>/dev/null | grep -q libvulkan.so.1; then
+    local loader=no
+    # grep without -q reads all of ldconfig's output: under pipefail an early exit would fail the pipe
+    if ldconfig -p 2>/dev/null | grep libvulkan.so.1 >/dev/null; then loader=yes; fi
+    if [ -n "$have" ] && version_ge "$have" "$MIN_MESA" && [ "$loader" = yes ]; then
         return
     fi
     [ -r /etc/os-release ] || die "no /etc/os-release: install Mesa >= $MIN_MESA lavapipe (mesa-vulkan-drivers) and libvulkan1 yourself"
@@ -68,7 +71,7 @@ ensure_vulkan() {
     [ "$(id -u)" = "0" ] || die "SAPIEN needs Mesa >= $MIN_MESA lavapipe (have: ${have:-none}); run as root or: sudo apt-get install mesa-vulkan-drivers libvulkan1 (Debian 12: from bookworm-backports)"
     export DEBIAN_FRONTEND=noninteractive
     local codename="${VERSION_CODENAME:-}"
-    say "Mesa ${have:-not installed} < $MIN_MESA: installing lavapipe for $codename"
+    say "need Mesa >= $MIN_MESA lavapipe and the Vulkan loader (have: Mesa ${have:-none}, loader: $loader): installing for $codename"
     apt-get update -qq
     local candidate
     candidate="$(apt-cache policy mesa-vulkan-drivers | awk '/Candidate:/ {print $2}' | sed -E 's/^[0-9]+://; s/[-+~].*//')"
