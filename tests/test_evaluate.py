@@ -332,8 +332,14 @@ def test_cli_prints_the_table_and_writes_results(tmp_path, monkeypatch, capsys, 
         scaler_state=None, step=0, epoch=0, batch_in_epoch=0, train_config={}, data={}, best=None, metrics=None))
     meshes = tmp_path / "meshes"
     meshes.mkdir()
-    for name in sorted(p.name for p in KIT.glob("*.obj"))[:2]:
+    kit = sorted(p.name for p in KIT.glob("*.obj"))[:2]
+    for name in kit:  # real scans where shared/ is beside the repo, else meshes made here: never skipped
         shutil.copy(KIT / name, meshes / name)
+    if not kit:
+        import trimesh
+
+        trimesh.creation.box((0.04, 0.06, 0.05)).export(meshes / "box.obj")
+        trimesh.creation.cylinder(radius=0.025, height=0.07).export(meshes / "can.obj")
     code = _main(["evaluate", "--policy", "random", "antipodal", "network", "--checkpoint", str(checkpoint),
                   "--objects", "blocks", str(meshes), "--grasps", "1", "--image-size", str(SIZE), "--profile", "fast",
                   "--out", str(tmp_path / "o"), "--record", str(tmp_path / "eval.mcap")], monkeypatch)
