@@ -57,13 +57,19 @@ def bench_mcap(eps, root):
     return t1 - t0, t2 - t1, _size(path)
 
 
-def bench_zarr(eps, root):
+def _write_zarr(eps, root) -> tuple[str, float]:
+    """The episodes as one shard; returns its path and the seconds writing took."""
     path = os.path.join(root, "e.zarr")
     first = eps[0]
     t0 = time.perf_counter()
     with ZarrWriter(path, image_size=(first.camera.height, first.camera.width)) as w:
         for ep in eps:
             w.append(ep)
+    return path, time.perf_counter() - t0
+
+
+def bench_zarr(eps, root):
+    path, write_s = _write_zarr(eps, root)
     t1 = time.perf_counter()
     shard = ZarrShard(path)
     fields = [f for f in shard.fields if f != "meta"]  # what a training loader reads: images + columns
@@ -73,22 +79,17 @@ def bench_zarr(eps, root):
         n += len(block["pre_rgb"])
     t2 = time.perf_counter()
     assert n == len(eps)
-    return t1 - t0, t2 - t1, _size(path)
+    return write_s, t2 - t1, _size(path)
 
 
 def bench_zarr_episodes(eps, root):
     """Zarr read back as whole validated Episode objects (images + JSON metadata)."""
-    path = os.path.join(root, "e.zarr")
-    first = eps[0]
-    t0 = time.perf_counter()
-    with ZarrWriter(path, image_size=(first.camera.height, first.camera.width)) as w:
-        for ep in eps:
-            w.append(ep)
+    path, write_s = _write_zarr(eps, root)
     t1 = time.perf_counter()
     n = sum(1 for _ in ZarrShard(path).iter_episodes())
     t2 = time.perf_counter()
     assert n == len(eps)
-    return t1 - t0, t2 - t1, _size(path)
+    return write_s, t2 - t1, _size(path)
 
 
 def main() -> None:
