@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from mgdata.errors import DataError, VersionError
-from mgdata.records import Episode, Grasp, SceneObject, Trajectory, episodes_equal, index_of_angle, angle_of_index
+from mgdata.records import Episode, SceneObject, Trajectory, angle_of_index, episodes_equal, index_of_angle
 from mgdata.schema import validate
 from mgdata.synthetic import synthetic_episode
 
