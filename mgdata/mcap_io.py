@@ -293,6 +293,8 @@ class _Scan:
 
     def __init__(self, path: Path):
         self.path, self.truncated, self.end, self.chunks = path, False, 0, 0
+        self.schemas: dict[int, Schema] = {}  # filled as the scan goes: every reader needs them
+        self.channels: dict[int, Channel] = {}
 
     def __iter__(self) -> Iterator[object]:
         with open(self.path, "rb") as f:
@@ -319,7 +321,12 @@ class _Scan:
                     self.truncated = True
                     return
                 self.chunks += isinstance(record, Chunk)
-                yield from inner
+                for rec in inner:
+                    if isinstance(rec, Schema):
+                        self.schemas[rec.id] = rec
+                    elif isinstance(rec, Channel):
+                        self.channels[rec.id] = rec
+                    yield rec
 
 
 class McapReader:
@@ -344,19 +351,13 @@ class McapReader:
     def episodes(self) -> Iterator[Episode]:
         """Yield every committed episode; warn once if the file was cut, naming how many were recovered."""
         scan = _Scan(self.path)
-        schemas: dict[int, Schema] = {}
-        channels: dict[int, Channel] = {}
         pending: dict[str, np.ndarray] = {}
         fields = {topic: field for field, topic in IMAGE_TOPICS.items()}
         n = 0
         for record in scan:
-            if isinstance(record, Schema):
-                schemas[record.id] = record
-            elif isinstance(record, Channel):
-                channels[record.id] = record
-            elif isinstance(record, Message):
+            if isinstance(record, Message):
                 where = f"{self.path} episode #{n}"
-                channel = channels.get(record.channel_id)
+                channel = scan.channels.get(record.channel_id)
                 if channel is None:
                     raise DataError(f"{where}: message on channel {record.channel_id}, which was never declared")
                 if channel.topic == EPISODE_TOPIC:
@@ -372,7 +373,7 @@ class McapReader:
                     field = fields[channel.topic]
                     if field in pending:
                         raise DataError(f"{where}: two {channel.topic} messages without an /episode between them")
-                    pending[field] = _decode_image(field, schemas.get(channel.schema_id), record.data, where)
+                    pending[field] = _decode_image(field, scan.schemas.get(channel.schema_id), record.data, where)
         self.truncated = scan.truncated
         if scan.truncated:
             lost = f"; the episode in flight ({len(pending)} images) is lost" if pending else ""
@@ -426,16 +427,10 @@ def _summary_from_footer(path: Path) -> dict | None:
 def _summary_from_scan(path: Path) -> dict:
     """The same facts gathered by reading every record, for a file that lost its footer."""
     scan = _Scan(path)
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
     counts: Counter[int] = Counter()
     metadata, library, times = {}, "", []
     for record in scan:
-        if isinstance(record, Schema):
-            schemas[record.id] = record
-        elif isinstance(record, Channel):
-            channels[record.id] = record
-        elif isinstance(record, Message):
+        if isinstance(record, Message):
             counts[record.channel_id] += 1
             times.append(record.log_time)
         elif isinstance(record, Metadata):
@@ -443,8 +438,8 @@ def _summary_from_scan(path: Path) -> dict:
         elif isinstance(record, Header):
             library = record.library
     topics: dict[str, dict] = {}
-    for cid, ch in channels.items():
-        schema = schemas.get(ch.schema_id)
+    for cid, ch in scan.channels.items():
+        schema = scan.schemas.get(ch.schema_id)
         entry = topics.setdefault(ch.topic, {"schema": schema.name if schema else "",
                                              "message_encoding": ch.message_encoding, "messages": 0})
         entry["messages"] += counts[cid]

@@ -71,30 +71,26 @@ def rewrite_mcap(src: str, dst: str, transform: Callable[[dict], dict]) -> int:
     """
     from pathlib import Path
 
-    from mcap.records import Channel, Message, Metadata, Schema
+    from mcap.records import Message, Metadata
     from mcap.well_known import MessageEncoding, SchemaEncoding
     from mcap.writer import CompressionType, Writer
 
     from .mcap_io import EPISODE_TOPIC, _Scan
 
     scan = _Scan(Path(src))
-    schemas, channels, topics = {}, {}, {}
+    channels = {}
     n = 0
     with open(dst, "wb") as f:
         w = Writer(f, chunk_size=256 << 20, compression=CompressionType.ZSTD, enable_crcs=True, enable_data_crcs=True)
         w.start(profile="", library="metagrasp migrate")
         for rec in scan:
-            if isinstance(rec, Schema):
-                schemas[rec.id] = rec
-            elif isinstance(rec, Channel):
-                topics[rec.id] = rec
-            elif isinstance(rec, Metadata):
+            if isinstance(rec, Metadata):
                 meta = dict(rec.metadata)
                 if rec.name == "metagrasp":
                     meta["schema_version"] = CURRENT[EPISODE_SCHEMA]
                 w.add_metadata(rec.name, meta)
             elif isinstance(rec, Message):
-                ch = topics[rec.channel_id]
+                ch = scan.channels[rec.channel_id]
                 data = rec.data
                 if ch.topic == EPISODE_TOPIC:
                     data = json.dumps(transform(json.loads(data)), separators=(",", ":")).encode()
@@ -104,7 +100,7 @@ def rewrite_mcap(src: str, dst: str, transform: Callable[[dict], dict]) -> int:
                         sid = w.register_schema(EPISODE_SCHEMA, SchemaEncoding.JSONSchema, json.dumps(doc).encode())
                         enc = MessageEncoding.JSON
                     else:
-                        s = schemas[ch.schema_id]
+                        s = scan.schemas[ch.schema_id]
                         sid = w.register_schema(s.name, s.encoding, s.data)
                         enc = ch.message_encoding
                     channels[rec.channel_id] = w.register_channel(ch.topic, enc, sid, dict(ch.metadata))
@@ -123,15 +119,13 @@ def _mcap_version(path: str) -> str:
     """The episode schema version of an MCAP file, from its first episode message."""
     from pathlib import Path
 
-    from mcap.records import Channel, Message
+    from mcap.records import Message
 
     from .mcap_io import EPISODE_TOPIC, _Scan
 
-    topics = {}
-    for rec in _Scan(Path(path)):
-        if isinstance(rec, Channel):
-            topics[rec.id] = rec.topic
-        elif isinstance(rec, Message) and topics.get(rec.channel_id) == EPISODE_TOPIC:
+    scan = _Scan(Path(path))
+    for rec in scan:
+        if isinstance(rec, Message) and getattr(scan.channels.get(rec.channel_id), "topic", None) == EPISODE_TOPIC:
             doc = json.loads(rec.data)
             if doc.get("schema") != EPISODE_SCHEMA:
                 raise DataError(f"{path}: episode schema is {doc.get('schema')!r}, expected {EPISODE_SCHEMA!r}")
