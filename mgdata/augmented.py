@@ -46,7 +46,7 @@ from .augment import AUGMENTED_SCHEMA, VARIANTS, augment, matrix, provenance
 from .errors import DataError
 from .records import TrainingSample
 from .schema import CURRENT
-from .zarr_io import (CODECS, DATASET_SCHEMA, DEFAULT_BLOCK, Dataset, ZarrShard, _check_attrs, _default_name,
+from .zarr_io import (CODECS, DATASET_SCHEMA, DEFAULT_BLOCK, Dataset, ShardReader, ZarrShard, _check_attrs, _default_name,
                       _local_root, _open_group, _store, open_dataset)
 
 AUGMENTED_KIND = "augmented"
@@ -247,19 +247,14 @@ class AugmentedView(Sequence):
         return [self.table.objects[i] for i in self.source]
 
 
-class AugmentedShard:
+class AugmentedShard(ShardReader):
     """Read one materialized augmented shard: items [0, count) in the lazy view's order."""
 
+    KIND = AUGMENTED_KIND
+
     def __init__(self, path_or_url: str | os.PathLike):
-        self.path = os.fspath(path_or_url)
-        group = _open_group(self.path, read_only=True)
-        if group is None:
-            raise DataError(f"{self.path}: no Zarr store here; expected an augmented metagrasp shard")
-        attrs = dict(group.attrs)
-        if "schema" not in attrs:
-            raise DataError(f"{self.path}: a Zarr group without metagrasp root attributes; not a metagrasp shard")
-        _check_attrs(attrs, self.path, AUGMENTED_KIND)
-        self._attrs, self._count = attrs, attrs["count"]
+        super().__init__(path_or_url)
+        attrs, group = self._attrs, self._group
         h, w = attrs["image_height"], attrs["image_width"]
         layout = {"image": ((h, w, 3), "uint8"), "mask": ((h, w), "bool"),
                   **{name: ((), dtype) for name, dtype in AUG_COLUMNS.items()}}
@@ -274,21 +269,6 @@ class AugmentedShard:
             if arr.shape[0] < self._count:
                 raise DataError(f"{self.path}: array {name!r} holds {arr.shape[0]} samples but count is {self._count}")
             self._arrays[name] = arr
-        self._columns: dict[str, np.ndarray] = {}
-
-    def __len__(self) -> int:
-        return self._count
-
-    def __repr__(self) -> str:
-        return f"AugmentedShard({self.path!r}, count={self._count})"
-
-    @property
-    def attrs(self) -> dict:
-        return json.loads(json.dumps(self._attrs))
-
-    @property
-    def name(self) -> str:
-        return self._attrs["shard"]
 
     @property
     def fields(self) -> tuple[str, ...]:

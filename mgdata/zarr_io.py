@@ -339,29 +339,29 @@ class ZarrWriter:
         self._meta.clear()
 
 
-class ZarrShard:
-    """Read one shard: the committed samples [0, count) as episodes, blocks or columns."""
+class ShardReader:
+    """What every shard reader shares: the root group opened read-only, its checked root
+    attributes, and the committed count. Subclasses open their own arrays."""
+
+    KIND = KIND
 
     def __init__(self, path_or_url: str | os.PathLike):
         self.path = os.fspath(path_or_url)
-        group = _open_group(self.path, read_only=True)
-        if group is None:
+        self._group = _open_group(self.path, read_only=True)
+        if self._group is None:
             raise DataError(f"{self.path}: no Zarr store here; expected a metagrasp shard")
-        attrs = dict(group.attrs)
+        attrs = dict(self._group.attrs)
         if "schema" not in attrs:
             raise DataError(f"{self.path}: a Zarr group without metagrasp root attributes; not a metagrasp shard")
-        _check_attrs(attrs, self.path)
-        self._attrs = attrs
-        self._count = attrs["count"]
-        self._arrays = _open_arrays(group, attrs, self.path, allow_missing=self._count == 0)
-        self._images = tuple(_image_arrays(attrs["image_height"], attrs["image_width"], attrs["has_depth"]))
+        _check_attrs(attrs, self.path, self.KIND)
+        self._attrs, self._count = attrs, attrs["count"]
         self._columns: dict[str, np.ndarray] = {}
 
     def __len__(self) -> int:
         return self._count
 
     def __repr__(self) -> str:
-        return f"ZarrShard({self.path!r}, count={self._count})"
+        return f"{type(self).__name__}({self.path!r}, count={self._count})"
 
     @property
     def attrs(self) -> dict:
@@ -371,6 +371,16 @@ class ZarrShard:
     @property
     def name(self) -> str:
         return self._attrs["shard"]
+
+
+class ZarrShard(ShardReader):
+    """Read one shard: the committed samples [0, count) as episodes, blocks or columns."""
+
+    def __init__(self, path_or_url: str | os.PathLike):
+        super().__init__(path_or_url)
+        attrs = self._attrs
+        self._arrays = _open_arrays(self._group, attrs, self.path, allow_missing=self._count == 0)
+        self._images = tuple(_image_arrays(attrs["image_height"], attrs["image_width"], attrs["has_depth"]))
 
     @property
     def fields(self) -> tuple[str, ...]:
