@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+
+from mgdata.cliargs import at_least
 import sys
 
 
@@ -77,18 +79,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_predict)
 
 
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be ≥ 1, got {value}")
-    return value
-
-
-def _nonneg(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be ≥ 0, got {value}")
-    return value
+_positive, _nonneg = at_least(1), at_least(0)
 
 
 def _train(args) -> int:
