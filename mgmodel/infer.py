@@ -118,11 +118,13 @@ def _device(model: torch.nn.Module) -> torch.device:
 
 @torch.inference_mode()
 def predict(model: torch.nn.Module, image: np.ndarray, n_angles: int = N_ANGLES, return_maps: bool = True,
-            batch_size: int | None = None, fill=TABLE_GREY) -> Prediction:
+            batch_size: int | None = None, fill=TABLE_GREY, exclude: np.ndarray | None = None) -> Prediction:
     """Best grasp over n orientations and all pixels (paper eq. 1), one forward of n images.
 
     ``batch_size`` splits the n rotations into several forwards (memory); None = one batch.
     With ``return_maps=False`` only the graspable channel is turned back, and ``maps`` is None.
+    ``exclude``, a bool (n, H, W) array, marks grasps that may not be chosen (a policy's memory of
+    grasps that just failed); when it excludes everything the plain best grasp is returned.
     The model runs in eval mode (batch norm on running statistics) and gets its mode back after.
     """
     was_training = model.training
@@ -139,10 +141,15 @@ def predict(model: torch.nn.Module, image: np.ndarray, n_angles: int = N_ANGLES,
         grid = _grid(n_angles, x.shape[2], x.shape[3], str(x.device), True)
         back = F.grid_sample(probs if return_maps else probs[:, :1], grid, align_corners=False)
         g = back[:, 0]
+        if exclude is not None:
+            if exclude.shape != tuple(g.shape):
+                raise ValueError(f"exclude: expected a {tuple(g.shape)} bool array, got {exclude.shape}")
+            if not exclude.all():
+                g = g.masked_fill(torch.from_numpy(np.ascontiguousarray(exclude, bool)).to(g.device), -1.0)
         best = int(torch.argmax(g))
         h, w = g.shape[-2:]
         k, v, u = best // (h * w), (best // w) % h, best % w
-        return Prediction(u=u, v=v, angle_index=k, angle=float(angles_for(n_angles)[k]), score=float(g[k, v, u]),
+        return Prediction(u=u, v=v, angle_index=k, angle=float(angles_for(n_angles)[k]), score=float(back[k, 0, v, u]),
                           maps=back.cpu().numpy() if return_maps else None)
     finally:
         model.train(was_training)

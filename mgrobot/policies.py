@@ -106,6 +106,9 @@ class Policy:
     def plan(self, obs: PolicyObservation) -> GraspPlan | None:
         raise NotImplementedError
 
+    def feedback(self, obs: PolicyObservation, plan: GraspPlan, success: bool) -> None:
+        """How ``plan``, made on ``obs``, went. Stateless policies ignore it."""
+
 
 class RandomPolicy(Policy):
     """A uniformly random object pixel and one of the 16 angles: the floor any policy must beat."""
@@ -248,15 +251,34 @@ def _fingers_hit(union, u, v, angle, opening_px, thickness_px, pad_px) -> bool:
     return False
 
 
+@dataclass
+class _Failed:
+    u: int
+    v: int
+    angle_index: int
+    patch: np.ndarray  # the colour image around (u, v) when the grasp was planned
+
+
 class NetworkPolicy(Policy):
     """The affordance network over 16 rotations; ``mag`` is the same code with a MAG checkpoint.
 
-    Inference is deterministic; the seed only keeps the interface uniform. The pixel is taken as
-    predicted — if it lies on the table the gripper will close on nothing, which is what a real
-    robot would do.
+    Inference is deterministic, so after a failure that left the scene as it was (a finger landed
+    on a neighbour, the object was too wide there) the same grasp would be chosen again and fail
+    again. The policy therefore remembers its failed grasps and excludes each one (a disk of
+    ``retry_radius`` px, its angle bin and the neighbouring ones, and the same closing line turned
+    by π) for as long as the image around it is unchanged; ``retry_memory=False`` turns this off.
+    The pixel is taken as predicted — if it lies on the table the gripper will close on nothing,
+    which is what a real robot would do.
     """
 
-    def __init__(self, model, name: str = "network", seed: int | list[int] = 0):
+    retry_radius = 4  # px excluded around a failed grasp
+    _patch_radius = 12  # px of image compared to tell whether the scene there has changed
+    _patch_tolerance = 2.0  # mean absolute difference (of 255) below which it has not
+    _max_failed = 16
+
+    def __init__(self, model, name: str = "network", seed: int | list[int] = 0, retry_memory: bool = True):
+        self.retry_memory = retry_memory
+        self._failed: list[_Failed] = []
         super().__init__(seed)
         if name not in NETWORK_POLICIES:
             raise DataError(f"network policy {name!r}: expected one of {', '.join(NETWORK_POLICIES)}")
@@ -272,14 +294,45 @@ class NetworkPolicy(Policy):
     def from_checkpoint(cls, path: str | Path, name: str = "network", seed: int | list[int] = 0) -> "NetworkPolicy":
         return cls(load_model(path), name, seed)
 
+    def reset(self, seed: int | list[int]) -> None:
+        super().reset(seed)
+        self._failed = []
+
     def plan(self, obs: PolicyObservation) -> GraspPlan:
         from mgmodel.infer import predict
 
-        pred = predict(self.model, obs.rgb, return_maps=self.keep_maps)
+        exclude = self._excluded(obs.rgb)
+        pred = predict(self.model, obs.rgb, return_maps=self.keep_maps, exclude=exclude)
         self.last_maps = pred.maps if self.keep_maps else None
         world = obs.world_point(pred.u, pred.v)
-        return GraspPlan(pred.u, pred.v, pred.angle, pred.score,
-                         {"world_point": [float(x) for x in world], "on_object": bool(obs.mask[pred.v, pred.u])})
+        extras = {"world_point": [float(x) for x in world], "on_object": bool(obs.mask[pred.v, pred.u])}
+        if exclude is not None:
+            extras["avoided_failures"] = len(self._failed)
+        return GraspPlan(pred.u, pred.v, pred.angle, pred.score, extras)
+
+    def feedback(self, obs: PolicyObservation, plan: GraspPlan, success: bool) -> None:
+        if self.retry_memory and not success:
+            self._failed = self._failed[-(self._max_failed - 1):] + [
+                _Failed(plan.u, plan.v, plan.angle_index, self._patch(obs.rgb, plan.u, plan.v))]
+
+    def _patch(self, rgb: np.ndarray, u: int, v: int) -> np.ndarray:
+        r = self._patch_radius
+        return rgb[max(v - r, 0):v + r + 1, max(u - r, 0):u + r + 1].astype(np.int16)
+
+    def _excluded(self, rgb: np.ndarray) -> np.ndarray | None:
+        """The (16, H, W) grasps not to retry, or None when no remembered failure still applies."""
+        self._failed = [f for f in self._failed
+                        if np.abs(self._patch(rgb, f.u, f.v) - f.patch).mean() < self._patch_tolerance]
+        if not self._failed:
+            return None
+        h, w = rgb.shape[:2]
+        exclude = np.zeros((N_ANGLES, h, w), bool)
+        yy, xx = np.ogrid[:h, :w]
+        for f in self._failed:
+            disk = (xx - f.u) ** 2 + (yy - f.v) ** 2 <= self.retry_radius ** 2
+            for dk in (-1, 0, 1, N_ANGLES // 2 - 1, N_ANGLES // 2, N_ANGLES // 2 + 1):
+                exclude[(f.angle_index + dk) % N_ANGLES] |= disk
+        return exclude
 
 
 def load_model(path: str | Path):

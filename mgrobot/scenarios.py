@@ -37,26 +37,21 @@ from typing import Callable
 
 from typing import TYPE_CHECKING
 
-import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from mgdata.errors import DataError
 from mgdata.records import Episode, Grasp
 
+from .layouts import MIN_VISIBLE, base_id, clear, drop_pile, instances, place_apart, remove_lost
 from .policies import GraspPlan, Policy, PolicyObservation
 
 if TYPE_CHECKING:
     from .gripper import GraspOutcome
     from .objects import ObjectModel
-    from .scene import GraspScene
 
 SCENARIOS = ("singular", "isolated", "clutter", "texture")
 UNSEEN_TEXTURES = ("checker", "wood", "cloth")
 PROFILES = ("default", "fast")
-MIN_VISIBLE = 20  # pixels; fewer means the object fell out of view
-_PILE_BOX_HALF = 0.11  # m: clutter objects are dropped into a 22 cm box, taken away before the first grasp
-_APART_GAP = 0.03  # m kept free between isolated objects (room for a finger), relaxed if they do not fit
 
 
 @dataclass(frozen=True)
@@ -185,16 +180,11 @@ class _Workspace:
         return [o for o in self.scene.objects if not o.body.kinematic]
 
     def clear(self):
-        for obj in list(self.scene.objects):
-            self.scene.remove_object(obj)
+        clear(self.scene)
 
     def drop_lost(self) -> int:
         """Remove objects that left the workspace or the view; returns how many."""
-        obs = self.scene.observe()
-        lost = [o for o in self.in_play() if not self.scene.on_table(o) or obs.mask(o).sum() < MIN_VISIBLE]
-        for obj in lost:
-            self.scene.remove_object(obj)
-        return len(lost)
+        return remove_lost(self.scene)
 
 
 _WARM_SCENE: list = []
@@ -297,11 +287,11 @@ class ScenarioRun:
         rng = np.random.default_rng(self._seed(zlib.crc32(self.scenario.encode()), r))
         self.policy.reset(self._seed(zlib.crc32(self.scenario.encode()), r, 1))
         isolated = self.scenario == "isolated"
-        chosen = _instances(self.models, c.isolated_objects if isolated else c.clutter_objects, rng)
+        chosen = instances(self.models, c.isolated_objects if isolated else c.clutter_objects, rng)
         if isolated:
-            _place_apart(ws.scene, chosen, rng)
+            place_apart(ws.scene, chosen, rng)
         else:
-            _drop_pile(ws.scene, chosen, rng)
+            drop_pile(ws.scene, chosen, rng)
         ws.drop_lost()  # what rolled off while the scene was built was never placed
         placed = len(ws.in_play())
         budget = c.isolated_failures if isolated else c.clutter_failures
@@ -358,6 +348,7 @@ class ScenarioRun:
                           outcome.reason, plan.u, plan.v, plan.angle, plan.angle_index, plan.score, ws.texture,
                           index, outcome.lifted, outcome.width, plan_s, grasp_s, plan.extras)
         self.attempts.append(attempt)
+        self.policy.feedback(obs, plan, bool(outcome.success))
         if self.on_episode is not None:
             self.on_episode(self._episode(ws, obs, plan, outcome, before))
         if self.on_attempt is not None:
@@ -379,112 +370,6 @@ class ScenarioRun:
             pre_rgb=obs.rgb, pre_mask=obs.mask, post_rgb=after.rgb, post_mask=post_mask, depth=obs.depth,
             trajectory=outcome.trajectory, workspace_size=ws.scene.config.workspace, texture_id=ws.texture,
             lighting_id=ws.scene.config.lighting_id)
-
-
-# ---------------------------------------------------------------- building scenes
-
-
-def _instances(models: list[ObjectModel], n: int, rng: np.random.Generator) -> list[ObjectModel]:
-    """``n`` models drawn without repeats where the set allows; repeats get ids ``<id>#k``."""
-    picks = rng.choice(len(models), size=n, replace=n > len(models))
-    seen: dict[str, int] = {}
-    out = []
-    for k in picks:
-        model = models[int(k)]
-        seen[model.id] = seen.get(model.id, 0) + 1
-        out.append(model if seen[model.id] == 1 else dataclasses.replace(model, id=f"{model.id}#{seen[model.id]}"))
-    return out
-
-
-def base_id(instance_id: str) -> str:
-    """The model id of an instance id (``star5#2`` → ``star5``)."""
-    return instance_id.split("#", 1)[0]
-
-
-def _rotated(model: ObjectModel, rot: Rotation) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices turned by ``rot`` and their bounding-box centre (place_object centres the box on xy)."""
-    pts = rot.apply(model.vertices)
-    return pts, (pts.min(0) + pts.max(0)) / 2
-
-
-def _place_apart(scene: GraspScene, models: list[ObjectModel], rng: np.random.Generator, res: float = 0.002):
-    """Place the models (largest first) at random poses whose footprints stay ``_APART_GAP`` apart.
-
-    Footprints are the convex hulls of the rotated meshes, rasterised at ``res``; the gap shrinks
-    towards 0 while a model does not fit, and a model that never fits is placed anyway.
-    """
-    cfg = scene.config
-    half = cfg.workspace / 2 - cfg.place_margin
-    cells = int(round(cfg.workspace / res))
-    occupied = np.zeros((cells, cells), np.uint8)
-    order = sorted(models, key=lambda m: -float(np.prod(m.extents[:2])))
-    tries = 200
-    for model in order:
-        obj = scene.add_object(model)
-        rest = Rotation.from_quat(np.roll(model.rest_quat, -1))
-        for k in range(tries):
-            yaw = float(rng.uniform(-math.pi, math.pi))
-            pts, centre = _rotated(model, Rotation.from_euler("z", yaw) * rest)
-            foot = pts[:, :2] - centre[:2]
-            room = np.maximum(half - (foot.max(0) - foot.min(0)) / 2, 0.0)
-            xy = rng.uniform(-room, room)
-            hull = cv2.convexHull(np.round((foot + xy + cfg.workspace / 2) / res).astype(np.int32))
-            shape = np.zeros_like(occupied)
-            cv2.fillConvexPoly(shape, hull, 1)
-            gap_px = int(round(_APART_GAP * (1 - k / tries) / res))
-            grown = cv2.dilate(shape, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * gap_px + 1,) * 2))
-            if not (grown & occupied).any():
-                break
-        occupied |= shape
-        scene.place_object(obj, rng, xy=tuple(xy), yaw=yaw, settle=False)
-    scene.settle()
-
-
-def _world_top(obj) -> float:
-    p = obj.entity.pose
-    return float((Rotation.from_quat(np.roll(p.q, -1)).apply(obj.model.vertices)[:, 2] + p.p[2]).max())
-
-
-def _drop_pile(scene: GraspScene, models: list[ObjectModel], rng: np.random.Generator):
-    """Drop the models one by one, in random 3-D orientations, into a box around the centre, then
-    take the box away: the paper's "shaken in a box and emptied in a pile" (and VGN's pile scenes).
-
-    Each falls from 1 cm above the current top of the pile and comes to rest before the next. The
-    box is collision-only (never rendered) and is gone before the first image.
-    """
-    import sapien
-
-    box = _pile_box(scene)
-    for model in models:
-        obj = scene.add_object(model)
-        q = rng.normal(size=4)
-        q /= np.linalg.norm(q)  # uniform on SO(3); (w, x, y, z)
-        pts, centre = _rotated(model, Rotation.from_quat(np.roll(q, -1)))
-        room = np.maximum(_PILE_BOX_HALF - 0.002 - (pts.max(0) - pts.min(0))[:2] / 2, 0.0)  # inside the walls
-        xy = rng.uniform(-room, room)
-        top = max([_world_top(o) for o in scene.objects if not o.body.kinematic] + [0.0])
-        pos = [xy[0] - centre[0], xy[1] - centre[1], top + 0.01 - pts[:, 2].min()]
-        obj.body.kinematic = False
-        obj.entity.set_pose(sapien.Pose(pos, q))
-        obj.body.set_linear_velocity([0, 0, 0])
-        obj.body.set_angular_velocity([0, 0, 0])
-        scene.touch()
-        scene.settle(max_s=0.6)
-    scene.sim.remove_entity(box)
-    scene.touch()
-    scene.settle(max_s=1.5)
-
-
-def _pile_box(scene: GraspScene, height: float = 0.3, wall: float = 0.01):
-    """Four static walls around a square of side 2·_PILE_BOX_HALF at the workspace centre."""
-    import sapien
-
-    builder = scene.sim.create_actor_builder()
-    h = _PILE_BOX_HALF + wall / 2
-    for x, y, sx, sy in ((h, 0, wall, 2 * h), (-h, 0, wall, 2 * h), (0, h, 2 * h, wall), (0, -h, 2 * h, wall)):
-        builder.add_box_collision(sapien.Pose([x, y, height / 2]), [sx / 2 + wall / 2, sy / 2 + wall / 2, height / 2],
-                                  material=scene.object_material)
-    return builder.build_static("pile_box")
 
 
 def _nearest_object(obs: PolicyObservation, u: int, v: int) -> str:

@@ -25,10 +25,11 @@ from mgdata.mcap_io import McapReader, McapWriter  # noqa: E402
 from mgmodel.nets import build_model  # noqa: E402
 from mgrobot.evaluate import (EvalResult, Rate, _wilson_closed_form, evaluate, format_table,  # noqa: E402
                               register_evaluate, wilson_interval, write_results)
+from mgrobot.layouts import place_apart  # noqa: E402
 from mgrobot.objects import make_box, object_set  # noqa: E402
 from mgrobot.policies import (AntipodalPolicy, GraspPlan, NetworkPolicy, Policy, PolicyObservation,  # noqa: E402
                               RandomPolicy, make_policy)
-from mgrobot.scenarios import (Attempt, Round, ScenarioConfig, _place_apart, _Workspace,  # noqa: E402
+from mgrobot.scenarios import (Attempt, Round, ScenarioConfig, _Workspace,  # noqa: E402
                                counted_failures)
 
 KIT = Path(__file__).resolve().parents[2] / "shared" / "objects" / "kit"
@@ -159,6 +160,31 @@ def test_antipodal_closes_across_the_narrow_side(two_object_view):
         assert plan.extras["width_m"] < 0.085
 
 
+def test_network_policy_does_not_retry_a_failure_in_an_unchanged_scene(two_object_view, small_net):
+    _, obs = two_object_view
+    policy = NetworkPolicy(small_net, "network", 1)
+    first = policy.plan(obs)
+    assert "avoided_failures" not in first.extras
+    policy.feedback(obs, first, success=True)  # a success is not remembered
+    assert (policy.plan(obs).u, policy.plan(obs).v) == (first.u, first.v)
+    policy.feedback(obs, first, success=False)
+    second = policy.plan(obs)
+    assert second.extras["avoided_failures"] == 1
+    near = math.hypot(second.u - first.u, second.v - first.v) <= NetworkPolicy.retry_radius
+    assert not (near and (second.angle_index - first.angle_index) % 8 in (0, 1, 7))  # nor the same line turned by π
+    changed = obs.rgb.copy()
+    changed[max(first.v - 6, 0):first.v + 7, max(first.u - 6, 0):first.u + 7] = 255  # the scene moved there
+    moved = PolicyObservation(changed, obs.depth, obs.masks, obs.mask, obs.camera, obs.metres_per_pixel,
+                              obs.pixel_to_world)
+    assert "avoided_failures" not in policy.plan(moved).extras
+    policy.feedback(obs, first, success=False)
+    policy.reset(1)  # a new scene forgets
+    assert (policy.plan(obs).u, policy.plan(obs).v) == (first.u, first.v)
+    off = NetworkPolicy(small_net, "network", 1, retry_memory=False)
+    off.feedback(obs, first, success=False)
+    assert (off.plan(obs).u, off.plan(obs).v, off.plan(obs).angle_index) == (first.u, first.v, first.angle_index)
+
+
 def test_network_policies_refuse_the_wrong_architecture(small_net):
     with pytest.raises(Exception, match="arch"):
         NetworkPolicy(small_net, "mag")
@@ -224,7 +250,7 @@ def test_round_budgets_count_all_failures_or_failures_in_a_row():
 
 def test_isolated_objects_are_placed_apart(blocks):
     ws = _Workspace(FAST, "grey")
-    _place_apart(ws.scene, blocks[:6], np.random.default_rng(5))
+    place_apart(ws.scene, blocks[:6], np.random.default_rng(5))
     obs = PolicyObservation.from_scene(ws.scene)
     assert len(obs.masks) == 6 and all(m.sum() > 5 for m in obs.masks.values())
     import cv2

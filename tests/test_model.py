@@ -391,6 +391,24 @@ def test_predict_runs_in_eval_mode_restores_the_mode_and_can_skip_maps():
     assert q.maps is None and (q.u, q.v, q.angle_index) == (ref.u, ref.v, ref.angle_index)
 
 
+def test_predict_skips_excluded_grasps_and_reports_their_true_score():
+    torch.manual_seed(0)
+    m = build_model("metagrasp", "small")
+    img = (np.random.default_rng(2).random((32, 32, 3)) * 255).astype(np.uint8)
+    ref = predict(m, img)
+    exclude = np.zeros((16, 32, 32), bool)
+    exclude[ref.angle_index, ref.v, ref.u] = True
+    p = predict(m, img, exclude=exclude)
+    assert (p.u, p.v, p.angle_index) != (ref.u, ref.v, ref.angle_index)
+    g = ref.maps[:, 0].copy()
+    g[ref.angle_index, ref.v, ref.u] = -1
+    assert p.score == pytest.approx(float(g.max()), abs=1e-6) and p.score <= ref.score
+    everything = predict(m, img, exclude=np.ones((16, 32, 32), bool))  # nothing left: the plain best
+    assert (everything.u, everything.v, everything.angle_index) == (ref.u, ref.v, ref.angle_index)
+    with pytest.raises(ValueError, match="exclude"):
+        predict(m, img, exclude=np.zeros((16, 8, 8), bool))
+
+
 # ---------------------------------------------------------------- pictures
 
 def test_draw_affordance_uses_the_paper_colours_and_draws_the_grasp():
