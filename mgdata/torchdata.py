@@ -71,6 +71,7 @@ from .labels import LabelConfig, LabeledSample, label_map
 from .records import TrainingSample
 
 AUGMENT_MODES = (False, "random", "all")
+SPLITS = ("scene", "target")  # what a held-out object split looks at (split_by_object)
 #: Default window, in blocks: episode blocks are worth 22 items each under "all"; augmented ones are not.
 BUFFER_BLOCKS = {"episodes": 4, AUGMENTED_KIND: 16}
 _META = ("index", "episode_id", "flip", "degrees", "angle", "label")
@@ -95,14 +96,14 @@ class _GraspDataset:
     block order and window shuffle. ``buffer_blocks``: blocks per window (memory vs. mixing).
     ``batch_size``/``drop_last``/``balanced``: yield whole batches. ``image_dtype``/``targets``:
     the output layout. ``objects``: keep only samples whose objects are all in this set (one side
-    of :func:`split_by_object`).
+    of :func:`split_by_object`; ``split`` says which objects of a scene count).
     """
 
     def __init__(self, paths, *, augment=False, variants: Sequence = VARIANTS,
                  label_config: LabelConfig = LabelConfig(), shuffle: bool = True, seed: int = 0,
                  buffer_blocks: int | None = None, batch_size: int | None = None, balanced: bool = False,
                  drop_last: bool = False, image_dtype: str = "float32", targets: str = "full",
-                 objects: Iterable[str] | None = None):
+                 objects: Iterable[str] | None = None, split: str = "scene"):
         self.paths = [os.fspath(p) for p in ([paths] if isinstance(paths, (str, os.PathLike)) else paths)]
         if not self.paths:
             raise DataError("GraspDataset: no shard paths given")
@@ -138,7 +139,7 @@ class _GraspDataset:
         else:
             self._read_augmented_index()
         if objects is not None:
-            self._keep &= object_mask(self._objects, objects)
+            self._keep &= object_mask(self._objects, objects, split)
         self._units = self._make_units()
 
     # ---- the index, read once in the constructing process, without images ----
@@ -479,14 +480,26 @@ def _object_ids_of(dataset) -> list[tuple[str, ...]]:
     return [tuple(ids) for ids in items]
 
 
-def split_by_object(dataset, val_fraction: float, seed: int = 0) -> tuple[frozenset[str], frozenset[str]]:
+def split_keys(object_ids: Sequence[tuple[str, ...]], split: str = "scene") -> list[tuple[str, ...]]:
+    """The ids a split looks at per sample: the whole scene's, or (``"target"``) only the grasped
+    object's, which every episode lists first."""
+    if split not in SPLITS:
+        raise DataError(f"split: {split!r} is not one of {', '.join(SPLITS)}")
+    return [tuple(ids) for ids in object_ids] if split == "scene" else [tuple(ids[:1]) for ids in object_ids]
+
+
+def split_by_object(dataset, val_fraction: float, seed: int = 0,
+                    split: str = "scene") -> tuple[frozenset[str], frozenset[str]]:
     """(train object ids, validation object ids): a seeded split of the objects, not of the samples.
 
     ``dataset`` is anything with ``object_ids()`` (GraspDataset, AugmentedView, Dataset, shards),
-    shard paths, or per-sample id tuples. Objects that share a scene go to the same side, so no
-    object is ever on both. About ``val_fraction`` of the objects go to validation (at least one
-    and not all, when 0 < val_fraction < 1 and the scenes allow); the result depends only on the
-    set of objects and the seed, not on the order of the samples.
+    shard paths, or per-sample id tuples. ``split="scene"``: objects that share a scene go to the
+    same side, so no object is ever on both. Piles of many objects chain nearly every object into
+    one scene group; ``split="target"`` splits by the grasped object alone — a held-out object is
+    then never grasped in training but may lie beside a grasped one. About ``val_fraction`` of the
+    objects go to validation (at least one and not all, when 0 < val_fraction < 1 and the scenes
+    allow); the result depends only on the set of objects and the seed, not on the order of the
+    samples.
     """
     if not (isinstance(val_fraction, (int, float)) and 0 <= val_fraction <= 1):
         raise DataError(f"split_by_object: val_fraction {val_fraction!r} must be in [0, 1]")
@@ -498,7 +511,7 @@ def split_by_object(dataset, val_fraction: float, seed: int = 0) -> tuple[frozen
             x = parent[x]
         return x
 
-    for ids in _object_ids_of(dataset):
+    for ids in split_keys(_object_ids_of(dataset), split):
         for x in ids:
             parent.setdefault(x, x)
         for x in ids[1:]:
@@ -520,7 +533,8 @@ def split_by_object(dataset, val_fraction: float, seed: int = 0) -> tuple[frozen
     return frozenset(parent.keys() - val), frozenset(val)
 
 
-def object_mask(object_ids: Sequence[tuple[str, ...]], allowed: Iterable[str]) -> np.ndarray:
-    """Per sample: True when every object of its scene is in ``allowed`` (e.g. one side of a split)."""
+def object_mask(object_ids: Sequence[tuple[str, ...]], allowed: Iterable[str], split: str = "scene") -> np.ndarray:
+    """Per sample: True when every object of its scene (``split="target"``: the grasped object) is
+    in ``allowed`` (e.g. one side of a split)."""
     allowed = frozenset(allowed)
-    return np.array([bool(ids) and all(x in allowed for x in ids) for ids in object_ids], bool)
+    return np.array([bool(ids) and all(x in allowed for x in ids) for ids in split_keys(object_ids, split)], bool)

@@ -43,6 +43,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="no probability clip in the loss (official: [0.001, 0.999], which gives a pixel past it no "
                         "gradient: a segment pixel the background has swamped never recovers)")
     p.add_argument("--val-fraction", type=float, help="share of samples whose objects are held out (default 0.15)")
+    p.add_argument("--split", choices=("scene", "target"),
+                   help="held-out objects: scene (default) keeps every object of a scene on one side; target holds "
+                        "out grasped objects only, for pile data whose scenes chain all objects together")
     p.add_argument("--seed", type=_nonneg, help="initialisation, split and batch order (default 0)")
     p.add_argument("--image-size", type=_positive, help="pad the images (table grey, background) to this square, as the "
                    "official release pads 200² to 288² (default: the shards' size; smaller is refused)")

@@ -11,7 +11,7 @@
 - ``info``: what a checkpoint records about its data.
 
 The split is :func:`mgdata.torchdata.split_by_object`: no validation sample shares an object with
-a training sample. Validation reads episode shards: the given ones, or for augmented shards the
+a training sample (``split="target"``: no grasped object; for piles, whose scenes chain all objects together). Validation reads episode shards: the given ones, or for augmented shards the
 source shards their attributes name, so both kinds of input are validated on the same,
 unaugmented, samples (where the sources are gone: all variants of the held-out objects, warned).
 
@@ -101,7 +101,7 @@ def pad_sample(s, size: int, pad: tuple[int, int]):
 
 
 def open_training_data(paths, val_fraction: float = 0.15, seed: int = 0, augment=False, batch: int = 8,
-                       balanced: bool = False, image_size: int | None = None) -> TrainingData:
+                       balanced: bool = False, image_size: int | None = None, split: str = "scene") -> TrainingData:
     """The train/val datasets of ``paths`` (episode or augmented shards, one kind), split by object.
 
     Validation reads episode shards: ``paths`` themselves, or the source shards an augmented
@@ -124,10 +124,12 @@ def open_training_data(paths, val_fraction: float = 0.15, seed: int = 0, augment
         raise DataError("data: augmented shards are augmented already; leave out --augment")
     shards = [open_shard(p) for p in paths]
     objects = [ids for s in shards for ids in s.object_ids()]
-    train_objects, val_objects = split_by_object(objects, val_fraction, seed)
+    train_objects, val_objects = split_by_object(objects, val_fraction, seed, split)
     if not train_objects or not val_objects:
-        raise DataError(f"data: a held-out object split needs at least two objects (or scenes); the shards have "
-                        f"{len(train_objects) + len(val_objects)}")
+        n = len(train_objects) + len(val_objects)
+        hint = (f"their {n} objects share scenes so that all form one group: hold out grasped objects with "
+                "--split target" if n > 1 and split == "scene" else f"the shards have {n}")
+        raise DataError(f"data: a held-out object split needs at least two objects (or scenes); {hint}")
     episode_paths = paths if kind == "episodes" else _sources(shards)
     if episode_paths is None:
         warnings.warn("data: the augmented shards' source episode shards are not reachable; validating on all "
@@ -135,15 +137,16 @@ def open_training_data(paths, val_fraction: float = 0.15, seed: int = 0, augment
         raw = shards
         identity = np.concatenate([~s.column("flip") & (s.column("degrees") == 0) for s in shards])
         raw_labels = np.concatenate([s.labels() for s in shards])
-        raw_index = np.flatnonzero(identity & object_mask(objects, val_objects) & (raw_labels == 1))
+        raw_index = np.flatnonzero(identity & object_mask(objects, val_objects, split) & (raw_labels == 1))
         val_paths = paths
     else:
         raw = AugmentedView(episode_paths, variants=[(False, 0)])
-        raw_index = np.flatnonzero(object_mask(raw.object_ids(), val_objects) & (raw.labels() == 1))
+        raw_index = np.flatnonzero(object_mask(raw.object_ids(), val_objects, split) & (raw.labels() == 1))
         val_paths = episode_paths
     train = GraspDataset(paths, augment=augment, seed=seed, batch_size=batch, balanced=balanced, drop_last=True,
-                         image_dtype="uint8", objects=train_objects)
-    val = GraspDataset(val_paths, shuffle=False, batch_size=batch, image_dtype="uint8", objects=val_objects)
+                         image_dtype="uint8", objects=train_objects, split=split)
+    val = GraspDataset(val_paths, shuffle=False, batch_size=batch, image_dtype="uint8", objects=val_objects,
+                       split=split)
     h, w = train.height, train.width
     size = image_size or max(h, w)
     if size < max(h, w):
@@ -155,7 +158,7 @@ def open_training_data(paths, val_fraction: float = 0.15, seed: int = 0, augment
     versions = sorted({s.attrs["schema_version"] for s in shards})
     info = {"shards": paths, "kind": kind, "schema": shards[0].attrs["schema"],
             "schema_version": versions[0] if len(versions) == 1 else versions, "image_size": [h, w],
-            "input_size": size, "augment": augment or "none", "validation_shards": val_paths,
+            "input_size": size, "augment": augment or "none", "validation_shards": val_paths, "split": split,
             "train_objects": sorted(train_objects), "val_objects": sorted(val_objects),
             "train_items": int(train.num_samples), "val_items": int(val.num_samples),
             "val_positives_checked_by_rotation": int(len(raw_index))}

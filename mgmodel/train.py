@@ -72,11 +72,11 @@ DEVICES = ("auto", "cpu", "cuda")
 #: What decides a run's results; on ``resume`` these come from the checkpoint, and a different
 #: explicit value is refused.
 RUN_FIELDS = ("data", "arch", "preset", "input_noise", "batch", "balanced", "augment", "lr", "momentum", "decay",
-              "decay_steps", "reduction", "clip", "val_fraction", "seed", "image_size")
+              "decay_steps", "reduction", "clip", "val_fraction", "split", "seed", "image_size")
 #: How this session runs and reports; on ``resume`` left-out ones come from the checkpoint, given ones win.
 SESSION_FIELDS = ("threads", "workers", "device", "amp", "eval_every", "save_every", "predict_episodes", "radius")
 _DEFAULTS = dict(arch="metagrasp", preset="small", input_noise=0.0, batch=8, balanced=False, augment="none", lr=1e-3,
-                 momentum=0.0, decay=0.77, decay_steps=200_000, reduction="official", clip=True, val_fraction=0.15, seed=0,
+                 momentum=0.0, decay=0.77, decay_steps=200_000, reduction="official", clip=True, val_fraction=0.15, split="scene", seed=0,
                  workers=0, device="auto", amp="auto", eval_every=0, save_every=500, predict_episodes=16, radius=3)
 
 
@@ -103,6 +103,7 @@ class TrainConfig:
     reduction: str | None = None
     clip: bool | None = None  # the official probability clip [0.001, 0.999]; its gradient is 0 outside
     val_fraction: float | None = None
+    split: str | None = None  # "scene" or "target": what the held-out object split looks at (split_by_object)
     seed: int | None = None
     image_size: int | None = None
     threads: int | None = None
@@ -126,7 +127,7 @@ class TrainConfig:
             if name == "data" and mine is not None:
                 mine = tuple(os.fspath(p) for p in mine)
             if previous is not None:
-                theirs = prev.get(name)
+                theirs = prev.get(name, _DEFAULTS.get(name))  # a field newer than the checkpoint: its default
                 theirs = tuple(theirs) if name == "data" and theirs is not None else theirs
                 if mine is not None and mine != theirs:
                     flag = "--" + name.replace("_", "-")
@@ -162,6 +163,7 @@ class TrainConfig:
             (self.decay_steps >= 1, f"decay_steps: {self.decay_steps} must be at least 1"),
             (self.reduction in REDUCTIONS, f"reduction: {self.reduction!r} is not one of {', '.join(REDUCTIONS)}"),
             (0 < self.val_fraction < 1, f"val_fraction: {self.val_fraction} must be in (0, 1)"),
+            (self.split in ("scene", "target"), f"split: {self.split!r} is not scene or target"),
             (self.seed >= 0, f"seed: {self.seed} must be non-negative"),
             (self.image_size is None or 16 <= self.image_size <= 2048, f"image_size: {self.image_size} is outside 16..2048"),
             (self.threads is None or self.threads >= 1, f"threads: {self.threads} must be at least 1"),
@@ -620,7 +622,8 @@ def train(cfg: TrainConfig, data: TrainingData | None = None) -> dict:
     try:
         data = data or open_training_data(cfg.data, val_fraction=cfg.val_fraction, seed=cfg.seed,
                                           augment=False if cfg.augment == "none" else cfg.augment,
-                                          batch=cfg.batch, balanced=cfg.balanced, image_size=cfg.image_size)
+                                          batch=cfg.batch, balanced=cfg.balanced, image_size=cfg.image_size,
+                                          split=cfg.split)
         if checkpoint is not None:
             _check_same_data(checkpoint["data"], data.info)
         trainer = Trainer(cfg, data, env, checkpoint)

@@ -9,7 +9,7 @@ from mgdata.cliargs import at_least, one_line_errors
 
 #: Flags that shape the dataset; with --resume they default to what the folder was collected with.
 _CONFIG_FLAGS = ("objects", "samples", "workers", "collector", "seed", "confirm", "image_size", "profile",
-                 "continuous_angle", "block")
+                 "continuous_angle", "block", "pile")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -37,6 +37,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="draw the grasp angle uniformly instead of from the 16 bins")
     p.add_argument("--block", type=at_least(1), metavar="N",
                    help="samples per Zarr shard file and commit (default 64)")
+    p.add_argument("--pile", type=at_least(0), metavar="N",
+                   help="drop a fresh pile of 2..N objects for every trial and grasp a random pixel of any of "
+                        "them (clutter data; default 0: one object per trial, as in the paper)")
     p.add_argument("--resume", action="store_true",
                    help="continue the collection in DIR (recovering episodes a killed run logged), "
                         "with the settings it was started with")
@@ -66,6 +69,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("run", metavar="RUN", help="MCAP file or folder with *.mcap")
     p.add_argument("--save", metavar="OUT.rrd", help="write a recording file instead of opening the viewer")
     p.add_argument("--trials", type=at_least(1), default=20, metavar="N", help="replay the first N trials (default 20)")
+    p.add_argument("--frames", metavar="DIR",
+                   help="render each trial's replay to DIR/<shard>_trial_<id>.png (policy view, affordance map, "
+                        "frames over time) instead of opening the viewer; with --save, both")
     p.set_defaults(func=_replay)
     one_line_errors(p)
 
@@ -127,6 +133,12 @@ def _replay(args) -> int:
         if maps_path(f).is_file():
             with np.load(maps_path(f)) as z:
                 maps.update({k: z[k].astype(np.float32) for k in z.files})
-    n = replay(episodes, save=args.save, maps=maps)
-    print(f"replayed {n} trials" + (f" to {args.save}" if args.save else " in the Rerun viewer"))
+    if args.frames:
+        from .replay_frames import write_frames
+
+        written = write_frames(episodes, args.frames, maps)
+        print(f"rendered {len(written)} trials to {args.frames}/")
+    if args.save or not args.frames:
+        n = replay(episodes, save=args.save, maps=maps)
+        print(f"replayed {n} trials" + (f" to {args.save}" if args.save else " in the Rerun viewer"))
     return 0

@@ -9,7 +9,9 @@ each trial's randomness (object, placement, pixel, angle) comes from ``(seed, ep
 attempt)`` alone, with the object placed afresh for every trial. The same configuration gives the
 same dataset bit for bit; after an interruption (a worker whose scene saw other trials before) the
 same trials and images — measured: 200 ids run in another order kept every image and grasp, and one
-trajectory differed by PhysX float noise (micrometres at the fingers).
+trajectory differed by PhysX float noise (micrometres at the fingers). Pile trials (``pile``) are
+the same bit for bit in an uninterrupted run, but after an interruption a pile comes to rest
+differently: its many contacts amplify that noise (the objects drawn for it stay the same).
 
 Durability: an episode goes to the MCAP log first (flushed at once), then to the Zarr writer (which
 commits whole blocks). A killed worker loses only the episode in flight; ``resume`` appends to the
@@ -44,6 +46,7 @@ from mgdata.zarr_io import DEFAULT_BLOCK
 COLLECT_FILE = "collect.json"
 COLLECTORS = ("cgs", "random")
 PROFILES = ("default", "fast")
+MAX_PILE = 20
 MAX_ATTEMPTS = 1000  # per episode id; only a pathological setup drops this many unconfirmed grasps in a row
 _PART = re.compile(r"^shard-(\d{3})\.part-(\d{3})\.mcap$")
 
@@ -64,6 +67,7 @@ class CollectConfig:
     profile: str = "default"  # "fast": fewer solver iterations and quicker motions (sapien-notes)
     continuous_angle: bool = False
     block: int = DEFAULT_BLOCK
+    pile: int = 0  # 0: one object per trial (the paper); N ≥ 2: a fresh pile of 2..N objects per trial
     out: str = ""
 
     def __post_init__(self):
@@ -77,6 +81,7 @@ class CollectConfig:
             (16 <= self.image_size <= 1024, f"image_size: {self.image_size} is outside 16..1024"),
             (self.profile in PROFILES, f"profile: {self.profile!r} is not one of {', '.join(PROFILES)}"),
             (self.block >= 1, f"block: {self.block} must be at least 1"),
+            (self.pile == 0 or 2 <= self.pile <= MAX_PILE, f"pile: {self.pile} must be 0 (one object) or 2..{MAX_PILE}"),
         ]
         for ok, message in checks:
             if not ok:
@@ -156,16 +161,24 @@ class Collector:
                 "steps": now.steps - base.steps, "renders": now.renders - base.renders}
 
     def trial(self, episode_id: int, attempt: int = 0):
-        """Attempt ``attempt`` at episode ``episode_id``: pick an object, drop it afresh, run one trial."""
+        """Attempt ``attempt`` at episode ``episode_id``: pick an object (or a pile), drop it afresh, run one trial."""
         import numpy as np
 
         from .trial import run_trial
 
         c = self.config
         rng = np.random.default_rng([c.seed, episode_id, attempt])
-        model = self.models[int(rng.integers(len(self.models)))]
-        obj = self.scene.set_object(model)
-        self.scene.place_object(obj, rng)
+        if c.pile:
+            from .layouts import clear, drop_pile, instances, remove_lost
+
+            clear(self.scene)
+            drop_pile(self.scene, instances(self.models, int(rng.integers(2, c.pile + 1)), rng), rng)
+            remove_lost(self.scene)
+            obj = None
+        else:
+            model = self.models[int(rng.integers(len(self.models)))]
+            obj = self.scene.set_object(model)
+            self.scene.place_object(obj, rng)
         return run_trial(self.scene, self.gripper, obj, rng, c.collector, c.confirm, episode_id=episode_id,
                          shard=self.shard, seed=c.seed, continuous_angle=c.continuous_angle, replace=False)
 

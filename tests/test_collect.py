@@ -191,6 +191,7 @@ def test_existing_folder_needs_resume(runs):
     (["--profile", "turbo"], "--profile"),
     (["--image-size", "8"], "--image-size"),
     (["--objects", "no-such-set"], "no-such-set"),
+    (["--pile", "1"], "--pile"),
     ([], "--out"),
 ])
 def test_bad_flags_are_one_line_errors(tmp_path, capsys, args, says):
@@ -224,3 +225,28 @@ def test_workers_split_the_ids_into_contiguous_ranges():
     cfg = CollectConfig(samples=10, workers=3)
     assert [cfg.worker_ids(w) for w in range(3)] == [range(0, 4), range(4, 7), range(7, 10)]
     assert CollectConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_pile_episodes_are_valid_deterministic_clutter(tmp_path):
+    """--pile: every trial drops a fresh pile; the grasp is on one of its objects, listed first and
+    tracked; masks cover the whole pile; the same configuration gives the same episodes."""
+    shards = []
+    for name in ("a", "b"):
+        cfg = CollectConfig(samples=12, image_size=SIZE, block=4, seed=SEED, pile=5, out=str(tmp_path / name))
+        assert collect(cfg, show_progress=False).total("episodes") == 12
+        shards.append(ZarrShard(tmp_path / name / "shard-000.zarr"))
+    episodes = list(shards[0].iter_episodes())
+    assert [e.episode_id for e in episodes] == list(range(12))
+    assert max(len(e.objects) for e in episodes) >= 3 and min(len(e.objects) for e in episodes) >= 1
+    for e in episodes:
+        g = e.grasp
+        assert e.pre_mask[g.v, g.u]
+        assert len({o.id for o in e.objects}) == len(e.objects)
+        start = e.trajectory.object_pose[0]
+        assert np.allclose(start[:3], e.objects[0].pose[:3], atol=1e-4)  # the aimed-at object is tracked
+    import cv2
+
+    pieces = [cv2.connectedComponents(e.pre_mask.astype(np.uint8))[0] - 1 for e in episodes]
+    assert max(pieces) >= 2  # the mask is the pile's, not only the aimed-at object's
+    for a, b in zip(episodes, shards[1].iter_episodes()):
+        assert np.array_equal(a.pre_rgb, b.pre_rgb) and (a.grasp.u, a.grasp.v, a.label) == (b.grasp.u, b.grasp.v, b.label)

@@ -211,6 +211,30 @@ def test_split_by_object_never_shares_an_object(scenes, fraction, seed):
         assert train and val
 
 
+@FAST
+@given(scenes=st.lists(st.lists(st.sampled_from("abcdefghij"), min_size=1, max_size=6, unique=True), min_size=2,
+                       max_size=40), fraction=st.floats(0.05, 0.95), seed=st.integers(0, 1000))
+def test_a_target_split_never_shares_a_grasped_object(scenes, fraction, seed):
+    scenes = [tuple(s) for s in scenes]
+    train, val = split_by_object(scenes, fraction, seed, split="target")
+    targets = {s[0] for s in scenes}
+    assert not train & val and train | val == targets  # only grasped objects are split
+    if len(targets) > 1:
+        assert train and val
+    in_train, in_val = object_mask(scenes, train, "target"), object_mask(scenes, val, "target")
+    assert not (in_train & in_val).any() and (in_train | in_val).all()
+    assert all((s[0] in val) == v for s, v in zip(scenes, in_val))
+
+
+def test_piles_chain_a_scene_split_into_one_group_and_an_unknown_split_is_refused():
+    piles = [("a", "b"), ("c", "b"), ("d", "c"), ("e", "a")]
+    assert split_by_object(piles, 0.3, 0) in ((frozenset("abcde"), frozenset()), (frozenset(), frozenset("abcde")))
+    train, val = split_by_object(piles, 0.3, 0, split="target")
+    assert len(val) == 1 and train | val == set("acde")
+    with pytest.raises(DataError, match="split"):
+        split_by_object(piles, 0.3, 0, split="pile")
+
+
 def test_the_object_filter_splits_the_loader(data):
     train, val = split_by_object(data["paths"], 0.3, seed=0)
     assert train and val

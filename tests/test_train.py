@@ -121,6 +121,29 @@ def test_train_and_val_objects_are_disjoint_and_cover_the_data(shards):
     assert data.info["val_items"] == sum(o in val_obj for o in objects.values())
 
 
+def test_pile_scenes_need_the_target_split_and_train_with_it(tmp_path, capsys):
+    """Scenes whose neighbours chain every object together leave no object to hold out by scene;
+    --split target holds out grasped objects, and validation sees exactly those."""
+    import dataclasses
+
+    path = tmp_path / "piles.zarr"
+    with ZarrWriter(path, image_size=(SIZE, SIZE), block=8) as w:
+        for i in range(28):
+            ep = synthetic_episode(i, seed=3, size=SIZE, traj_len=2)
+            neighbour = dataclasses.replace(ep.objects[0], id=f"box-{(i + 1) % 7}")
+            w.append(dataclasses.replace(ep, objects=[ep.objects[0], neighbour]))
+    capsys.readouterr()
+    assert main(["train", "--data", str(path), "--out", str(tmp_path / "a"), "--steps", "1", *FAST]) == 2
+    assert "--split target" in _one_line(capsys)
+    out = tmp_path / "b"
+    assert main(["train", "--data", str(path), "--out", str(out), "--steps", "2", "--split", "target", *FAST]) == 0
+    info = torch.load(out / "last.pt", weights_only=True)["data"]
+    assert info["split"] == "target" and info["val_objects"] and not set(info["val_objects"]) & set(info["train_objects"])
+    shard = ZarrShard(path)
+    targets = [ids[0] for ids in shard.object_ids()]
+    assert info["val_items"] == sum(t in info["val_objects"] for t in targets)
+
+
 def test_materialized_augmented_shards_train_and_validate_on_their_unaugmented_sources(shards, tmp_path):
     import shutil
     import warnings
