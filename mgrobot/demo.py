@@ -3,8 +3,9 @@
 collect (CGS, embedded train set) → inspect (contact sheet) → train (small preset, on-the-fly
 22× augmentation, held-out objects) → predict (affordance maps of one held-out image) →
 evaluate on household (network vs random vs antipodal, trials recorded) → Rerun recordings of
-the dataset and of the evaluation trials. Every step is resumable: running the demo again
-continues where a killed run stopped and redoes only the evaluation.
+the dataset and of the evaluation trials, and the first trials' replays rendered to PNG. Every
+step is resumable: running the demo again continues where a killed run stopped and redoes only
+the evaluation.
 """
 
 from __future__ import annotations
@@ -80,19 +81,21 @@ def run_demo(args) -> int:
            "--seed", str(args.seed), "--out", str(ev), "--record", str(trials)])
     _step("6/6 Rerun recordings: the dataset and the evaluation trials",
           ["view", *shards, "--limit", "200", "--save", str(out / "dataset.rrd")])
-    _step("   replay", ["replay", str(trials), "--trials", "30", "--save", str(out / "trials.rrd")])
+    _step("   replay", ["replay", str(trials), "--trials", "30", "--save", str(out / "trials.rrd"),
+                        "--frames", str(out / "frames")])
     minutes = (time.perf_counter() - started) / 60
     table = json.loads((ev / "results.json").read_text())["table"]
     report = out / "REPORT.md"
     report.write_text(f"# MetaGrasp demo\n\n```\n{table}\n```\n\n" + "\n".join(f"- `{p.relative_to(out)}`" for p in sorted(
         [out / "contact_sheet.png", out / "affordance.png", run / "curves.png", ev / "success_rate.png",
-         ev / "results.json", out / "dataset.rrd", out / "trials.rrd", data, run]) if p.exists()) + "\n")
+         ev / "results.json", out / "dataset.rrd", out / "trials.rrd", out / "frames", data, run]) if p.exists()) + "\n")
     print(f"\n{table}\n\ndemo finished in {minutes:.1f} min; everything is in {out}/:")
     for name, what in (("REPORT.md", "the table and this list"), ("contact_sheet.png", "64 collected samples"),
                        ("run/curves.png", "training loss and held-out metrics"),
                        ("affordance.png", "affordance maps of a held-out image"),
                        ("eval/success_rate.png", "success rates with 95 % intervals"),
-                       ("dataset.rrd", "rerun dataset.rrd"), ("trials.rrd", "rerun trials.rrd (3D replay)")):
+                       ("dataset.rrd", "rerun dataset.rrd"), ("trials.rrd", "rerun trials.rrd (3D replay)"),
+                       ("frames", "the first trials' replays rendered to PNG")):
         if (out / name).exists():
             print(f"  {str(out / name):<40} {what}")
     return 0

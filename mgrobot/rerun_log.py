@@ -141,8 +141,12 @@ def log_trial_3d(rec: rr.RecordingStream, ep: Episode, meshes: dict[str, tuple[n
             rec.log(f"{prefix}/affordance/angle_{k:02d}", rr.Image(img))
 
 
-def object_meshes(episodes: Iterable[Episode]) -> dict[str, tuple[np.ndarray, np.ndarray, tuple]]:
-    """Meshes of the embedded sets named by the episodes, checked against their content hashes."""
+def object_models(episodes: Iterable[Episode]) -> dict:
+    """Instance id → :class:`mgrobot.objects.ObjectModel` of the embedded sets the episodes name,
+    checked against their content hashes (a pile's repeated model ``<id>#k`` gets its own entry)."""
+    import dataclasses
+
+    from .layouts import base_id
     from .objects import object_set
 
     wanted = {(o.set, o.id): o.mesh_hash for ep in episodes for o in ep.objects}
@@ -153,10 +157,15 @@ def object_meshes(episodes: Iterable[Episode]) -> dict[str, tuple[np.ndarray, np
         except (DataError, KeyError, ValueError):
             continue  # a mesh folder or synthetic set: drawn as axes
         for (s, oid), digest in wanted.items():
-            m = models.get(oid) if s == set_name else None
+            m = models.get(base_id(oid)) if s == set_name else None
             if m is not None and m.mesh_hash == digest:
-                out[oid] = (m.vertices, m.faces, m.color)
+                out[oid] = m if m.id == oid else dataclasses.replace(m, id=oid)
     return out
+
+
+def object_meshes(episodes: Iterable[Episode]) -> dict[str, tuple[np.ndarray, np.ndarray, tuple]]:
+    """Meshes (vertices, faces, rgba) of :func:`object_models`, for the 3D replay."""
+    return {oid: (m.vertices, m.faces, m.color) for oid, m in object_models(episodes).items()}
 
 
 def trial_key(ep: Episode) -> str:

@@ -64,6 +64,22 @@ def test_replay_of_a_real_trial(tmp_path):
     assert rows[f"{maps_at}/angle_00"] == 1 and rows[f"{maps_at}/angle_15"] == 1
     assert not any(k.startswith(f"/eval-test/trial_{eps[1].episode_id}/affordance") for k in rows)
 
+    from mgrobot.replay_frames import TILE, TrialRenderer, write_frames
+    from mgrobot.rerun_log import object_models
+
+    paths = write_frames(eps, tmp_path / "frames", maps, n_frames=7)
+    assert [p.name for p in paths] == [f"eval-test_trial_{e.episode_id}.png" for e in eps]
+    import cv2
+
+    with_maps, without = cv2.imread(str(paths[0])), cv2.imread(str(paths[1]))
+    assert with_maps.shape == (3 * (TILE + 4), 3 * (TILE + 4), 3) == without.shape  # 1 (+1 map) + 7 tiles, 3 a row
+    assert without[-TILE:, -TILE:].min() == 255  # no map: the ninth tile stays blank
+    renderer, models = TrialRenderer(), object_models(eps)
+    n = len(eps[0].trajectory.t_ns)
+    start, grasping, end = renderer.frames(eps[0], models, [0, n // 2, n - 1])
+    assert (np.abs(start.astype(int) - grasping).max(-1) > 30).sum() > 100  # the gripper came down
+    assert np.array_equal(renderer.frames(eps[0], models, [n // 2])[0], grasping)  # a pure function of the recording
+
 
 @pytest.mark.sim
 def test_evaluate_record_then_replay_cli(tmp_path):
@@ -85,3 +101,6 @@ def test_evaluate_record_then_replay_cli(tmp_path):
     assert len(trial0) == 1 and rows[trial0[0]] > 5
     moving = [k for k in rows if "/trial_0/objects/" in k and not k.endswith("/mesh")]
     assert any(rows[k] > 1 for k in moving), "the aimed-at object's pose is replayed over time"
+    run("replay", trials, "--frames", tmp_path / "frames", "--trials", "2")
+    assert len(list((tmp_path / "frames").glob("eval-random-singular-blocks_trial_*.png"))) == 2
+    assert not list((tmp_path / "frames").glob("*.tmp.png"))

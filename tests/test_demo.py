@@ -1,0 +1,36 @@
+"""`metagrasp demo` end to end at a tiny size: every step runs through the real verbs."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import pytest
+from rerun.chunk import RrdReader
+
+pytestmark = pytest.mark.sim
+pytest.importorskip("sapien")
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_tiny_demo_writes_the_whole_report(tmp_path):
+    out = tmp_path / "demo"
+    proc = subprocess.run([sys.executable, "-m", "metagrasp.cli", "demo", "--out", str(out), "--samples", "64",
+                           "--steps", "2", "--grasps", "1", "--workers", "1"],
+                          cwd=REPO, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "demo finished in" in proc.stdout and str(out) in proc.stdout
+    report = (out / "REPORT.md").read_text()
+    for policy in ("network", "random", "antipodal"):
+        assert policy in report
+    results = json.loads((out / "eval" / "results.json").read_text())
+    assert {r["policy"] for r in results["results"]} == {"network", "random", "antipodal"}
+    assert all(r["success"]["attempts"] == 16 for r in results["results"])  # 16 household objects × 1 grasp
+    for name in ("contact_sheet.png", "run/curves.png", "eval/success_rate.png"):
+        assert cv2.imread(str(out / name)) is not None, name
+    frames = sorted((out / "frames").glob("*.png"))
+    assert len(frames) == 30 and cv2.imread(str(frames[0])).shape[0] > 500
+    for rrd in ("dataset.rrd", "trials.rrd"):
+        assert sum(chunk.num_rows for chunk in RrdReader(str(out / rrd)).stream()) > 0
