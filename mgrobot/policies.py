@@ -266,14 +266,17 @@ class NetworkPolicy(Policy):
     on a neighbour, the object was too wide there) the same grasp would be chosen again and fail
     again. The policy therefore remembers its failed grasps and excludes each one (a disk of
     ``retry_radius`` px, its angle bin and the neighbouring ones, and the same closing line turned
-    by π) for as long as the image around it is unchanged; ``retry_memory=False`` turns this off.
+    by π) for as long as the image around it is unchanged (a failed grasp nudges the object a
+    pixel or two: measured 4–5 % of a 25² patch changed, against 16 % and more where an object
+    really moved); ``retry_memory=False`` turns this off.
     The pixel is taken as predicted — if it lies on the table the gripper will close on nothing,
     which is what a real robot would do.
     """
 
     retry_radius = 4  # px excluded around a failed grasp
     _patch_radius = 12  # px of image compared to tell whether the scene there has changed
-    _patch_tolerance = 2.0  # mean absolute difference (of 255) below which it has not
+    _pixel_change = 30  # of 255: a pixel that moved this much has changed...
+    _patch_change = 0.10  # ...and the scene there has changed when this share of the patch has
     _max_failed = 16
 
     def __init__(self, model, name: str = "network", seed: int | list[int] = 0, retry_memory: bool = True):
@@ -321,8 +324,8 @@ class NetworkPolicy(Policy):
 
     def _excluded(self, rgb: np.ndarray) -> np.ndarray | None:
         """The (16, H, W) grasps not to retry, or None when no remembered failure still applies."""
-        self._failed = [f for f in self._failed
-                        if np.abs(self._patch(rgb, f.u, f.v) - f.patch).mean() < self._patch_tolerance]
+        self._failed = [f for f in self._failed if (np.abs(self._patch(rgb, f.u, f.v) - f.patch).max(-1)
+                                                    > self._pixel_change).mean() < self._patch_change]
         if not self._failed:
             return None
         h, w = rgb.shape[:2]
