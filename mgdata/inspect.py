@@ -98,9 +98,10 @@ def pixels_per_metre(ep: Episode) -> float:
     return float(ep.camera.K[0, 0]) / height if height > 0 else ep.camera.width / ep.workspace_size
 
 
-def tile(ep: Episode, with_mask: bool = True, window: int = 112, opening: float = 0.085) -> np.ndarray:
-    """One cell of a contact sheet: a window around the grasp of the training sample, with the
-    open fingers' span drawn to scale, the mask outline and a caption."""
+def tile(ep: Episode, with_mask: bool = True, window: int = 112, opening: float = 0.085, cell: int = 160) -> np.ndarray:
+    """One ``cell``² cell of a contact sheet: a window around the grasp of the training sample,
+    with the open fingers' span drawn to scale, the mask outline and a two-line caption (drawn at
+    the cell's size, so it stays legible and inside the cell)."""
     s = ep.sample() if ep.trainable else ep.sample_pre()
     img = draw_grasp(s.rgb, s.u, s.v, s.angle, s.label, half_width=opening / 2 * pixels_per_metre(ep))
     if with_mask:
@@ -111,9 +112,14 @@ def tile(ep: Episode, with_mask: bool = True, window: int = 112, opening: float 
         x0 = int(np.clip(s.u - window // 2, 0, w - window))
         y0 = int(np.clip(s.v - window // 2, 0, h - window))
         img = np.ascontiguousarray(img[y0:y0 + window, x0:x0 + window])
-    caption = f"#{ep.episode_id} {ep.objects[0].id[:14]} {'ok' if s.label else ep.grasp.reason}"
-    cv2.putText(img, caption, (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 2, cv2.LINE_AA)
-    cv2.putText(img, caption, (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
+    img = cv2.resize(img, (cell, cell), interpolation=cv2.INTER_LINEAR)
+    lines = (f"#{ep.episode_id} {'ok' if s.label else ep.grasp.reason}", ep.objects[0].id)
+    for k, text in enumerate(lines):
+        while len(text) > 1 and cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.38, 1)[0][0] > cell - 6:
+            text = text[:-1]  # Hershey fonts have no ellipsis: cut to the cell
+        y = 13 + 13 * k
+        cv2.putText(img, text, (3, y), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 2, cv2.LINE_AA)
+        cv2.putText(img, text, (3, y), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (255, 255, 255), 1, cv2.LINE_AA)
     return img
 
 
@@ -124,7 +130,7 @@ def contact_sheet(episodes: list[Episode], columns: int = 8, cell: int = 160) ->
     rows = math.ceil(len(episodes) / columns)
     sheet = np.full((rows * cell, columns * cell, 3), 255, np.uint8)
     for k, ep in enumerate(episodes):
-        img = cv2.resize(tile(ep), (cell, cell), interpolation=cv2.INTER_LINEAR)
+        img = tile(ep, cell=cell)
         r, c = divmod(k, columns)
         sheet[r * cell:(r + 1) * cell, c * cell:(c + 1) * cell] = img
     return sheet
