@@ -171,9 +171,12 @@ class Collector:
         if c.pile:
             from .layouts import clear, drop_pile, instances, remove_lost
 
-            clear(self.scene)
-            drop_pile(self.scene, instances(self.models, int(rng.integers(2, c.pile + 1)), rng), rng)
-            remove_lost(self.scene)
+            for _ in range(4):  # a pile whose every object rolled out of view is dropped again
+                clear(self.scene)
+                drop_pile(self.scene, instances(self.models, int(rng.integers(2, c.pile + 1)), rng), rng)
+                remove_lost(self.scene)
+                if self.scene.objects:
+                    break
             obj = None
         else:
             model = self.models[int(rng.integers(len(self.models)))]
