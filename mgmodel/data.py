@@ -11,7 +11,8 @@
 - ``info``: what a checkpoint records about its data.
 
 The split is :func:`mgdata.torchdata.split_by_object`: no validation sample shares an object with
-a training sample (``split="target"``: no grasped object; for piles, whose scenes chain all objects together). Validation reads episode shards: the given ones, or for augmented shards the
+a training sample (``split="target"``: no grasped object, for piles, whose scenes chain all
+objects together). Validation reads episode shards: the given ones, or for augmented shards the
 source shards their attributes name, so both kinds of input are validated on the same,
 unaugmented, samples (where the sources are gone: all variants of the held-out objects, warned).
 
