@@ -20,7 +20,6 @@ from mgdata.errors import DataError
 from mgdata.records import Episode
 
 TILE = 256  # px: side of each tile of the picture
-GREEN, RED = (40, 200, 40), (220, 40, 40)
 
 
 def _look_at(eye, target) -> tuple[list[float], list[float]]:
@@ -80,9 +79,10 @@ class TrialRenderer:
         """RGB frames of ``ep`` at trajectory sample indices ``times``."""
         import sapien
 
+        from .layouts import clear
+
         scene = self.scene
-        for obj in list(scene.objects):
-            scene.remove_object(obj)
+        clear(scene)
         placed = []
         for rec in ep.objects:
             if rec.id not in models:
@@ -114,17 +114,13 @@ def _label(tile: np.ndarray, text: str) -> np.ndarray:
 
 
 def policy_view(ep: Episode, size: int = TILE) -> np.ndarray:
-    """The pre-grasp camera image with the planned grasp: its closing line at the open width, its centre."""
+    """The pre-grasp camera image with the planned grasp drawn as the contact sheet draws it
+    (closing line at the open width, to scale), enlarged to ``size``."""
+    from mgdata.inspect import draw_grasp, pixels_per_metre
+
     g = ep.grasp
-    scale = size / ep.pre_rgb.shape[1]
-    img = cv2.resize(ep.pre_rgb, (size, size), interpolation=cv2.INTER_NEAREST)
-    half = 0.085 / ep.workspace_size * size / 2
-    d = np.array([math.cos(g.angle), math.sin(g.angle)]) * half
-    c = np.array([g.u + 0.5, g.v + 0.5]) * scale
-    colour = GREEN if g.success else RED
-    cv2.line(img, tuple(np.round(c - d).astype(int)), tuple(np.round(c + d).astype(int)), colour, 2, cv2.LINE_AA)
-    cv2.circle(img, tuple(np.round(c).astype(int)), 3, (250, 220, 0), -1, cv2.LINE_AA)
-    return img
+    img = draw_grasp(ep.pre_rgb, g.u, g.v, g.angle, int(g.success), half_width=0.085 / 2 * pixels_per_metre(ep))
+    return cv2.resize(img, (size, size), interpolation=cv2.INTER_NEAREST)
 
 
 def trial_picture(ep: Episode, renderer: TrialRenderer, models: dict, maps: np.ndarray | None = None,
@@ -158,6 +154,8 @@ def trial_picture(ep: Episode, renderer: TrialRenderer, models: dict, maps: np.n
 def write_frames(episodes: list[Episode], out_dir: str | Path, maps: dict[str, np.ndarray] | None = None,
                  n_frames: int = 7) -> list[Path]:
     """One PNG per trial in ``out_dir`` (``<shard>_trial_<id>.png``); returns the paths written."""
+    from mgdata.inspect import write_png
+
     from .rerun_log import object_models, trial_key
 
     if not episodes:
@@ -174,8 +172,7 @@ def write_frames(episodes: list[Episode], out_dir: str | Path, maps: dict[str, n
         picture = trial_picture(ep, renderers[key], models, (maps or {}).get(trial_key(ep)), n_frames)
         path = out / f"{ep.shard}_trial_{ep.episode_id}.png"
         tmp = path.with_name(path.stem + ".tmp.png")
-        if not cv2.imwrite(str(tmp), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR)):
-            raise DataError(f"could not write {path}")
+        write_png(str(tmp), picture)
         tmp.replace(path)
         written.append(path)
     return written

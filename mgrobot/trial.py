@@ -26,10 +26,10 @@ from mgdata.errors import DataError
 from mgdata.records import N_ANGLES, Episode, Grasp, Trajectory, angle_of_index, index_of_angle
 
 from .gripper import GraspOutcome, Gripper
+from .layouts import MIN_VISIBLE
 from .scene import GraspScene, PlacedObject
 
 COLLECTORS = ("cgs", "random")
-MIN_MASK_PIXELS = 20  # fewer visible pixels means the object fell out of view: place it again
 
 
 def _visible(scene: GraspScene, obj: PlacedObject, rng: np.random.Generator):
@@ -38,7 +38,7 @@ def _visible(scene: GraspScene, obj: PlacedObject, rng: np.random.Generator):
         if not obj.body.kinematic and scene.on_table(obj):
             obs = scene.observe()
             mask = obs.mask(obj)
-            if mask.sum() >= MIN_MASK_PIXELS:
+            if mask.sum() >= MIN_VISIBLE:
                 return obs, mask
         scene.place_object(obj, rng)
     raise DataError(f"{obj.model.id}: not visible after 4 placements (is it larger than the workspace?)")
@@ -64,7 +64,7 @@ def run_trial(scene: GraspScene, gripper: Gripper, obj: PlacedObject | None, rng
     if obj is None:
         obs = scene.observe()
         pre_mask = obs.mask()
-        if pre_mask.sum() < MIN_MASK_PIXELS:
+        if pre_mask.sum() < MIN_VISIBLE:
             raise DataError("pile trial: no object in view")
     else:
         obs, pre_mask = _visible(scene, obj, rng)
