@@ -133,18 +133,11 @@ class Collector:
     """
 
     def __init__(self, config: CollectConfig, shard: str = ""):
-        from .gripper import Gripper, GripperConfig
-        from .scene import GraspScene, PhysicsConfig, SceneConfig
+        from .gripper import build_workspace
 
         self.config, self.shard = config, shard
         self.models = load_objects(config.objects)
-        if config.profile == "fast":
-            physics = PhysicsConfig(position_iterations=12, velocity_iterations=1)
-            scene_config, gripper_config = SceneConfig(config.image_size, physics=physics), GripperConfig.fast()
-        else:
-            scene_config, gripper_config = SceneConfig(config.image_size), GripperConfig()
-        self.scene = GraspScene(scene_config)
-        self.gripper = Gripper(self.scene, gripper_config)
+        self.scene, self.gripper = build_workspace(config.image_size, config.profile)
         self._base = replace(self.scene.stats)
 
     def warm_up(self) -> float:

@@ -61,6 +61,19 @@ class GripperConfig:
         return replace(cls(descend_speed=0.5, lift_height=0.10, lift_speed=0.5, hold_s=0.15), **overrides)
 
 
+def build_workspace(image_size: int, profile: str = "default", texture_id: str = "grey") -> tuple[GraspScene, "Gripper"]:
+    """A scene and its gripper for a physics and motion profile: "default", or "fast" (fewer
+    solver iterations and :meth:`GripperConfig.fast` motions, sapien-notes)."""
+    from .scene import PhysicsConfig, SceneConfig
+
+    if profile == "fast":
+        physics = PhysicsConfig(position_iterations=12, velocity_iterations=1)
+        scene = GraspScene(SceneConfig(image_size, texture_id=texture_id, physics=physics))
+        return scene, Gripper(scene, GripperConfig.fast())
+    scene = GraspScene(SceneConfig(image_size, texture_id=texture_id))
+    return scene, Gripper(scene, GripperConfig())
+
+
 @dataclass
 class GraspOutcome:
     success: bool

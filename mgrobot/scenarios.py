@@ -162,18 +162,10 @@ class _Workspace:
     """A scene and its gripper for one texture."""
 
     def __init__(self, config: ScenarioConfig, texture: str):
-        from .gripper import Gripper, GripperConfig
-        from .scene import GraspScene, PhysicsConfig, SceneConfig
+        from .gripper import build_workspace
 
-        if config.profile == "fast":
-            physics = PhysicsConfig(position_iterations=12, velocity_iterations=1)
-            scene_config = SceneConfig(config.image_size, texture_id=texture, physics=physics)
-            gripper_config = GripperConfig.fast()
-        else:
-            scene_config, gripper_config = SceneConfig(config.image_size, texture_id=texture), GripperConfig()
         self.texture = texture
-        self.scene = GraspScene(scene_config)
-        self.gripper = Gripper(self.scene, gripper_config)
+        self.scene, self.gripper = build_workspace(config.image_size, config.profile, texture)
         self.scene.observe()  # the first render compiles shaders: keep it out of the timed attempts
 
     def in_play(self) -> list:
