@@ -10,7 +10,7 @@ import argparse
 import importlib
 import sys
 
-PACKAGES = ("mgdata.cli", "mgrobot.cli", "mgmodel.cli")
+PACKAGES = ("mgdata.cli", "mgrobot.cli", "mgmodel.cli", "metagrasp.demo")
 
 
 def build_parser() -> argparse.ArgumentParser:

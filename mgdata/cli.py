@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from .cliargs import at_least, one_line_errors
+from mgdata.cliargs import at_least, one_line_errors
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -60,7 +60,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _validate(args) -> int:
-    from .validate import validate_path
+    from mgdata.validate import validate_path
 
     bad = 0
     for path in args.paths:
@@ -74,8 +74,8 @@ def _inspect(args) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from .formats import iter_episodes
-    from .inspect import Stats, contact_sheet, write_png
+    from mgdata.formats import iter_episodes
+    from mgdata.inspect import Stats, contact_sheet, write_png
 
     stats, keep = Stats(), []
     rng = np.random.default_rng(args.seed)
@@ -99,8 +99,8 @@ def _inspect(args) -> int:
 def _convert(args) -> int:
     from tqdm import tqdm
 
-    from .errors import DataError
-    from .formats import iter_episodes, kind, write_episodes
+    from mgdata.errors import DataError
+    from mgdata.formats import iter_episodes, kind, write_episodes
 
     if len(args.paths) < 2:
         raise DataError("convert needs at least one SRC and one DST")
@@ -114,7 +114,7 @@ def _convert(args) -> int:
 
 
 def _migrate(args) -> int:
-    from .migrate_files import migrate_path
+    from mgdata.migrate import migrate_path
 
     for line in migrate_path(args.path, out=args.out, dry_run=args.dry_run):
         print(line)
@@ -124,8 +124,8 @@ def _migrate(args) -> int:
 def _augment(args) -> int:
     import time
 
-    from .augmented import materialize
-    from .errors import DataError
+    from mgdata.augment import materialize
+    from mgdata.errors import DataError
 
     if len(args.paths) < 2:
         raise DataError("augment needs at least one SRC and one DST")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import os
 from typing import Iterable, Iterator
 
-from .errors import DataError
-from .records import Episode
+from mgdata.errors import DataError
+from mgdata.records import Episode
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -31,8 +31,8 @@ def kind(path: str) -> str:
 
 def iter_episodes(paths: str | list[str]) -> Iterator[Episode]:
     """Every episode of one or many MCAP files / Zarr shards, in order."""
-    from .mcap_io import read_mcap
-    from .zarr_io import open_dataset
+    from mgdata.mcap import read_mcap
+    from mgdata.zarr import open_dataset
 
     for path in [paths] if isinstance(paths, str) else paths:
         if kind(path) == "mcap":
@@ -43,8 +43,8 @@ def iter_episodes(paths: str | list[str]) -> Iterator[Episode]:
 
 def write_episodes(path: str, episodes: Iterable[Episode], out_kind: str | None = None, **zarr_attrs) -> int:
     """Write ``episodes`` to a new MCAP file or Zarr shard (chosen by ``out_kind`` or the suffix)."""
-    from .mcap_io import McapWriter
-    from .zarr_io import ZarrWriter
+    from mgdata.mcap import McapWriter
+    from mgdata.zarr import ZarrWriter
 
     out_kind = out_kind or ("mcap" if path.endswith(".mcap") else "zarr")
     local = path[len("file://"):] if path.startswith("file://") else path

@@ -10,7 +10,7 @@ from typing import Iterable
 import cv2
 import numpy as np
 
-from .records import Episode
+from mgdata.records import Episode
 
 GREEN, RED = (40, 200, 40), (220, 40, 40)
 
@@ -138,5 +138,5 @@ def contact_sheet(episodes: list[Episode], columns: int = 8, cell: int = 160) ->
 
 def write_png(path: str, rgb: np.ndarray) -> None:
     if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
-        from .errors import DataError
+        from mgdata.errors import DataError
         raise DataError(f"cannot write image {path}: unknown extension or folder missing")

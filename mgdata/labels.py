@@ -31,8 +31,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .errors import DataError
-from .records import ANGLE_STEP
+from mgdata.errors import DataError
+from mgdata.records import ANGLE_STEP
 
 GRASPABLE, UNGRASPABLE, BACKGROUND, UNLABELED = 0, 1, 2, 255
 #: The grey of the synthetic and simulated table (RGB); fills area rotated in from outside.

@@ -13,9 +13,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import __version__
-from .errors import DataError
-from .schema import CURRENT, validate
+from mgdata import __version__
+from mgdata.errors import DataError
+from mgdata.schema import CURRENT, validate
 
 EPISODE_SCHEMA = "metagrasp.grasp_episode"
 N_ANGLES = 16

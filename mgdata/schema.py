@@ -13,7 +13,7 @@ from importlib import resources
 
 import jsonschema
 
-from .errors import DataError, VersionError
+from mgdata.errors import DataError, VersionError
 
 #: The version this code writes, per record type.
 CURRENT = {

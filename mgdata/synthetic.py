@@ -10,7 +10,7 @@ import math
 import cv2
 import numpy as np
 
-from .records import Camera, Episode, Grasp, SceneObject, Trajectory, angle_of_index
+from mgdata.records import Camera, Episode, Grasp, SceneObject, Trajectory, angle_of_index
 
 
 def default_camera(size: int = 224) -> Camera:

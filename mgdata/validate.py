@@ -5,8 +5,8 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass, field
 
-from .errors import DataError
-from .formats import kind
+from mgdata.errors import DataError
+from mgdata.formats import kind
 
 MAX_LISTED = 5
 
@@ -49,7 +49,7 @@ def validate_path(path: str) -> Report:
 
 
 def _validate_mcap(path: str, report: Report) -> None:
-    from .mcap_io import McapReader, TruncatedMcapWarning
+    from mgdata.mcap import McapReader, TruncatedMcapWarning
 
     reader = McapReader(path)
     ids = set()
@@ -63,7 +63,7 @@ def _validate_mcap(path: str, report: Report) -> None:
 
 
 def _validate_zarr(path: str, report: Report) -> None:
-    from .zarr_io import ZarrShard
+    from mgdata.zarr import ZarrShard
 
     shard = ZarrShard(path)
     ids = set()

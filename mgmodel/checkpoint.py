@@ -29,7 +29,7 @@ import torch
 from mgdata import __version__ as MGDATA_VERSION
 from mgdata.errors import DataError
 
-from .nets import ModelConfig
+from mgmodel.nets import ModelConfig
 
 FORMAT = "metagrasp.checkpoint"
 FORMAT_VERSION = "1.0"

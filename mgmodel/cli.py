@@ -88,7 +88,7 @@ _positive, _nonneg = at_least(1), at_least(0)
 def _train(args) -> int:
     from dataclasses import fields
 
-    from .train import TrainConfig, train
+    from mgmodel.train import TrainConfig, train
 
     same = {f.name for f in fields(TrainConfig)} - {"out", "data", "progress"}  # argparse dest = field name
     cfg = TrainConfig(out=args.out, data=tuple(args.data) if args.data else None,
@@ -157,9 +157,9 @@ def predict_file(image_path: str, checkpoint: str, out: str, grid: bool = False,
 
     from mgdata.errors import DataError
 
-    from .checkpoint import load_model
-    from .data import pad_image
-    from .infer import predict, prediction_grid
+    from mgmodel.checkpoint import load_model
+    from mgmodel.data import pad_image
+    from mgmodel.infer import predict, prediction_grid
 
     image = load_image(image_path)
     if device == "cuda" and not torch.cuda.is_available():
@@ -220,7 +220,7 @@ def _side_by_side(image, maps, grasp, caption: str, min_side: int = 224):
     import cv2
     import numpy as np
 
-    from .infer import draw_affordance
+    from mgmodel.infer import draw_affordance
 
     f = max(1, math.ceil(min_side / min(image.shape[:2])))
     big = cv2.resize(image, None, fx=f, fy=f, interpolation=cv2.INTER_NEAREST)

@@ -1,5 +1,5 @@
 """What the trainer takes from the shards (:func:`open_training_data`), on top of
-:class:`mgdata.torchdata.GraspDataset`:
+:class:`mgmodel.loader.GraspDataset`:
 
 - ``train``: batches of the training objects' label maps, shuffled by blocks per epoch
   (``set_epoch``), optionally augmented on the fly ("random": one of the 22 variants per sample
@@ -10,7 +10,7 @@
   sees), for the 16-rotation check;
 - ``info``: what a checkpoint records about its data.
 
-The split is :func:`mgdata.torchdata.split_by_object`: no validation sample shares an object with
+The split is :func:`mgmodel.loader.split_by_object`: no validation sample shares an object with
 a training sample (``split="target"``: no grasped object, for piles, whose scenes chain all
 objects together). Validation reads episode shards: the given ones, or for augmented shards the
 source shards their attributes name, so both kinds of input are validated on the same,
@@ -111,8 +111,8 @@ def open_training_data(paths, val_fraction: float = 0.15, seed: int = 0, augment
     """
     import warnings
 
-    from mgdata.augmented import AugmentedView, open_shard, shard_kind
-    from mgdata.torchdata import GraspDataset, object_mask, split_by_object
+    from mgdata.augment import AugmentedView, open_shard, shard_kind
+    from mgmodel.loader import GraspDataset, object_mask, split_by_object
 
     paths = [os.fspath(p) for p in paths]
     if augment not in AUGMENT:
@@ -169,7 +169,7 @@ def open_training_data(paths, val_fraction: float = 0.15, seed: int = 0, augment
 
 def _sources(shards) -> list[str] | None:
     """The episode shards the augmented ``shards`` were made from, if all are still readable."""
-    from mgdata.zarr_io import ZarrShard
+    from mgdata.zarr import ZarrShard
 
     seen = []
     for s in shards:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from .loss import UNLABELED
+from mgmodel.loss import UNLABELED
 
 CLASS_NAMES = ("graspable", "ungraspable", "background")
 

@@ -7,7 +7,7 @@ px, ties broken by the lower validation loss), ``metrics.jsonl`` (one line per s
 and one per evaluation, ``"kind": "val"``) and ``curves.png``.
 
 Exact resume. The batches of epoch e are a function of (seed, e, workers) alone
-(:class:`mgdata.torchdata.GraspDataset` with ``set_epoch``), so a resumed run reads past the
+(:class:`mgmodel.loader.GraspDataset` with ``set_epoch``), so a resumed run reads past the
 ``batch_in_epoch`` batches already done (they are decoded, not trained on: at most one epoch of
 reading) and sees the rest in the same order; the model, optimizer, scheduler, scaler and every
 RNG (per rank) come back from the checkpoint; data loaders get their own seeded generators, so
@@ -60,12 +60,12 @@ from torch.utils.data import DataLoader
 
 from mgdata.errors import DataError
 
-from .checkpoint import load_checkpoint, make_checkpoint, save_checkpoint, set_rng_state
-from .data import TrainingData, open_training_data
-from .infer import predict
-from .loss import CLIP, REDUCTIONS, affordance_loss
-from .metrics import AffordanceMetrics, grasp_point_hits
-from .nets import ARCHS, PRESETS, ModelConfig
+from mgmodel.checkpoint import load_checkpoint, make_checkpoint, save_checkpoint, set_rng_state
+from mgmodel.data import TrainingData, open_training_data
+from mgmodel.infer import predict
+from mgmodel.loss import CLIP, REDUCTIONS, affordance_loss
+from mgmodel.metrics import AffordanceMetrics, grasp_point_hits
+from mgmodel.nets import ARCHS, PRESETS, ModelConfig
 
 AMP_MODES = ("auto", "off", "bf16", "fp16")
 DEVICES = ("auto", "cpu", "cuda")
@@ -306,7 +306,7 @@ class Trainer:
             torch.manual_seed(self.cfg.seed + 1 + self.env.rank + 7919 * self.step)
 
     def checkpoint(self) -> dict:
-        from .checkpoint import rng_state
+        from mgmodel.checkpoint import rng_state
 
         mine = rng_state()
         ranks = [mine]

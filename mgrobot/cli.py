@@ -1,4 +1,4 @@
-"""The verbs mgrobot owns: collect, evaluate, view, replay (and demo)."""
+"""The verbs mgrobot owns: collect, evaluate, view, replay."""
 
 from __future__ import annotations
 
@@ -46,11 +46,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_collect)
     one_line_errors(p)
 
-    from .demo import register_demo
-    from .evaluate import register_evaluate
+    from mgrobot.evaluation.evaluate import register_evaluate
 
     register_evaluate(sub)
-    register_demo(sub)
 
     p = sub.add_parser("view", help="show episodes in the Rerun viewer (or save an .rrd)",
                        description="One episode per step of the 'episode' timeline: pre/post images, masks as "
@@ -83,7 +81,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _collect(args) -> int:
     from mgdata.errors import DataError
 
-    from .collector import CollectConfig, collect, stored_config
+    from mgrobot.collect.collector import CollectConfig, collect, stored_config
 
     given = {name: getattr(args, name) for name in _CONFIG_FLAGS if getattr(args, name) is not None}
     base = stored_config(args.out) if args.resume else None
@@ -104,7 +102,7 @@ def _collect(args) -> int:
 def _view(args) -> int:
     from mgdata.formats import iter_episodes
 
-    from .rerun_log import view
+    from mgrobot.replay.rerun_log import view
 
     n = view(iter_episodes(args.paths), save=args.save, limit=args.limit)
     print(f"logged {n} episodes" + (f" to {args.save}" if args.save else " to the Rerun viewer"))
@@ -120,8 +118,8 @@ def _replay(args) -> int:
     from mgdata.errors import DataError
     from mgdata.formats import iter_episodes
 
-    from .evaluate import maps_path
-    from .rerun_log import replay
+    from mgrobot.evaluation.evaluate import maps_path
+    from mgrobot.replay.rerun_log import replay
 
     run = Path(args.run)
     files = sorted(run.glob("*.mcap")) if run.is_dir() else [run]
@@ -134,7 +132,7 @@ def _replay(args) -> int:
             with np.load(maps_path(f)) as z:
                 maps.update({k: z[k].astype(np.float32) for k in z.files})
     if args.frames:
-        from .replay_frames import write_frames
+        from mgrobot.replay.frames import write_frames
 
         written = write_frames(episodes, args.frames, maps)
         print(f"rendered {len(written)} trials to {args.frames}/")

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from mgrobot.antipodal import antipodal_check, chord, closing_contacts, inward_normal
+from mgrobot.sim.antipodal import antipodal_check, chord, closing_contacts, inward_normal
 
 
 def rect(cx=112, cy=112, w=30, h=60, angle_deg=0.0, size=224):

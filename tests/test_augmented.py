@@ -16,14 +16,14 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from mgdata.augment import VARIANTS, augment
-from mgdata.augmented import (AUG_COLUMNS, AugmentedShard, AugmentedView, EpisodeTable, landing, materialize,
+from mgdata.augment import (AUG_COLUMNS, AugmentedShard, AugmentedView, EpisodeTable, landing, materialize,
                               open_shard, shard_kind)
 from mgdata.errors import DataError
 from mgdata.labels import LabelConfig, label_map
 from mgdata.records import TrainingSample
 from mgdata.schema import CURRENT, validate
 from mgdata.synthetic import synthetic_episode
-from mgdata.zarr_io import ZarrShard, ZarrWriter, open_dataset
+from mgdata.zarr import ZarrShard, ZarrWriter, open_dataset
 
 SIZE = 64
 REPO = Path(__file__).resolve().parents[1]
@@ -192,7 +192,7 @@ def test_a_failed_write_leaves_nothing(source, tmp_path, monkeypatch, exc):
             raise exc("died mid-write")
         return augment(*args)
 
-    monkeypatch.setattr("mgdata.augmented.augment", failing)
+    monkeypatch.setattr("mgdata.augment.shards.augment", failing)
     dst = tmp_path / "aug.zarr"
     with pytest.raises(exc):
         materialize(paths, dst, block=16, workers=1, task_blocks=2, progress=False)
@@ -201,7 +201,7 @@ def test_a_failed_write_leaves_nothing(source, tmp_path, monkeypatch, exc):
 
 _CHILD = """
 import sys, time
-import mgdata.augmented as A
+import mgdata.augment.shards as A
 real = A.augment
 def slow(*a):
     time.sleep(0.003)

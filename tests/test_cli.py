@@ -15,11 +15,11 @@ import pytest
 import zarr
 
 from mgdata.formats import write_episodes
-from mgdata.mcap_io import McapReader, read_mcap
-from mgdata.migrate_files import rewrite_mcap
+from mgdata.mcap import McapReader, read_mcap
+from mgdata.migrate import rewrite_mcap
 from mgdata.records import episodes_equal
 from mgdata.synthetic import synthetic_episode
-from mgdata.zarr_io import ZarrShard
+from mgdata.zarr import ZarrShard
 
 FIXTURES = Path(__file__).parent / "fixtures" / "v1_0"
 
@@ -267,9 +267,9 @@ def test_migrate_shard_whose_episodes_alone_are_old(tmp_path):
 
 WRITER = textwrap.dedent("""
     import sys
-    from mgdata.mcap_io import McapWriter
+    from mgdata.mcap import McapWriter
     from mgdata.synthetic import synthetic_episode
-    from mgdata.zarr_io import ZarrWriter
+    from mgdata.zarr import ZarrWriter
     out = sys.argv[1]
     with McapWriter(out + "/log.mcap") as m, ZarrWriter(out + "/shard.zarr", image_size=(64, 64), block=8) as z:
         for i in range(100000):

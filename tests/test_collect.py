@@ -24,10 +24,10 @@ pytestmark = pytest.mark.sim
 sapien = pytest.importorskip("sapien")
 
 from metagrasp.cli import main  # noqa: E402
-from mgdata.mcap_io import McapReader, mcap_summary  # noqa: E402
+from mgdata.mcap import McapReader, mcap_summary  # noqa: E402
 from mgdata.records import IMAGE_FIELDS, episodes_equal  # noqa: E402
-from mgdata.zarr_io import COLUMNS, ZarrShard  # noqa: E402
-from mgrobot.collector import COLLECT_FILE, CollectConfig, collect  # noqa: E402
+from mgdata.zarr import COLUMNS, ZarrShard  # noqa: E402
+from mgrobot.collect.collector import COLLECT_FILE, CollectConfig, collect  # noqa: E402
 
 N, WORKERS, SIZE, BLOCK, SEED = 80, 2, 96, 8, 5
 FLAGS = ["--samples", str(N), "--workers", str(WORKERS), "--image-size", str(SIZE), "--block", str(BLOCK),

@@ -21,15 +21,15 @@ sapien = pytest.importorskip("sapien")
 torch = pytest.importorskip("torch")
 
 import metagrasp.cli as metagrasp_cli  # noqa: E402
-from mgdata.mcap_io import McapReader, McapWriter  # noqa: E402
+from mgdata.mcap import McapReader, McapWriter  # noqa: E402
 from mgmodel.nets import build_model  # noqa: E402
-from mgrobot.evaluate import (EvalResult, Rate, _wilson_closed_form, evaluate, format_table,  # noqa: E402
+from mgrobot.evaluation.evaluate import (EvalResult, Rate, _wilson_closed_form, evaluate, format_table,  # noqa: E402
                               register_evaluate, wilson_interval, write_results)
-from mgrobot.layouts import place_apart  # noqa: E402
-from mgrobot.objects import make_box, object_set  # noqa: E402
-from mgrobot.policies import (AntipodalPolicy, GraspPlan, NetworkPolicy, Policy, PolicyObservation,  # noqa: E402
+from mgrobot.sim.layouts import place_apart  # noqa: E402
+from mgrobot.sim.objects import make_box, object_set  # noqa: E402
+from mgrobot.evaluation.policies import (AntipodalPolicy, GraspPlan, NetworkPolicy, Policy, PolicyObservation,  # noqa: E402
                               RandomPolicy, make_policy)
-from mgrobot.scenarios import (Attempt, Round, ScenarioConfig, _Workspace,  # noqa: E402
+from mgrobot.evaluation.scenarios import (Attempt, Round, ScenarioConfig, _Workspace,  # noqa: E402
                                counted_failures)
 
 KIT = Path(__file__).resolve().parents[2] / "shared" / "objects" / "kit"
@@ -321,7 +321,7 @@ def _main(argv, monkeypatch):
 
 
 def test_registering_the_verb_does_not_start_the_simulator():
-    code = ("import argparse, sys; from mgrobot.evaluate import register_evaluate; "
+    code = ("import argparse, sys; from mgrobot.evaluation.evaluate import register_evaluate; "
             "register_evaluate(argparse.ArgumentParser().add_subparsers()); "
             "print(sorted(m for m in ('sapien', 'torch', 'trimesh') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout

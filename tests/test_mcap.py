@@ -18,7 +18,7 @@ from mcap.stream_reader import StreamReader
 from mcap_protobuf.decoder import DecoderFactory
 
 from mgdata.errors import DataError, VersionError
-from mgdata.mcap_io import (IMAGE_TOPICS, McapReader, McapWriter, TruncatedMcapWarning, _quat_xyzw, mcap_summary,
+from mgdata.mcap.io import (IMAGE_TOPICS, McapReader, McapWriter, TruncatedMcapWarning, _quat_xyzw, mcap_summary,
                             read_mcap)
 from mgdata.records import Episode, episodes_equal
 from mgdata.synthetic import synthetic_episode
@@ -195,7 +195,7 @@ def test_bad_writer_options_are_refused(tmp_path):
 
 _CHILD = """
 import sys
-from mgdata.mcap_io import McapWriter
+from mgdata.mcap import McapWriter
 from mgdata.synthetic import synthetic_episode
 with McapWriter(sys.argv[1]) as w:
     i = 0

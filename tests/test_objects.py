@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from mgdata.errors import DataError
-from mgrobot.objects import MIN_MASS, SET_NAMES, load_mesh, load_mesh_folder, mesh_digest, object_set
+from mgrobot.sim.objects import MIN_MASS, SET_NAMES, load_mesh, load_mesh_folder, mesh_digest, object_set
 
 
 @pytest.mark.parametrize("name,count", [("train", 35), ("household", 16), ("adversarial", 8), ("blocks", 8)])

@@ -5,7 +5,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from mgdata.synthetic import synthetic_episode
-from mgrobot.rerun_log import replay, trial_key, view
+from mgrobot.replay.rerun_log import replay, trial_key, view
 
 
 def entity_rows(path):
@@ -33,10 +33,10 @@ def test_view_limit(tmp_path):
 
 @pytest.mark.sim
 def test_replay_of_a_real_trial(tmp_path):
-    from mgrobot.gripper import Gripper
-    from mgrobot.objects import object_set
-    from mgrobot.scene import GraspScene, SceneConfig
-    from mgrobot.trial import run_trial
+    from mgrobot.sim.gripper import Gripper
+    from mgrobot.sim.objects import object_set
+    from mgrobot.sim.scene import GraspScene, SceneConfig
+    from mgrobot.sim.trial import run_trial
 
     scene = GraspScene(SceneConfig(image_size=96))
     gripper = Gripper(scene)
@@ -44,7 +44,7 @@ def test_replay_of_a_real_trial(tmp_path):
     obj = scene.set_object(model)
     rng = np.random.default_rng(4)
     scene.place_object(obj, rng)
-    from mgdata.mcap_io import McapWriter, read_mcap
+    from mgdata.mcap import McapWriter, read_mcap
 
     with McapWriter(tmp_path / "trials.mcap") as w:
         for i in range(3):
@@ -64,8 +64,8 @@ def test_replay_of_a_real_trial(tmp_path):
     assert rows[f"{maps_at}/angle_00"] == 1 and rows[f"{maps_at}/angle_15"] == 1
     assert not any(k.startswith(f"/eval-test/trial_{eps[1].episode_id}/affordance") for k in rows)
 
-    from mgrobot.replay_frames import TILE, TrialRenderer, write_frames
-    from mgrobot.rerun_log import object_models
+    from mgrobot.replay.frames import TILE, TrialRenderer, write_frames
+    from mgrobot.replay.rerun_log import object_models
 
     paths = write_frames(eps, tmp_path / "frames", maps, n_frames=7)
     assert [p.name for p in paths] == [f"eval-test_trial_{e.episode_id}.png" for e in eps]

@@ -19,10 +19,10 @@ sapien = pytest.importorskip("sapien")
 
 from mgdata.errors import DataError  # noqa: E402
 from mgdata.records import IMAGE_FIELDS, Episode, episodes_equal, index_of_angle  # noqa: E402
-from mgrobot.gripper import Gripper  # noqa: E402
-from mgrobot.objects import load_mesh_folder, make_box, object_set  # noqa: E402
-from mgrobot.scene import GraspScene  # noqa: E402
-from mgrobot.trial import run_trial  # noqa: E402
+from mgrobot.sim.gripper import Gripper  # noqa: E402
+from mgrobot.sim.objects import load_mesh_folder, make_box, object_set  # noqa: E402
+from mgrobot.sim.scene import GraspScene  # noqa: E402
+from mgrobot.sim.trial import run_trial  # noqa: E402
 
 KIT = Path(__file__).resolve().parents[2] / "shared" / "objects" / "kit"
 

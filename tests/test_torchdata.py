@@ -19,12 +19,12 @@ from hypothesis import given, settings, strategies as st
 from torch.utils.data import DataLoader
 
 from mgdata.augment import VARIANTS, augment
-from mgdata.augmented import AugmentedView, materialize
+from mgdata.augment import AugmentedView, materialize
 from mgdata.errors import DataError
 from mgdata.labels import LabelConfig, label_map
 from mgdata.synthetic import synthetic_episode
-from mgdata.torchdata import GraspDataset, Packed, expand, object_mask, split_by_object
-from mgdata.zarr_io import ZarrWriter, open_dataset
+from mgmodel.loader import GraspDataset, Packed, expand, object_mask, split_by_object
+from mgdata.zarr import ZarrWriter, open_dataset
 
 SIZE = 64
 FAST = settings(max_examples=12, deadline=None)
@@ -84,7 +84,7 @@ def check(item: dict, want: dict) -> None:
 
 
 def test_importing_the_data_modules_loads_no_torch():
-    code = "import sys, mgdata.torchdata, mgdata.augmented, mgdata.cli; assert 'torch' not in sys.modules, 'torch'"
+    code = "import sys, mgmodel.loader, mgdata.augment, mgdata.cli; assert 'torch' not in sys.modules, 'torch'"
     subprocess.run([sys.executable, "-c", code], check=True)
 
 

@@ -14,7 +14,7 @@ import mgdata
 from metagrasp.cli import main
 from mgdata.records import TrainingSample
 from mgdata.synthetic import synthetic_episode
-from mgdata.zarr_io import ZarrShard, ZarrWriter
+from mgdata.zarr import ZarrShard, ZarrWriter
 from mgmodel.checkpoint import FORMAT, load_checkpoint, save_checkpoint
 from mgmodel.data import open_training_data
 from mgmodel.loss import model_loss
@@ -148,7 +148,7 @@ def test_materialized_augmented_shards_train_and_validate_on_their_unaugmented_s
     import shutil
     import warnings
 
-    from mgdata.augmented import materialize
+    from mgdata.augment import materialize
 
     sources = [str(tmp_path / os.path.basename(p)) for p in shards]
     for a, b in zip(shards, sources):
@@ -176,7 +176,7 @@ def test_materialized_augmented_shards_train_and_validate_on_their_unaugmented_s
 
 def _skipped(aug, val_objects) -> int:
     """Variants of training-object samples left out because the grasp would leave the image."""
-    from mgdata.augmented import AugmentedShard
+    from mgdata.augment import AugmentedShard
 
     attrs = AugmentedShard(aug).attrs
     objects = {}

@@ -21,7 +21,7 @@ from mgdata.errors import DataError, VersionError
 from mgdata.records import episodes_equal
 from mgdata.schema import validate
 from mgdata.synthetic import synthetic_episode
-from mgdata.zarr_io import COLUMNS, Dataset, ZarrShard, ZarrWriter, open_dataset
+from mgdata.zarr import COLUMNS, Dataset, ZarrShard, ZarrWriter, open_dataset
 
 SIZE = 64  # small images keep the suite fast; the layout does not depend on the size
 REPO = Path(__file__).resolve().parents[1]
@@ -244,7 +244,7 @@ def test_a_block_killed_before_its_commit_is_ignored_then_overwritten(tmp_path, 
 _CHILD = """
 import sys
 from mgdata.synthetic import synthetic_episode
-from mgdata.zarr_io import ZarrWriter
+from mgdata.zarr import ZarrWriter
 path, block, size = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 w = ZarrWriter(path, block=block, image_size=(size, size))
 i = w.next_episode_id

@@ -17,10 +17,10 @@ import time
 
 import numpy as np
 
-from mgdata.mcap_io import McapWriter, read_mcap
+from mgdata.mcap import McapWriter, read_mcap
 from mgdata.records import IMAGE_FIELDS
 from mgdata.synthetic import synthetic_episode
-from mgdata.zarr_io import ZarrShard, ZarrWriter
+from mgdata.zarr import ZarrShard, ZarrWriter
 
 
 def _size(path: str) -> int:

@@ -4,7 +4,7 @@
 All three go through the same DataLoader path (GraspDataset-style batches of 16, label maps with
 LabelConfig()), each with 0, 1 and 2 workers, interleaved over repetitions in one run, in two
 output layouts: "full" (float32 image, int64 cls, float32 weight: 1.2 MB a sample) and "compact"
-(uint8 image and cls, weight left to mgdata.torchdata.expand on the device: 0.2 MB). Besides
+(uint8 image and cls, weight left to mgmodel.loader.expand on the device: 0.2 MB). Besides
 wall-clock samples/s it reports CPU ms per sample over the main process and its workers, which
 other jobs on the machine disturb far less, and the 2-core ceiling that implies. It also times
 the materialization N → 22·N and each stage alone (zarr read, augment, label_map, batch fill,
@@ -37,11 +37,11 @@ import torch  # noqa: E402
 from torch.utils.data import DataLoader, IterableDataset  # noqa: E402
 
 from mgdata.augment import augment  # noqa: E402
-from mgdata.augmented import AugmentedShard, AugmentedView, materialize, read_training  # noqa: E402
+from mgdata.augment import AugmentedShard, AugmentedView, materialize, read_training  # noqa: E402
 from mgdata.labels import LabelConfig, label_map  # noqa: E402
 from mgdata.synthetic import synthetic_episode  # noqa: E402
-from mgdata.torchdata import GraspDataset, labeled_batch  # noqa: E402
-from mgdata.zarr_io import ZarrWriter, open_dataset  # noqa: E402
+from mgmodel.loader import GraspDataset, labeled_batch  # noqa: E402
+from mgdata.zarr import ZarrWriter, open_dataset  # noqa: E402
 
 REAL = "/tmp/mg6370"
 BATCH = 16

@@ -17,10 +17,10 @@ import tempfile
 import numpy as np
 import zarr
 
-from mgdata.mcap_io import McapWriter
-from mgdata.migrate_files import rewrite_mcap
+from mgdata.mcap import McapWriter
+from mgdata.migrate import rewrite_mcap
 from mgdata.synthetic import synthetic_episode
-from mgdata.zarr_io import ZarrWriter
+from mgdata.zarr import ZarrWriter
 
 
 def downgrade_episode(doc: dict) -> dict:

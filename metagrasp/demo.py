@@ -1,0 +1,118 @@
+"""``metagrasp demo``: the whole pipeline on a fresh machine, through the same verbs a user runs.
+
+collect (CGS, embedded train set) → inspect (contact sheet) → train (small preset, on-the-fly
+22× augmentation, held-out objects) → predict (affordance maps of one held-out image) →
+evaluate on household (network vs random vs antipodal, trials recorded) → Rerun recordings of
+the dataset and of the evaluation trials, and the first trials' replays rendered to PNG. Every
+step is resumable: running the demo again continues where a killed run stopped and redoes only
+the evaluation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+
+#: What trains from scratch at 224² in minutes. The paper's plain SGD at lr 1e-3 with the official
+#: probability clip stalls here: the clip gives the few confident-background segment pixels zero
+#: gradient, so the loss locks at their clipped value (measured on the 6,370 collection).
+TRAIN_RECIPE = ("--momentum", "0.9", "--lr", "0.01", "--no-clip")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from mgdata.cliargs import at_least, one_line_errors
+
+    p = sub.add_parser("demo", help="the whole pipeline in one command (≈ 10–20 min on 2 cores)",
+                       description="Collect a small dataset on the embedded train set, train the small network with "
+                                   "augmentation, evaluate it on household against the random and antipodal baselines, "
+                                   "and write a report folder (table, plots, contact sheet, affordance maps, .rrd).")
+    p.add_argument("--out", default="metagrasp-demo", metavar="DIR", help="report folder (default ./metagrasp-demo)")
+    p.add_argument("--samples", type=at_least(64), default=1500, metavar="N", help="episodes to collect (default 1500)")
+    p.add_argument("--steps", type=at_least(1), default=1500, metavar="S", help="training steps of batch 8 (default 1500)")
+    p.add_argument("--grasps", type=at_least(1), default=5, metavar="G",
+                   help="evaluation grasps per household object (default 5)")
+    p.add_argument("--workers", type=at_least(1), default=2, metavar="N", help="collector processes (default 2)")
+    p.add_argument("--seed", type=at_least(0), default=0, metavar="S", help="seed of every step (default 0)")
+    p.set_defaults(func=run_demo)
+    one_line_errors(p)
+
+
+def _step(title: str, argv: list[str]) -> None:
+    from metagrasp.cli import main
+
+    print(f"\n== {title}\n   metagrasp {' '.join(argv)}", file=sys.stderr, flush=True)
+    code = main(argv)
+    if code:
+        from mgdata.errors import DataError
+
+        raise DataError(f"demo step '{title}' failed (exit {code}); fix it and run the demo again to continue")
+
+
+def run_demo(args) -> int:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    data, run, ev = out / "data", out / "run", out / "eval"
+    started = time.perf_counter()
+    resume = ["--resume"] if (data / "collect.json").exists() else []
+    _step("1/6 collect grasp episodes in SAPIEN (corrective grasp strategy)",
+          ["collect", "--objects", "train", "--samples", str(args.samples), "--workers", str(args.workers),
+           "--seed", str(args.seed), "--out", str(data), *resume])
+    shards = sorted(str(p) for p in data.glob("shard-*.zarr"))
+    _step("2/6 inspect the dataset", ["inspect", *shards, "--grid", str(out / "contact_sheet.png"), "--seed", str(args.seed)])
+    resume = ["--resume"] if (run / "last.pt").exists() else []
+    _step("3/6 train the affordance interpreter network (small preset, 22× augmentation on the fly)",
+          ["train", "--data", *shards, "--out", str(run), "--preset", "small", "--arch", "metagrasp",
+           "--steps", str(args.steps), "--augment", "random", "--seed", str(args.seed), *TRAIN_RECIPE, *resume])
+    checkpoint = run / "best.pt" if (run / "best.pt").exists() else run / "last.pt"
+    image = _held_out_image(data, checkpoint, out / "held_out.png")
+    if image is not None:
+        _step("4/6 predict the affordance maps of a held-out image",
+              ["predict", str(image), "--checkpoint", str(checkpoint), "--out", str(out / "affordance.png")])
+    trials = ev / "trials.mcap"
+    ev.mkdir(exist_ok=True)
+    trials.unlink(missing_ok=True)
+    _step("5/6 evaluate on household: network vs random vs antipodal (singular objects)",
+          ["evaluate", "--policy", "network", "random", "antipodal", "--checkpoint", str(checkpoint),
+           "--scenario", "singular", "--objects", "household", "--grasps", str(args.grasps),
+           "--seed", str(args.seed), "--out", str(ev), "--record", str(trials)])
+    _step("6/6 Rerun recordings: the dataset and the evaluation trials",
+          ["view", *shards, "--limit", "200", "--save", str(out / "dataset.rrd")])
+    _step("   replay", ["replay", str(trials), "--trials", "30", "--save", str(out / "trials.rrd"),
+                        "--frames", str(out / "frames")])
+    minutes = (time.perf_counter() - started) / 60
+    table = json.loads((ev / "results.json").read_text())["table"]
+    report = out / "REPORT.md"
+    report.write_text(f"# MetaGrasp demo\n\n```\n{table}\n```\n\n" + "\n".join(f"- `{p.relative_to(out)}`" for p in sorted(
+        [out / "contact_sheet.png", out / "affordance.png", run / "curves.png", ev / "success_rate.png",
+         ev / "results.json", out / "dataset.rrd", out / "trials.rrd", out / "frames", data, run]) if p.exists()) + "\n")
+    print(f"\n{table}\n\ndemo finished in {minutes:.1f} min; everything is in {out}/:")
+    for name, what in (("REPORT.md", "the table and this list"), ("contact_sheet.png", "64 collected samples"),
+                       ("run/curves.png", "training loss and held-out metrics"),
+                       ("affordance.png", "affordance maps of a held-out image"),
+                       ("eval/success_rate.png", "success rates with 95 % intervals"),
+                       ("dataset.rrd", "rerun dataset.rrd"), ("trials.rrd", "rerun trials.rrd (3D replay)"),
+                       ("frames", "the first trials' replays rendered to PNG")):
+        if (out / name).exists():
+            print(f"  {str(out / name):<40} {what}")
+    return 0
+
+
+def _held_out_image(data: Path, checkpoint: Path, dest: Path) -> Path | None:
+    """The pre-grasp image of an episode whose object the training run held out."""
+    import cv2
+
+    from mgdata.zarr import open_dataset
+    from mgmodel.checkpoint import load_checkpoint
+
+    held = set(load_checkpoint(checkpoint)["data"].get("val_objects") or [])
+    dataset = open_dataset(sorted(str(p) for p in data.glob("shard-*.zarr")))
+    for i in range(len(dataset)):
+        ep = dataset.episode(i)
+        if not held or ep.objects[0].id in held:
+            cv2.imwrite(str(dest), cv2.cvtColor(ep.pre_rgb, cv2.COLOR_RGB2BGR))
+            return dest
+    return None

@@ -1,0 +1,534 @@
+"""Zarr v3 shards of grasp episodes: the training format (DESIGN §4).
+
+One shard is one Zarr v3 group. Every array runs along a sample axis N:
+
+* images ``pre_rgb``/``post_rgb`` (N, H, W, 3) uint8, ``pre_mask``/``post_mask`` (N, H, W) bool and,
+  only in a shard with depth, ``depth`` (N, H, W) float32. One sample is one chunk, and the
+  sharding codec packs ``block`` samples into one file, so a dataset stays at a few files per
+  ``block`` samples while one sample can still be read alone;
+* small per-sample columns (``episode_id``, ``label``, ``u``, ``v``, ``angle_index``, ``angle``) so
+  a sampler can see labels and ids without touching an image, and ``meta``: the episode's JSON
+  (``json.dumps(episode.meta())``) as a variable-length UTF-8 string, the source of truth from
+  which :meth:`ZarrShard.episode` rebuilds the exact episode. Each column chunk holds ``block``
+  samples.
+
+Crash safety: rewriting part of a shard file costs as much as writing all of it, so the writer
+buffers episodes and writes whole blocks, aligned with the shard files, one call per array. Only
+then does it raise the root attribute ``count``: the commit marker. Readers trust samples
+[0, count) and nothing else, so a killed writer leaves the last committed prefix. This relies on
+each file being replaced atomically, which holds for local paths (zarr's LocalStore writes a
+temporary file and renames it; ``file://`` URLs are served by it too) and for object stores
+(whole-object PUTs); other fsspec file systems may tear the file being written. One writer per
+shard at a time: parallel collectors each write their own shard.
+
+Reads are contiguous slices only: on a sharded array a fancy (orthogonal) selection costs about
+15 ms per sample against about 0.5 ms in a slice.
+"""
+
+from __future__ import annotations
+
+import bisect
+import json
+import os
+import re
+from collections.abc import Iterator, Sequence
+
+import numpy as np
+import zarr
+from zarr.codecs import BloscCodec, ZstdCodec
+from zarr.storage import FsspecStore, LocalStore
+
+from mgdata import __version__
+from mgdata.errors import DataError
+from mgdata.records import EPISODE_SCHEMA, IMAGE_FIELDS, Episode
+from mgdata.schema import CURRENT, validate
+
+DATASET_SCHEMA = "metagrasp.dataset"
+KIND = "episodes"
+DEFAULT_BLOCK = 64  # measured: 16 → 64 cuts CPU per sample by 15–20 % (fewer calls per sample) and halves the files
+#: Per-sample columns beside the images: name → dtype.
+COLUMNS = {"episode_id": "int64", "label": "uint8", "u": "int32", "v": "int32", "angle_index": "int8",
+           "angle": "float64"}
+META = "meta"
+
+
+def _column_values(e: Episode) -> dict:
+    g = e.grasp
+    return {"episode_id": e.episode_id, "label": e.label, "u": g.u, "v": g.v, "angle_index": g.angle_index,
+            "angle": g.angle}
+
+
+#: Root attributes the writer owns; ``attrs`` passed in may set the shard name and free-form keys only.
+WRITER_KEYS = frozenset({"schema", "schema_version", "software_version", "kind", "count", "next_episode_id",
+                         "image_height", "image_width", "has_depth", "arrays", "episode_schema_version"})
+
+#: Image compressors, picked by measurement (one core, 224², noise-free renders, per image and
+#: sample): blosc-lz4 writes an rgb in ~0.4 ms and reads it in ~0.2 ms at 28 KiB; zstd level 1
+#: needs ~30 % more time for 16 KiB. lz4 is the default because reading is the training loop's
+#: budget; pick zstd for archives and remote stores. Masks are < 1 KiB either way.
+CODECS = {
+    "lz4": (BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"),),
+    "zstd": (ZstdCodec(level=1),),
+}
+#: Byte-shuffle + zstd suits smooth float32 depth (~14 KiB per 224² sample against 196 KiB raw).
+DEPTH_CODEC = (BloscCodec(cname="zstd", clevel=3, shuffle="shuffle"),)
+#: Arrays grow in steps of this many blocks: a resize rewrites every array's metadata (~1.5 ms each).
+_CAPACITY_BLOCKS = 64
+_PARTIAL = re.compile(r"\.[0-9a-f]{32}\.partial$")  # LocalStore's temporary files, left by a kill
+
+
+def _image_arrays(height: int, width: int, has_depth: bool) -> dict[str, tuple[tuple[int, ...], str]]:
+    """name → (shape of one sample, dtype) of the image arrays of a shard."""
+    out = {}
+    for name in IMAGE_FIELDS:
+        out[name] = ((height, width, 3), "uint8") if name.endswith("rgb") else ((height, width), "bool")
+    if has_depth:
+        out["depth"] = ((height, width), "float32")
+    return out
+
+
+def _array_names(has_depth: bool) -> list[str]:
+    return [*IMAGE_FIELDS, *(["depth"] if has_depth else []), *COLUMNS, META]
+
+
+def _local_root(location: str | os.PathLike) -> str | None:
+    """The folder of a local path or ``file://`` URL; None for other URLs."""
+    text = os.fspath(location)
+    if text.startswith("file://"):
+        return text[len("file://"):]
+    return None if "://" in text else text
+
+
+def _store(location: str | os.PathLike, read_only: bool):
+    """A zarr store for a local path or an fsspec URL; ``file://`` goes to LocalStore for its atomic writes."""
+    text = os.fspath(location)
+    local = _local_root(text)
+    if local is not None:
+        return LocalStore(local, read_only=read_only)
+    try:
+        return FsspecStore.from_url(text, read_only=read_only)
+    except (ImportError, ValueError) as e:
+        raise DataError(f"{text}: cannot open this URL ({e})") from None
+
+
+def _open_group(location, read_only: bool) -> zarr.Group | None:
+    """The shard's root group, or None where there is no Zarr node at all."""
+    try:
+        return zarr.open_group(store=_store(location, read_only), mode="r" if read_only else "r+", zarr_format=3)
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, TypeError, KeyError) as e:
+        raise DataError(f"{location}: not a Zarr v3 group ({type(e).__name__}); expected a metagrasp shard") from None
+
+
+def _check_attrs(attrs: dict, where: str, kind: str = KIND) -> None:
+    validate(DATASET_SCHEMA, attrs, where)
+    if attrs["kind"] != kind:
+        what = "an episode shard" if kind == KIND else f"a shard of kind {kind!r}"
+        hint = "; open it with mgdata.augment.AugmentedShard" if attrs["kind"] == "augmented" else ""
+        raise DataError(f"{where}: kind is {attrs['kind']!r}, expected {kind!r} ({what}){hint}")
+
+
+def _open_arrays(group: zarr.Group, attrs: dict, where: str, allow_missing: bool) -> dict[str, zarr.Array]:
+    """The shard's arrays, checked against the layout its root attributes promise."""
+    h, w, depth = attrs["image_height"], attrs["image_width"], attrs["has_depth"]
+    listed = set(attrs["arrays"])
+    images = _image_arrays(h, w, depth)
+    arrays = {}
+    for name in _array_names(depth):
+        if name not in listed:
+            raise DataError(f"{where}: root attribute 'arrays' does not list {name!r}")
+        try:
+            arr = group[name]
+        except KeyError:
+            if allow_missing:
+                continue
+            raise DataError(f"{where}: array {name!r} is missing; the shard is incomplete") from None
+        if not isinstance(arr, zarr.Array):
+            raise DataError(f"{where}: {name!r} is a group, expected an array")
+        if name in images:
+            sample, dtype = images[name]
+            if arr.shape[1:] != sample or arr.dtype != np.dtype(dtype):
+                raise DataError(f"{where}: array {name!r} is {arr.dtype} {arr.shape[1:]}, expected {dtype} {sample}")
+        elif len(arr.shape) != 1:
+            raise DataError(f"{where}: array {name!r} has shape {arr.shape}, expected one value per sample")
+        if arr.shape[0] < attrs["count"]:
+            raise DataError(f"{where}: array {name!r} holds {arr.shape[0]} samples but count is {attrs['count']}")
+        arrays[name] = arr
+    return arrays
+
+
+def _default_name(location) -> str:
+    base = os.fspath(location).rstrip("/").rsplit("/", 1)[-1]
+    return base[:-len(".zarr")] if base.endswith(".zarr") else base or "shard"
+
+
+class ZarrWriter:
+    """Append episodes to a shard, creating it or resuming at its committed ``count``.
+
+    Episodes are copied into per-array block buffers as they arrive (so a caller may reuse its
+    image buffers) and written when a block's end is reached, then committed by raising
+    ``count``. Episode ids must increase; a resumed writer accepts ids from ``next_episode_id``.
+    An existing shard keeps its layout (block, codecs); ``image_size`` and ``has_depth`` must
+    match it.
+    """
+
+    def __init__(self, path: str | os.PathLike, *, block: int = DEFAULT_BLOCK, attrs: dict | None = None,
+                 image_size: tuple[int, int] = (224, 224), has_depth: bool = False, codec: str = "lz4"):
+        self.path = os.fspath(path)
+        attrs = dict(attrs or {})
+        owned = sorted(WRITER_KEYS & attrs.keys())
+        if owned:
+            raise DataError(f"attrs: {', '.join(owned)} set by the writer; pass only shard and free-form keys")
+        if codec not in CODECS:
+            raise DataError(f"codec: {codec!r} is not one of {', '.join(CODECS)}")
+        if block < 1:
+            raise DataError(f"block: {block} must be at least 1")
+        height, width = (int(x) for x in image_size)
+        self._group = _open_group(self.path, read_only=False)
+        if self._group is None:
+            self._group = self._create(attrs, block, height, width, bool(has_depth))
+        stored = dict(self._group.attrs)
+        _check_attrs(stored, self.path)
+        if (stored["image_height"], stored["image_width"], stored["has_depth"]) != (height, width, bool(has_depth)):
+            raise DataError(f"{self.path}: the shard holds {stored['image_width']}x{stored['image_height']} images "
+                            f"(depth: {stored['has_depth']}); the writer was asked for {width}x{height} "
+                            f"(depth: {has_depth})")
+        self._count = stored["count"]
+        self._next_id = stored["next_episode_id"]
+        self._arrays = self._prepare_arrays(stored, codec, block)
+        if attrs.keys() - stored.keys() or any(stored[k] != v for k, v in attrs.items() if k in stored):
+            merged = {**stored, **attrs}
+            _check_attrs(merged, self.path)
+            self._group.update_attributes(merged)
+        self._block = self._arrays["pre_rgb"].shards[0]
+        self._capacity_step = _CAPACITY_BLOCKS * self._block
+        self._resize(self._count)  # drop what a killed writer left beyond the commit
+        self._images = _image_arrays(height, width, bool(has_depth))
+        layout = {**self._images, **{name: ((), dtype) for name, dtype in COLUMNS.items()}}
+        self._buffers = {name: np.empty((self._block, *shape), dtype) for name, (shape, dtype) in layout.items()}
+        self._meta: list[str] = []
+        self._closed = False
+
+    def _create(self, attrs: dict, block: int, height: int, width: int, has_depth: bool) -> zarr.Group:
+        """Write the root attributes (count 0) first; the arrays follow in :meth:`_prepare_arrays`."""
+        local = _local_root(self.path)
+        if local and os.path.isdir(local) and os.listdir(local):
+            raise DataError(f"{self.path}: the folder is not empty and holds no Zarr group; choose a new path")
+        root = {"schema": DATASET_SCHEMA, "schema_version": CURRENT[DATASET_SCHEMA], "software_version": __version__,
+                "kind": KIND, "shard": _default_name(self.path), "count": 0, "next_episode_id": 0,
+                "image_height": height, "image_width": width, "has_depth": has_depth,
+                "arrays": _array_names(has_depth), "episode_schema_version": CURRENT[EPISODE_SCHEMA], **attrs}
+        _check_attrs(root, self.path)
+        try:
+            return zarr.open_group(store=_store(self.path, read_only=False), mode="w-", zarr_format=3,
+                                   attributes=root)
+        except (ValueError, FileExistsError) as e:
+            raise DataError(f"{self.path}: cannot create a shard here ({type(e).__name__}); choose a new path") \
+                from None
+
+    def _prepare_arrays(self, attrs: dict, codec: str, block: int) -> dict[str, zarr.Array]:
+        """Open the arrays for appending; an empty shard (count 0) gets them (re)created in the asked layout."""
+        if attrs["count"] == 0:
+            arrays = self._create_arrays(attrs, codec, block)
+        else:
+            arrays = _open_arrays(self._group, attrs, self.path, allow_missing=False)
+            self._remove_partials()
+        return {name: arr.with_config({"write_empty_chunks": True}) for name, arr in arrays.items()}
+
+    def _create_arrays(self, attrs: dict, codec: str, block: int) -> dict[str, zarr.Array]:
+        arrays = {}
+        images = _image_arrays(attrs["image_height"], attrs["image_width"], attrs["has_depth"])
+        for name, (sample, dtype) in images.items():
+            arrays[name] = self._group.create_array(
+                name, shape=(0, *sample), dtype=dtype, chunks=(1, *sample), shards=(block, *sample),
+                compressors=DEPTH_CODEC if name == "depth" else CODECS[codec], fill_value=0, overwrite=True)
+        for name, dtype in COLUMNS.items():
+            arrays[name] = self._group.create_array(name, shape=(0,), dtype=dtype, chunks=(block,),
+                                                    compressors=[ZstdCodec(level=1)], fill_value=0, overwrite=True)
+        arrays[META] = self._group.create_array(META, shape=(0,), dtype=str, chunks=(block,),
+                                                compressors=[ZstdCodec(level=3)], overwrite=True)
+        return arrays
+
+    def _remove_partials(self) -> None:
+        """Delete temporary files a killed LocalStore write left behind (never a committed file)."""
+        root = _local_root(self.path)
+        for folder, _, files in os.walk(root) if root else ():
+            for name in files:
+                if _PARTIAL.search(name):
+                    os.remove(os.path.join(folder, name))
+
+    @property
+    def count(self) -> int:
+        """Episodes committed so far (buffered ones not included)."""
+        return self._count
+
+    @property
+    def pending(self) -> int:
+        """Episodes appended but not yet committed."""
+        return len(self._meta)
+
+    @property
+    def next_episode_id(self) -> int:
+        """The smallest id the next appended episode may carry."""
+        return self._next_id
+
+    @property
+    def block(self) -> int:
+        return self._block
+
+    def append(self, episode: Episode) -> None:
+        if self._closed:
+            raise DataError(f"{self.path}: the writer is closed")
+        if not isinstance(episode, Episode):
+            raise DataError(f"append: expected an Episode, got {type(episode).__name__}")
+        eid, cam, (h, w) = episode.episode_id, episode.camera, self._images["pre_rgb"][0][:2]
+        if (cam.height, cam.width) != (h, w):
+            raise DataError(f"episode {eid}: image size {cam.width}x{cam.height}, the shard holds {w}x{h}")
+        if (episode.depth is not None) != ("depth" in self._images):
+            raise DataError(f"episode {eid}: depth {'present' if episode.depth is not None else 'missing'}, "
+                            f"the shard's has_depth is {'depth' in self._images}")
+        if eid < self._next_id:
+            raise DataError(f"episode {eid}: ids must increase; the next id may be {self._next_id} or more")
+        meta = json.dumps(episode.meta())
+        k = len(self._meta)
+        for name in self._images:
+            self._buffers[name][k] = getattr(episode, name)
+        for name, value in _column_values(episode).items():
+            self._buffers[name][k] = value
+        self._meta.append(meta)
+        self._next_id = episode.episode_id + 1
+        if (self._count + len(self._meta)) % self._block == 0:
+            self._write()
+
+    def flush(self) -> None:
+        """Write and commit what is buffered now, even part of a block (that shard file is rewritten later)."""
+        self._write()
+
+    def close(self) -> None:
+        """Commit the buffered tail and trim the arrays to ``count``; the shard can be reopened to append more."""
+        if not self._closed:
+            self._write()
+            self._resize(self._count)
+            self._closed = True
+
+    def __enter__(self) -> "ZarrWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _resize(self, n: int) -> None:
+        """Set every array's length; samples beyond ``count`` are never trusted, so any order is safe."""
+        for arr in self._arrays.values():
+            if arr.shape[0] != n:
+                arr.resize((n, *arr.shape[1:]))
+
+    def _write(self) -> None:
+        n = len(self._meta)
+        if n == 0:
+            return
+        start, stop = self._count, self._count + n
+        if self._arrays[META].shape[0] < stop:
+            self._resize(-(-stop // self._capacity_step) * self._capacity_step)
+        for name, buf in self._buffers.items():
+            self._arrays[name][start:stop] = buf[:n]
+        self._arrays[META][start:stop] = np.array(self._meta, dtype=object)
+        self._group.update_attributes({"count": stop, "next_episode_id": self._next_id})
+        self._count = stop
+        self._meta.clear()
+
+
+class ShardReader:
+    """What every shard reader shares: the root group opened read-only, its checked root
+    attributes, and the committed count. Subclasses open their own arrays."""
+
+    KIND = KIND
+
+    def __init__(self, path_or_url: str | os.PathLike):
+        self.path = os.fspath(path_or_url)
+        self._group = _open_group(self.path, read_only=True)
+        if self._group is None:
+            raise DataError(f"{self.path}: no Zarr store here; expected a metagrasp shard")
+        attrs = dict(self._group.attrs)
+        if "schema" not in attrs:
+            raise DataError(f"{self.path}: a Zarr group without metagrasp root attributes; not a metagrasp shard")
+        _check_attrs(attrs, self.path, self.KIND)
+        self._attrs, self._count = attrs, attrs["count"]
+        self._columns: dict[str, np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return self._count
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.path!r}, count={self._count})"
+
+    @property
+    def attrs(self) -> dict:
+        """A copy of the root attributes as read at open."""
+        return json.loads(json.dumps(self._attrs))
+
+    @property
+    def name(self) -> str:
+        return self._attrs["shard"]
+
+
+class ZarrShard(ShardReader):
+    """Read one shard: the committed samples [0, count) as episodes, blocks or columns."""
+
+    def __init__(self, path_or_url: str | os.PathLike):
+        super().__init__(path_or_url)
+        attrs = self._attrs
+        self._arrays = _open_arrays(self._group, attrs, self.path, allow_missing=self._count == 0)
+        self._images = tuple(_image_arrays(attrs["image_height"], attrs["image_width"], attrs["has_depth"]))
+
+    @property
+    def fields(self) -> tuple[str, ...]:
+        """Names of the arrays, images first."""
+        return tuple(_array_names(self._attrs["has_depth"]))
+
+    @property
+    def block_size(self) -> int:
+        """Samples per shard file: the read size that touches each file once."""
+        shards = self._arrays["pre_rgb"].shards if "pre_rgb" in self._arrays else None
+        return shards[0] if shards else DEFAULT_BLOCK
+
+    def _index(self, i: int) -> int:
+        i = int(i)
+        if i < 0:
+            i += self._count
+        if not 0 <= i < self._count:
+            raise IndexError(f"{self.path}: sample {i} is outside [0, {self._count})")
+        return i
+
+    def episode(self, i: int) -> Episode:
+        """Sample ``i`` as the exact episode that was written."""
+        i = self._index(i)
+        images = {name: self._arrays[name][i] for name in self._images}
+        meta = json.loads(str(self._arrays[META][i]))
+        return Episode.from_meta(meta, images, where=f"{self.path}[{i}]")
+
+    def block(self, start: int, stop: int, fields: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+        """Samples [start, stop) as one contiguous read per array (``fields``: which arrays, default all)."""
+        if not 0 <= start <= stop <= self._count:
+            raise IndexError(f"{self.path}: block [{start}, {stop}) is outside [0, {self._count})")
+        names = self.fields if fields is None else tuple(fields)
+        unknown = [n for n in names if n not in self.fields]
+        if unknown:
+            raise DataError(f"{self.path}: no array {unknown[0]!r}; the shard has {', '.join(self.fields)}")
+        return {name: self._arrays[name][start:stop] if name in self._arrays else self._empty(name) for name in names}
+
+    def _empty(self, name: str) -> np.ndarray:
+        """A zero-length array for a shard whose writer died before creating its arrays (count 0)."""
+        images = _image_arrays(self._attrs["image_height"], self._attrs["image_width"], self._attrs["has_depth"])
+        if name in images:
+            return np.zeros((0, *images[name][0]), images[name][1])
+        return np.zeros(0, COLUMNS[name]) if name in COLUMNS else np.array([], dtype=np.dtypes.StringDType())
+
+    def iter_episodes(self, block: int | None = None) -> Iterator[Episode]:
+        """All episodes in order, read a block at a time (about 2.5x faster than ``episode(i)`` in a loop)."""
+        step = block or self.block_size
+        for start in range(0, self._count, step):
+            data = self.block(start, min(start + step, self._count), (*self._images, META))
+            for k, text in enumerate(data[META]):
+                images = {name: data[name][k] for name in self._images}
+                yield Episode.from_meta(json.loads(str(text)), images, where=f"{self.path}[{start + k}]")
+
+    def column(self, name: str) -> np.ndarray:
+        """One per-sample column over [0, count): episode_id, label, u, v, angle_index or angle."""
+        if name not in COLUMNS:
+            raise DataError(f"{self.path}: {name!r} is not a column; columns are {', '.join(COLUMNS)}")
+        if name not in self._columns:
+            arr = self.block(0, self._count, (name,))[name]
+            arr.flags.writeable = False
+            self._columns[name] = arr
+        return self._columns[name]
+
+    def labels(self) -> np.ndarray:
+        return self.column("label")
+
+    def episode_ids(self) -> np.ndarray:
+        return self.column("episode_id")
+
+    def metas(self, start: int = 0, stop: int | None = None) -> list[dict]:
+        """The episodes' metadata (no images) for samples [start, stop)."""
+        stop = self._count if stop is None else stop
+        return [json.loads(str(t)) for t in self.block(start, stop, (META,))[META]]
+
+    def object_ids(self) -> list[tuple[str, ...]]:
+        """Per sample, the ids of the scene's objects (for object-level train/test splits)."""
+        return [tuple(o["id"] for o in m["scene"]["objects"]) for m in self.metas()]
+
+
+class Dataset:
+    """Many shards as one sequence: global index i → (shard, local index), shards in the given order."""
+
+    def __init__(self, shards: Sequence[ZarrShard]):
+        self.shards = list(shards)
+        sizes = {(s.attrs["image_height"], s.attrs["image_width"], s.attrs["has_depth"]) for s in self.shards}
+        if len(sizes) > 1:
+            raise DataError(f"dataset: shards mix image layouts (height, width, depth): {sorted(sizes)}")
+        self._starts = [0]
+        for shard in self.shards:
+            self._starts.append(self._starts[-1] + len(shard))
+
+    def __len__(self) -> int:
+        return self._starts[-1]
+
+    def __getitem__(self, i: int) -> Episode:
+        return self.episode(i)
+
+    def locate(self, i: int) -> tuple[int, int]:
+        """(shard number, index inside that shard) of global sample ``i``."""
+        i = int(i)
+        if i < 0:
+            i += len(self)
+        if not 0 <= i < len(self):
+            raise IndexError(f"dataset: sample {i} is outside [0, {len(self)})")
+        k = bisect.bisect_right(self._starts, i) - 1
+        return k, i - self._starts[k]
+
+    def episode(self, i: int) -> Episode:
+        k, j = self.locate(i)
+        return self.shards[k].episode(j)
+
+    def iter_episodes(self) -> Iterator[Episode]:
+        for shard in self.shards:
+            yield from shard.iter_episodes()
+
+    def iter_blocks(self, block: int | None = None,
+                    fields: Sequence[str] | None = None) -> Iterator[dict[str, np.ndarray]]:
+        """Contiguous blocks of at most ``block`` samples (default: each shard's file size), never across shards.
+
+        Each dict also carries ``index``: the global sample indices of its rows.
+        """
+        for k, shard in enumerate(self.shards):
+            step = block or shard.block_size
+            for start in range(0, len(shard), step):
+                stop = min(start + step, len(shard))
+                data = shard.block(start, stop, fields)
+                data["index"] = np.arange(self._starts[k] + start, self._starts[k] + stop)
+                yield data
+
+    def column(self, name: str) -> np.ndarray:
+        """A per-sample column over the whole dataset."""
+        parts = [s.column(name) for s in self.shards]
+        return np.concatenate(parts) if parts else np.zeros(0, COLUMNS.get(name, "int64"))
+
+    def labels(self) -> np.ndarray:
+        return self.column("label")
+
+    def episode_ids(self) -> np.ndarray:
+        return self.column("episode_id")
+
+    def object_ids(self) -> list[tuple[str, ...]]:
+        return [ids for s in self.shards for ids in s.object_ids()]
+
+
+def open_dataset(paths: Sequence[str | os.PathLike]) -> Dataset:
+    """Open shards (local paths or fsspec URLs: ``file://…``, ``memory://…``, ``s3://…``) as one dataset."""
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]
+    if not paths:
+        raise DataError("dataset: no shard paths given")
+    return Dataset([ZarrShard(p) for p in paths])

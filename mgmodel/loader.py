@@ -1,0 +1,540 @@
+"""Training samples for torch from metagrasp Zarr shards: whole-block reads, shuffled blocks, label maps.
+
+:class:`GraspDataset` is a ``torch.utils.data.IterableDataset`` over one or many shards of kind
+"episodes" or "augmented" (local paths or fsspec URLs). A random single-sample read of a sharded
+array costs 0.9–2 ms, a contiguous block ≈ 0.5 ms per sample (DESIGN §4), so it never indexes at
+random. Each epoch it shuffles the order of the blocks (a block = one shard file), deals them out
+to the DataLoader workers round-robin, so every sample comes exactly once per epoch and no two
+workers read the same block, reads ``buffer_blocks`` blocks at a time and shuffles the items of
+that window. Each worker opens its own stores on first use: the dataset pickles with no open
+handle.
+
+On episode shards, ``augment`` picks the items: ``False`` (default) one per trainable episode;
+``"random"`` (or ``True``) one random variant of the 22 per episode and epoch, drawn among those
+that keep the grasp in the image; ``"all"`` every item of :class:`mgdata.augment.AugmentedView`,
+the same items with the same index as a store written by ``metagrasp augment``. The lazy path is
+the better shuffle for the memory: a window holds source images, each worth 22 items, while a
+materialized store keeps the 22 variants of a source next to each other, so its window of
+``buffer_blocks`` (default 16 there) blocks mixes only ~``buffer_blocks·block/22`` sources.
+
+Each item (or batch, stacked along a first dimension) is a dict of tensors:
+
+- ``image`` float32 (3, H, W) in [0, 1], rotated so the closing direction is horizontal; with
+  ``image_dtype="uint8"`` the same pixels as uint8 (3, H, W), for a model that normalises on its
+  device (4× fewer bytes through the worker queues);
+- ``cls`` int64 (H, W) class codes and ``weight`` float32 (H, W) loss weights (:mod:`mgdata.labels`);
+  with ``targets="compact"`` cls is uint8 and weight absent, for :func:`expand` on the device;
+- ``label`` int64; ``centre`` int64 (2,) = (u', v') and ``residual`` float64 (closing direction,
+  radians) after the alignment; ``clipped`` int64 segment pixels lost at the border;
+- ``angle`` float64: the grasp angle before the alignment; provenance ``index`` (int64: the item's
+  index — j of the augmented set for ``"all"`` and augmented shards, the episode's index in the
+  dataset otherwise), ``episode_id``, ``flip`` (bool), ``degrees`` (float64).
+
+The label maps use ``LabelConfig()``, whose default ``align="bin"`` keeps an augmentation's
+±5° as a residual tilt against the horizontal segment (the official release).
+
+``batch_size`` makes the dataset yield whole batches (use ``DataLoader(ds, batch_size=None)``):
+one allocation per field, filled in place, in shared memory inside a worker (no copy on the way
+to the main process), small fields packed (:class:`Packed`). This is the fast path: the bytes a
+worker hands over cost more than their computing here (measured: a 1.2 MB float32/int64/float32
+sample crosses at ~1,000–1,200 samples/s with no work at all), so ``image_dtype="uint8"`` with
+``targets="compact"`` (cls uint8, no weight: 200 KB a sample) and :func:`expand` on the training
+device is the layout for speed.
+
+``balanced=True`` makes every batch half positives, half negatives (8 + 8 at ``batch_size=16``,
+as the authors): within each window the minority class is cycled in fresh random orders until
+the majority is used up, so every item still comes at least once an epoch; a window with no item
+of one class is dropped with a warning.
+
+Threads: a worker forked from a process whose cv2 thread pool has run works single-threaded
+(cv2's pool does not survive a fork, and ``cv2.setNumThreads`` in such a child hangs, so this
+module never calls it); a worker forked before any cv2 call starts a pool of its own. For a
+predictable one thread per worker, call ``cv2.setNumThreads(1)`` in the main process before the
+first cv2 call (as ``tools/bench_loader.py`` does).
+
+torch is imported on first use of :class:`GraspDataset`, never when this module is imported.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from collections.abc import Iterable, Iterator, Sequence
+
+import numpy as np
+
+from mgdata.augment import VARIANTS, augment
+from mgdata.augment import AUGMENTED_KIND, AugmentedShard, AugmentedView, read_training, shard_kind
+from mgdata.errors import DataError
+from mgdata.labels import LabelConfig, LabeledSample, label_map
+from mgdata.records import TrainingSample
+
+AUGMENT_MODES = (False, "random", "all")
+SPLITS = ("scene", "target")  # what a held-out object split looks at (split_by_object)
+#: Default window, in blocks: episode blocks are worth 22 items each under "all"; augmented ones are not.
+BUFFER_BLOCKS = {"episodes": 4, AUGMENTED_KIND: 16}
+_META = ("index", "episode_id", "flip", "degrees", "angle", "label")
+
+
+def __getattr__(name: str):
+    if name == "GraspDataset":
+        import torch.utils.data
+
+        cls = type("GraspDataset", (_GraspDataset, torch.utils.data.IterableDataset),
+                   {"__module__": __name__, "__doc__": _GraspDataset.__doc__})
+        globals()["GraspDataset"] = cls  # pickle finds instances' class here, in the workers too
+        return cls
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+class _GraspDataset:
+    """Label-mapped training samples of Zarr shards, read block by block (module docstring).
+
+    ``paths``: shards of one kind. ``augment``: False, True/"random" or "all" (episode shards).
+    ``variants``: the (flip, degrees) pairs. ``label_config``: the label maps. ``shuffle``/``seed``:
+    block order and window shuffle. ``buffer_blocks``: blocks per window (memory vs. mixing).
+    ``batch_size``/``drop_last``/``balanced``: yield whole batches. ``image_dtype``/``targets``:
+    the output layout. ``objects``: keep only samples whose objects are all in this set (one side
+    of :func:`split_by_object`; ``split`` says which objects of a scene count).
+    """
+
+    def __init__(self, paths, *, augment=False, variants: Sequence = VARIANTS,
+                 label_config: LabelConfig = LabelConfig(), shuffle: bool = True, seed: int = 0,
+                 buffer_blocks: int | None = None, batch_size: int | None = None, balanced: bool = False,
+                 drop_last: bool = False, image_dtype: str = "float32", targets: str = "full",
+                 objects: Iterable[str] | None = None, split: str = "scene"):
+        self.paths = [os.fspath(p) for p in ([paths] if isinstance(paths, (str, os.PathLike)) else paths)]
+        if not self.paths:
+            raise DataError("GraspDataset: no shard paths given")
+        self.augment = "random" if augment is True else augment
+        if self.augment not in AUGMENT_MODES:
+            raise DataError(f"GraspDataset: augment={augment!r} is not one of False, True/'random', 'all'")
+        if image_dtype not in ("float32", "uint8"):
+            raise DataError(f"GraspDataset: image_dtype {image_dtype!r} is not 'float32' or 'uint8'")
+        if targets not in ("full", "compact"):
+            raise DataError(f"GraspDataset: targets {targets!r} is not 'full' or 'compact'")
+        self.targets = targets
+        if batch_size is not None and batch_size < 1:
+            raise DataError(f"GraspDataset: batch_size {batch_size} must be at least 1")
+        if balanced and (batch_size is None or batch_size % 2):
+            raise DataError("GraspDataset: balanced batches need an even batch_size (16 → 8 positive + 8 negative)")
+        kinds = {shard_kind(p) for p in self.paths}
+        if len(kinds) > 1:
+            raise DataError(f"GraspDataset: shards mix kinds {sorted(kinds)}; use one kind per dataset")
+        self.kind = kinds.pop()
+        if self.kind == AUGMENTED_KIND and self.augment:
+            raise DataError("GraspDataset: augmented shards are augmented already; use augment=False")
+        self.label_config, self.shuffle, self.seed = label_config, bool(shuffle), int(seed)
+        self.buffer_blocks = int(BUFFER_BLOCKS[self.kind] if buffer_blocks is None else buffer_blocks)
+        if self.buffer_blocks < 1:
+            raise DataError(f"GraspDataset: buffer_blocks {buffer_blocks} must be at least 1")
+        self.batch_size, self.balanced, self.drop_last, self.image_dtype = batch_size, bool(balanced), drop_last, \
+            image_dtype
+        self._epoch: int | None = None
+        self._iterations = 0
+        self._open: tuple[int, list] | None = None
+        if self.kind == "episodes":
+            self._read_episode_index(variants)
+        else:
+            self._read_augmented_index()
+        if objects is not None:
+            self._keep &= object_mask(self._objects, objects, split)
+        self._units = self._make_units()
+
+    # ---- the index, read once in the constructing process, without images ----
+
+    def _read_episode_index(self, variants) -> None:
+        view = AugmentedView(self.paths, variants)
+        t = view.table
+        self._view, self._objects = view, t.objects
+        self._starts, self._blocks = t.starts, t.blocks
+        self._keep, self._label, self._episode_id = t.trainable.copy(), t.label, t.episode_id
+        if self.augment == "random":
+            self._keep &= view.inside.any(1)  # a sample no variant keeps in the image has nothing to draw
+        self.variants = view.variants
+        self.height, self.width = t.height, t.width
+
+    def _read_augmented_index(self) -> None:
+        shards = [AugmentedShard(p) for p in self.paths]
+        sizes = {(s.attrs["image_height"], s.attrs["image_width"]) for s in shards}
+        if len(sizes) > 1:
+            raise DataError(f"GraspDataset: shards mix image sizes {sorted(sizes)}")
+        self._view, self.variants = None, ()
+        self._objects = tuple(ids for s in shards for ids in s.object_ids())
+        self._starts = np.cumsum([0, *(len(s) for s in shards)])
+        self._blocks = tuple(s.block_size for s in shards)
+        cat = {name: np.concatenate([s.column(name) for s in shards])
+               for name in ("label", "source_episode_id", "flip", "degrees")}
+        self._keep = np.ones(len(cat["label"]), bool)
+        self._label, self._episode_id = cat["label"], cat["source_episode_id"]
+        self._flip, self._degrees = cat["flip"], cat["degrees"]
+        self.height, self.width = sizes.pop()
+
+    def _make_units(self) -> list[tuple[int, int, int]]:
+        """(shard, start, stop) of every block that holds a kept sample (and, for "all", an item)."""
+        units = []
+        for k, step in enumerate(self._blocks):
+            n = int(self._starts[k + 1] - self._starts[k])
+            for a in range(0, n, step):
+                unit = (k, a, min(a + step, n))
+                if len(self._items(unit, None)[0]):
+                    units.append(unit)
+        return units
+
+    def _items(self, unit, choice) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(index, position in the block, variant or −1) of the unit's items."""
+        k, a, b = unit
+        ga, gb = int(self._starts[k]) + a, int(self._starts[k]) + b
+        if self.augment == "all":
+            j0, j1 = np.searchsorted(self._view.source, [ga, gb])
+            j = np.arange(j0, j1)
+            src = self._view.source[j0:j1]
+            m = self._keep[src]
+            return j[m], src[m] - ga, self._view.variant[j[m]]
+        i = ga + np.flatnonzero(self._keep[ga:gb])
+        var = choice[i] if self.augment == "random" and choice is not None else np.full(len(i), -1, np.int64)
+        return i, i - ga, var
+
+    # ---- public ----
+
+    @property
+    def num_samples(self) -> int:
+        """Items in one epoch, before batching (balanced batches repeat some of the minority class)."""
+        if self.augment == "all":
+            return int(self._keep[self._view.source].sum())
+        return int(self._keep.sum())
+
+    def __len__(self) -> int:
+        if self.batch_size is not None:
+            raise TypeError("GraspDataset yields batches; the batch count depends on the workers, "
+                            "use .num_samples for the items per epoch")
+        return self.num_samples
+
+    def set_epoch(self, epoch: int) -> None:
+        """Fix the epoch's shuffle: call it before each epoch for orders that depend on the seed and
+        the epoch alone. Without it, each DataLoader iterator draws its order from torch's RNG
+        (reproducible under ``torch.manual_seed``). Persistent workers keep the value they started
+        with and count their epochs on top of it, so their epochs differ either way."""
+        if int(epoch) < 0:
+            raise DataError(f"set_epoch: {epoch} must be a non-negative integer")
+        self._epoch = int(epoch)
+
+    def object_ids(self) -> list[tuple[str, ...]]:
+        """Per sample of the shards (object filter or not), the ids of its scene's objects."""
+        return list(self._objects)
+
+    def labels(self) -> np.ndarray:
+        """Per sample of the shards, the label."""
+        return self._label
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_open": None}
+
+    # ---- iteration ----
+
+    def _shards(self) -> list:
+        """This process's open stores: opened on first use, again after a fork, never pickled."""
+        if self._open is None or self._open[0] != os.getpid():
+            from mgdata.zarr import ZarrShard
+
+            opener = ZarrShard if self.kind == "episodes" else AugmentedShard
+            self._open = (os.getpid(), [opener(p) for p in self.paths])
+        return self._open[1]
+
+    def _epoch_key(self, info) -> list[int]:
+        """The seed of this epoch's order, the same in every worker of one DataLoader iterator."""
+        self._iterations += 1  # per copy: a persistent worker's copy counts its epochs
+        if info is None:
+            return [self._epoch if self._epoch is not None else self._iterations - 1]
+        base = self._epoch if self._epoch is not None else int(info.seed - info.id)  # the iterator's base seed
+        return [base, self._iterations - 1]
+
+    def _choose_variants(self, rng: np.random.Generator) -> np.ndarray:
+        """Per sample, one variant drawn uniformly among those that keep its grasp in the image."""
+        inside = self._view.inside
+        pick = (rng.random(len(inside)) * inside.sum(1)).astype(np.int64)
+        return np.argmax(np.cumsum(inside, 1) > pick[:, None], axis=1)
+
+    def _read(self, unit) -> dict[str, np.ndarray]:
+        k, a, b = unit
+        shard = self._shards()[k]
+        if self.kind == "episodes":
+            ga = int(self._starts[k]) + a
+            rgb, mask = read_training(shard, a, b, self._label[ga:ga + b - a])
+            return {"rgb": rgb, "mask": mask}
+        d = shard.block(a, b, ("image", "mask", "u", "v", "angle", "label"))
+        return {"rgb": d["image"], "mask": d["mask"], "u": d["u"], "v": d["v"], "angle": d["angle"],
+                "label": d["label"]}
+
+    def _sample(self, unit, data, pos: int, index: int, var: int) -> tuple[LabeledSample, tuple]:
+        k, a, _ = unit
+        if self.kind == "episodes":
+            g = int(self._starts[k]) + a + pos
+            s = self._view.table.sample(g, data["rgb"][pos], data["mask"][pos])
+            flip, degrees = self.variants[var] if var >= 0 else (False, 0)
+            if var >= 0:
+                s = augment(s, flip, degrees)
+        else:
+            g = index
+            s = TrainingSample(data["rgb"][pos], data["mask"][pos], float(data["u"][pos]), float(data["v"][pos]),
+                               float(data["angle"][pos]), int(data["label"][pos]))
+            flip, degrees = bool(self._flip[g]), float(self._degrees[g])
+        lab = label_map(s.rgb, s.mask, s.u, s.v, s.angle, s.label, self.label_config)
+        return lab, (index, int(self._episode_id[g]), flip, float(degrees), s.angle, s.label)
+
+    def _order(self, labels: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """The window's item order: shuffled, or balanced batches of half positives, half negatives."""
+        order = rng.permutation(len(labels)) if self.shuffle else np.arange(len(labels))
+        if not self.balanced:
+            return order
+        half = self.batch_size // 2
+        pos, neg = order[labels[order] == 1], order[labels[order] == 0]
+        if not len(pos) or not len(neg):
+            warnings.warn(f"GraspDataset: a window of {len(labels)} items holds only "
+                          f"{'negatives' if len(neg) else 'positives'}; its items are dropped from balanced batches "
+                          f"(raise buffer_blocks)", stacklevel=2)
+            return order[:0]
+        n_batches = -(-max(len(pos), len(neg)) // half)
+        pos, neg = (_cycle(x, n_batches * half, rng) for x in (pos, neg))
+        return np.concatenate([pos.reshape(n_batches, half), neg.reshape(n_batches, half)], axis=1).reshape(-1)
+
+    def _stream(self, info) -> Iterator[tuple[LabeledSample, tuple]]:
+        wid, nw = (info.id, info.num_workers) if info is not None else (0, 1)
+        key = self._epoch_key(info)
+        rng = np.random.default_rng([self.seed, 0, *key])
+        order = rng.permutation(len(self._units)) if self.shuffle else np.arange(len(self._units))
+        choice = self._choose_variants(np.random.default_rng([self.seed, 1, *key])) \
+            if self.augment == "random" else None
+        local = np.random.default_rng([self.seed, 2, wid, *key])
+        mine = [self._units[u] for u in order[wid::nw]]
+        for w0 in range(0, len(mine), self.buffer_blocks):
+            window = mine[w0:w0 + self.buffer_blocks]
+            datas, parts = [], []
+            for w, (k, a, b) in enumerate(window):
+                index, pos, var = self._items((k, a, b), choice)
+                datas.append(self._read((k, a, b)))
+                label = self._label[int(self._starts[k]) + a + pos] if self.kind == "episodes" else self._label[index]
+                parts.append((np.full(len(index), w), pos, index, var, label))
+            which, pos, index, var, labels = (np.concatenate(x) for x in zip(*parts))
+            for q in self._order(labels, local):
+                w = int(which[q])
+                yield self._sample(window[w], datas[w], int(pos[q]), int(index[q]), int(var[q]))
+
+    def __iter__(self):
+        import torch.utils.data
+
+        info = torch.utils.data.get_worker_info()
+        stream = self._stream(info)
+        if self.batch_size is None:
+            for lab, meta in stream:
+                yield labeled_item(lab, meta, self.image_dtype, self.targets)
+            return
+        labs, metas = [], []
+        for lab, meta in stream:
+            labs.append(lab)
+            metas.append(meta)
+            if len(labs) == self.batch_size:
+                yield labeled_batch(labs, metas, self.image_dtype, self.targets, shared=info is not None)
+                labs, metas = [], []
+        if labs and not self.drop_last and not self.balanced:
+            yield labeled_batch(labs, metas, self.image_dtype, self.targets, shared=info is not None)
+
+
+def _cycle(items: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``items`` then fresh random orders of them, to length ``n``."""
+    reps = [items] + [rng.permutation(items) for _ in range(-(-n // len(items)) - 1)]
+    return np.concatenate(reps)[:n]
+
+
+def _image(lab: LabeledSample, out: np.ndarray) -> None:
+    """HWC uint8 → CHW into ``out`` (float32 in [0, 1] or uint8)."""
+    chw = lab.image.transpose(2, 0, 1)
+    if out.dtype == np.uint8:
+        out[...] = chw
+    else:
+        np.divide(chw, np.float32(255), out=out)
+
+
+def labeled_item(lab: LabeledSample, meta: tuple, image_dtype: str = "float32", targets: str = "full") -> "Packed":
+    """One label map as the dict of tensors of the module docstring."""
+    import torch
+
+    h, w = lab.cls.shape
+    image = np.empty((3, h, w), np.uint8 if image_dtype == "uint8" else np.float32)
+    _image(lab, image)
+    index, episode_id, flip, degrees, angle, label = meta
+    big = {"image": torch.from_numpy(image), "cls": torch.from_numpy(lab.cls)} if targets == "compact" else \
+        {"image": torch.from_numpy(image), "cls": torch.from_numpy(lab.cls.astype(np.int64)),
+         "weight": torch.from_numpy(lab.weight)}
+    return Packed(**big, **{"label": torch.tensor(label, dtype=torch.int64),
+            "centre": torch.tensor(lab.centre, dtype=torch.int64),
+            "residual": torch.tensor(lab.residual, dtype=torch.float64),
+            "clipped": torch.tensor(lab.clipped, dtype=torch.int64),
+            "angle": torch.tensor(angle, dtype=torch.float64), "index": torch.tensor(index, dtype=torch.int64),
+            "episode_id": torch.tensor(episode_id, dtype=torch.int64), "flip": torch.tensor(flip),
+            "degrees": torch.tensor(degrees, dtype=torch.float64)})
+
+
+def _empty(shape: tuple[int, ...], dtype, shared: bool):
+    """A tensor, in shared memory when ``shared`` (as default_collate does in a worker: no copy later)."""
+    import torch
+
+    if not shared:
+        return torch.empty(shape, dtype=dtype)
+    elem = torch.empty(0, dtype=dtype)
+    storage = elem._typed_storage()._new_shared(math.prod(shape), device=elem.device)
+    return elem.new(storage).resize_(*shape)
+
+
+def labeled_batch(labs: Sequence[LabeledSample], metas: Sequence[tuple], image_dtype: str = "float32",
+                  targets: str = "full", shared: bool = False) -> "Packed":
+    """Label maps stacked into one batch, each big field allocated once and filled in place."""
+    import torch
+
+    n, (h, w) = len(labs), labs[0].cls.shape
+    compact = targets == "compact"
+    out = Packed(image=_empty((n, 3, h, w), torch.uint8 if image_dtype == "uint8" else torch.float32, shared),
+                cls=_empty((n, h, w), torch.uint8 if compact else torch.int64, shared))
+    if not compact:
+        out["weight"] = _empty((n, h, w), torch.float32, shared)
+    image, cls = out["image"].numpy(), out["cls"].numpy()
+    weight = None if compact else out["weight"].numpy()
+    for b, lab in enumerate(labs):
+        _image(lab, image[b])
+        cls[b] = lab.cls
+        if weight is not None:
+            weight[b] = lab.weight
+    cols = dict(zip(_META, zip(*metas)))
+    out.update(label=torch.tensor(cols["label"], dtype=torch.int64),
+               centre=torch.tensor([lab.centre for lab in labs], dtype=torch.int64),
+               residual=torch.tensor([lab.residual for lab in labs], dtype=torch.float64),
+               clipped=torch.tensor([lab.clipped for lab in labs], dtype=torch.int64),
+               angle=torch.tensor(cols["angle"], dtype=torch.float64),
+               index=torch.tensor(cols["index"], dtype=torch.int64),
+               episode_id=torch.tensor(cols["episode_id"], dtype=torch.int64),
+               flip=torch.tensor(cols["flip"], dtype=torch.bool),
+               degrees=torch.tensor(cols["degrees"], dtype=torch.float64))
+    return out
+
+
+#: Fields that cross processes as tensors of their own; the small per-sample rest travels packed.
+_BIG = ("image", "cls", "weight")
+
+
+class Packed(dict):
+    """An item or batch dict whose small fields cross a process boundary packed into one bytes object.
+
+    From a DataLoader worker, every tensor costs a shared-memory file and a file descriptor (≈ 0.3 ms
+    a tensor, measured here), and a sample has nine small fields beside its two or three images.
+    """
+
+    def __copy__(self) -> "Packed":
+        return Packed(self)
+
+    def __reduce__(self):
+        small = [(k, v.contiguous().numpy()) for k, v in self.items() if k not in _BIG]
+        spec = [(k, a.dtype.str, a.shape) for k, a in small]
+        return _unpack, ({k: v for k, v in self.items() if k in _BIG}, b"".join(a.tobytes() for _, a in small), spec)
+
+
+def _unpack(big: dict, packed: bytes, spec: list) -> Packed:
+    import torch
+
+    out, offset = Packed(big), 0
+    for name, dtype, shape in spec:
+        dt = np.dtype(dtype)
+        size = dt.itemsize * math.prod(shape)
+        out[name] = torch.from_numpy(np.frombuffer(packed, dt, math.prod(shape), offset).reshape(shape).copy())
+        offset += size
+    return out
+
+
+def expand(batch: dict, label_config: LabelConfig = LabelConfig(), device=None) -> dict:
+    """A batch of ``targets="compact"`` (uint8 cls, no weight) or uint8 images made whole on ``device``:
+    image float32 in [0, 1], cls int64 and weight float32 from ``label_config``'s class weights."""
+    import torch
+
+    out = {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+    if out["image"].dtype == torch.uint8:
+        out["image"] = out["image"].float().div_(255)
+    if out["cls"].dtype == torch.uint8:
+        table = torch.from_numpy(label_config.weight_table()).to(out["cls"].device)
+        out["weight"] = table[out["cls"].long()]
+        out["cls"] = out["cls"].long()
+    return out
+
+
+# ---- object-level splits ----
+
+def _object_ids_of(dataset) -> list[tuple[str, ...]]:
+    if hasattr(dataset, "object_ids"):
+        return list(dataset.object_ids())
+    if isinstance(dataset, (str, os.PathLike)):
+        dataset = [dataset]
+    items = list(dataset)
+    if items and isinstance(items[0], (str, os.PathLike)):
+        from mgdata.augment import open_shard
+
+        return [ids for p in items for ids in open_shard(p).object_ids()]
+    return [tuple(ids) for ids in items]
+
+
+def split_keys(object_ids: Sequence[tuple[str, ...]], split: str = "scene") -> list[tuple[str, ...]]:
+    """The ids a split looks at per sample: the whole scene's, or (``"target"``) only the grasped
+    object's, which every episode lists first."""
+    if split not in SPLITS:
+        raise DataError(f"split: {split!r} is not one of {', '.join(SPLITS)}")
+    return [tuple(ids) for ids in object_ids] if split == "scene" else [tuple(ids[:1]) for ids in object_ids]
+
+
+def split_by_object(dataset, val_fraction: float, seed: int = 0,
+                    split: str = "scene") -> tuple[frozenset[str], frozenset[str]]:
+    """(train object ids, validation object ids): a seeded split of the objects, not of the samples.
+
+    ``dataset`` is anything with ``object_ids()`` (GraspDataset, AugmentedView, Dataset, shards),
+    shard paths, or per-sample id tuples. ``split="scene"``: objects that share a scene go to the
+    same side, so no object is ever on both. Piles of many objects chain nearly every object into
+    one scene group; ``split="target"`` splits by the grasped object alone — a held-out object is
+    then never grasped in training but may lie beside a grasped one. About ``val_fraction`` of the
+    objects go to validation (at least one and not all, when 0 < val_fraction < 1 and the scenes
+    allow); the result depends only on the set of objects and the seed, not on the order of the
+    samples.
+    """
+    if not (isinstance(val_fraction, (int, float)) and 0 <= val_fraction <= 1):
+        raise DataError(f"split_by_object: val_fraction {val_fraction!r} must be in [0, 1]")
+    parent: dict[str, str] = {}
+
+    def find(x: str) -> str:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for ids in split_keys(_object_ids_of(dataset), split):
+        for x in ids:
+            parent.setdefault(x, x)
+        for x in ids[1:]:
+            parent[find(x)] = find(ids[0])
+    groups: dict[str, list[str]] = {}
+    for x in parent:
+        groups.setdefault(find(x), []).append(x)
+    groups_sorted = sorted(tuple(sorted(g)) for g in groups.values())
+    n = len(parent)
+    target = round(val_fraction * n)
+    if 0 < val_fraction < 1 and len(groups_sorted) > 1:
+        target = max(target, 1)
+    val: set[str] = set()
+    order = np.random.default_rng(seed).permutation(len(groups_sorted))
+    for taken, g in enumerate(order):
+        if len(val) >= target or (val_fraction < 1 and taken == len(order) - 1 and val):
+            break
+        val.update(groups_sorted[g])
+    return frozenset(parent.keys() - val), frozenset(val)
+
+
+def object_mask(object_ids: Sequence[tuple[str, ...]], allowed: Iterable[str], split: str = "scene") -> np.ndarray:
+    """Per sample: True when every object of its scene (``split="target"``: the grasped object) is
+    in ``allowed`` (e.g. one side of a split)."""
+    allowed = frozenset(allowed)
+    return np.array([bool(ids) and all(x in allowed for x in ids) for ids in split_keys(object_ids, split)], bool)

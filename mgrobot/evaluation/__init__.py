@@ -1,0 +1,1 @@
+"""Evaluation: grasp policies, the paper's scenarios, success statistics, tables and plots."""

@@ -1,0 +1,362 @@
+"""Grasp policies behind one interface: an observation in, one planned grasp out.
+
+A policy sees only what a real robot's camera gives it (:class:`PolicyObservation`: colour,
+depth, camera, and the segmentation masks a perception stack would provide) and returns a
+:class:`GraspPlan` — a pixel (u, v) and an image angle from the 16 bins, closing along
+(cos angle, sin angle) as in :mod:`mgrobot.sim.antipodal` and :mod:`mgmodel.infer`. It never touches the
+simulator, so the same policy object could drive a real arm.
+
+- ``random``: a random object pixel and a random one of the 16 angles (the collector's rule).
+- ``antipodal``: the analytic baseline: candidates on the mask scored by the image-space
+  antipodal rule (paper eq. 5–7), wider than the opening rejected, fingers kept off neighbours.
+- ``network`` / ``mag``: a trained affordance network run over 16 rotations (:func:`mgmodel.infer.predict`);
+  the two differ only in the checkpoint they accept.
+
+Every policy is seeded, and :meth:`Policy.reset` re-seeds it, so a scenario can give each object
+its own stream and two policies see the same sequence of scenes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from mgdata.errors import DataError
+from mgdata.records import N_ANGLES, Camera, angle_of_index
+
+from mgrobot.sim.antipodal import antipodal_check
+
+POLICIES = ("random", "antipodal", "network", "mag")
+NETWORK_POLICIES = {"network": ("metagrasp",), "mag": ("mag", "mag-bg")}  # policy → checkpoint archs it accepts
+
+
+@dataclass
+class PolicyObservation:
+    """What a policy may look at: one top-down view and its perception.
+
+    ``masks`` maps each object in play to its visible pixels; ``mask`` is their union.
+    ``pixel_to_world(u, v, depth=None)`` back-projects a pixel (onto the table plane without depth).
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    masks: dict[str, np.ndarray]
+    mask: np.ndarray
+    camera: Camera
+    metres_per_pixel: float
+    pixel_to_world: Callable[..., np.ndarray]
+
+    @classmethod
+    def from_scene(cls, scene) -> "PolicyObservation":
+        """The current view of a :class:`mgrobot.sim.scene.GraspScene`, objects parked out of view excluded."""
+        obs = scene.observe()
+        masks = {o.model.id: obs.mask(o) for o in scene.objects if not o.body.kinematic}
+        union = np.zeros(obs.seg.shape, bool)
+        for m in masks.values():
+            union |= m
+        return cls(obs.rgb, obs.depth, masks, union, scene.camera_record(), scene.metres_per_pixel,
+                   scene.pixel_to_world)
+
+    def object_at(self, u: int, v: int) -> str | None:
+        """Id of the object seen at pixel (u, v), None on the table."""
+        for obj_id, m in self.masks.items():
+            if m[v, u]:
+                return obj_id
+        return None
+
+    def world_point(self, u: int, v: int) -> np.ndarray:
+        """The surface point seen at (u, v): depth on an object, the table plane elsewhere."""
+        return self.pixel_to_world(u, v, float(self.depth[v, u]) if self.mask[v, u] else None)
+
+
+@dataclass
+class GraspPlan:
+    """A grasp at pixel (u, v) closing along image angle ``angle`` (one of the 16 bins).
+
+    ``score`` is the policy's own confidence (probability, antipodal quality, or 0 for random);
+    ``extras`` holds JSON-friendly details of how it was chosen.
+    """
+
+    u: int
+    v: int
+    angle: float
+    score: float
+    extras: dict = field(default_factory=dict)
+
+    @property
+    def angle_index(self) -> int:
+        return int(round(self.angle / (2 * math.pi / N_ANGLES))) % N_ANGLES
+
+
+class Policy:
+    """Base class: ``plan(obs)`` → :class:`GraspPlan`, or None when there is nothing to grasp."""
+
+    name = "policy"
+
+    def __init__(self, seed: int | list[int] = 0):
+        self.reset(seed)
+
+    def reset(self, seed: int | list[int]) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def plan(self, obs: PolicyObservation) -> GraspPlan | None:
+        raise NotImplementedError
+
+    def feedback(self, obs: PolicyObservation, plan: GraspPlan, success: bool) -> None:
+        """How ``plan``, made on ``obs``, went. Stateless policies ignore it."""
+
+
+class RandomPolicy(Policy):
+    """A uniformly random object pixel and one of the 16 angles: the floor any policy must beat."""
+
+    name = "random"
+
+    def plan(self, obs: PolicyObservation) -> GraspPlan | None:
+        vs, us = np.nonzero(obs.mask)
+        if not len(us):
+            return None
+        k = int(self.rng.integers(len(us)))
+        index = int(self.rng.integers(N_ANGLES))
+        return GraspPlan(int(us[k]), int(vs[k]), angle_of_index(index), 0.0)
+
+
+@dataclass(frozen=True)
+class AntipodalConfig:
+    """Candidate sampling and scoring. Defaults match the RG2-like gripper of :mod:`mgrobot.sim.gripper`."""
+
+    candidates: int = 48  # pixels sampled on the mask; each is tried at 8 orientations
+    refine: int = 8  # best candidates re-checked on the two pad edges
+    tol_deg: float = 15.0
+    max_opening: float = 0.085
+    finger_thickness: float = 0.008
+    pad_width: float = 0.02
+    centre_weight: float = 0.5  # prefer grasps near the object's visible centroid (less torque on lift)
+
+
+class AntipodalPolicy(Policy):
+    """Analytic baseline: best image-space antipodal grasp on the object masks.
+
+    Each candidate pixel is tried at the 8 distinct closing lines (φ and φ + π are the same grasp
+    for a symmetric gripper; the reported bin is picked at random of the two). A candidate is
+    rejected when the object is wider than the opening there; its centre snaps to the midpoint of
+    the two contacts, where the fingers will actually centre it. Quality = cos of the worse
+    contact angle, checked on the grasp line and on both pad edges (a pad that only grazes a tip
+    does not hold); minus a penalty for leaving the centroid, minus 1 when a finger would land
+    on another object. Pixel sizes are scaled by the seen depth: under the perspective camera the
+    top of a tall object looks larger than its footprint.
+    """
+
+    name = "antipodal"
+
+    def __init__(self, seed: int | list[int] = 0, config: AntipodalConfig = AntipodalConfig()):
+        super().__init__(seed)
+        self.config = config
+
+    def plan(self, obs: PolicyObservation) -> GraspPlan | None:
+        vs, us = np.nonzero(obs.mask)
+        if not len(us):
+            return None
+        c = self.config
+        camera_z = float(obs.camera.world_T_camera[2, 3])
+        views: dict[str, _MaskView] = {}
+        picks = self.rng.choice(len(us), size=min(c.candidates, len(us)), replace=False)
+        scored = []
+        for k in picks:
+            u, v = int(us[k]), int(vs[k])
+            obj_id = obs.object_at(u, v)
+            if obj_id not in views:
+                views[obj_id] = _MaskView(obs.masks[obj_id])
+            view = views[obj_id]
+            mpp = obs.metres_per_pixel * float(obs.depth[v, u]) / camera_z  # a tall object's top looks larger
+            for i in range(N_ANGLES // 2):
+                found = view.check(u, v, angle_of_index(i), c.max_opening / mpp, c.tol_deg)
+                if found is not None:
+                    quality, cu, cv, width_px = found
+                    scored.append((quality, cu, cv, i, view, width_px * mpp, mpp))
+        if not scored:
+            return self._fallback(us, vs)
+        scored.sort(key=lambda s: -s[0])
+        best = None
+        for quality, u, v, i, view, width_m, mpp in scored[:c.refine]:
+            angle, opening_px = angle_of_index(i), c.max_opening / mpp
+            for side in (-1, 1):  # the pad edges, a third of the pad width off the grasp line
+                off = side * c.pad_width / 3 / mpp
+                edge = view.check(u - math.sin(angle) * off, v + math.cos(angle) * off, angle, opening_px, c.tol_deg)
+                quality = min(quality, edge[0] if edge else 0.0)
+            collides = _fingers_hit(obs.mask, u, v, angle, opening_px, c.finger_thickness / mpp, c.pad_width / mpp)
+            score = quality - c.centre_weight * view.off_centre(u, v) - (1.0 if collides else 0.0)
+            if best is None or score > best[0]:
+                best = (score, u, v, i, quality, width_m, collides)
+        score, u, v, i, quality, width_m, collides = best
+        index = i + N_ANGLES // 2 * int(self.rng.integers(2))
+        return GraspPlan(u, v, angle_of_index(index), float(score),
+                         {"quality": float(quality), "width_m": float(width_m), "finger_collision": collides})
+
+    def _fallback(self, us, vs) -> GraspPlan:
+        """Nothing fits the opening anywhere: try a random pixel rather than give up."""
+        k = int(self.rng.integers(len(us)))
+        return GraspPlan(int(us[k]), int(vs[k]), angle_of_index(int(self.rng.integers(N_ANGLES))), -1.0,
+                         {"fallback": True})
+
+
+class _MaskView:
+    """One object's mask cropped to its bounding box, for fast antipodal checks in image coordinates.
+
+    The crop is exact: outside it the object's mask is empty, which is what the checks assume
+    beyond the array anyway. It halves the cost of a check on a 224² image.
+    """
+
+    def __init__(self, mask: np.ndarray):
+        vs, us = np.nonzero(mask)
+        self.u0, self.v0 = max(int(us.min()) - 2, 0), max(int(vs.min()) - 2, 0)
+        self.mask = mask[self.v0:int(vs.max()) + 3, self.u0:int(us.max()) + 3]
+        self.centroid = (float(us.mean()), float(vs.mean()))
+        self.size = math.sqrt(len(us))
+
+    def check(self, u: float, v: float, angle: float, opening_px: float,
+              tol_deg: float) -> tuple[float, int, int, float] | None:
+        """(quality = cos of the worse contact angle, contact midpoint u, v, width px), or None when
+        the line misses the object, the object is wider than the opening, or a normal is undefined."""
+        found = antipodal_check(self.mask, u - self.u0, v - self.v0, angle, opening_px, tol_deg)
+        if not math.isfinite(found.theta1):
+            return None
+        cu = int(round((found.c1[0] + found.c2[0]) / 2))
+        cv = int(round((found.c1[1] + found.c2[1]) / 2))
+        if not self.mask[cv, cu]:  # a concave chord: keep the sampled pixel
+            cu, cv = int(round(u - self.u0)), int(round(v - self.v0))
+        quality = math.cos(max(found.theta1, found.theta2))
+        return quality, cu + self.u0, cv + self.v0, found.width_px
+
+    def off_centre(self, u: float, v: float) -> float:
+        """Distance from the mask centroid in units of the object's size (√area)."""
+        return math.hypot(u - self.centroid[0], v - self.centroid[1]) / self.size
+
+
+def _fingers_hit(union, u, v, angle, opening_px, thickness_px, pad_px) -> bool:
+    """Would either open finger come down on an object? Samples each finger's footprint."""
+    g = np.array([math.cos(angle), math.sin(angle)])
+    n = np.array([-g[1], g[0]])
+    h, w = union.shape
+    for side in (-1, 1):
+        centre = np.array([u, v]) + side * (opening_px + thickness_px) / 2 * g
+        for a in np.linspace(-thickness_px / 2, thickness_px / 2, 3):
+            for b in np.linspace(-pad_px / 2, pad_px / 2, 5):
+                x, y = np.round(centre + a * g + b * n).astype(int)
+                if 0 <= x < w and 0 <= y < h and union[y, x]:
+                    return True
+    return False
+
+
+@dataclass
+class _Failed:
+    u: int
+    v: int
+    angle_index: int
+    patch: np.ndarray  # the colour image around (u, v) when the grasp was planned
+
+
+class NetworkPolicy(Policy):
+    """The affordance network over 16 rotations; ``mag`` is the same code with a MAG checkpoint.
+
+    Inference is deterministic, so after a failure that left the scene as it was (a finger landed
+    on a neighbour, the object was too wide there) the same grasp would be chosen again and fail
+    again. The policy therefore remembers its failed grasps and excludes each one (a disk of
+    ``retry_radius`` px, its angle bin and the neighbouring ones, and the same closing line turned
+    by π) for as long as the image around it is unchanged (a failed grasp nudges the object a
+    pixel or two: measured 4–5 % of a 25² patch changed, against 16 % and more where an object
+    really moved); ``retry_memory=False`` turns this off.
+    The pixel is taken as predicted — if it lies on the table the gripper will close on nothing,
+    which is what a real robot would do.
+    """
+
+    retry_radius = 4  # px excluded around a failed grasp
+    _patch_radius = 12  # px of image compared to tell whether the scene there has changed
+    _pixel_change = 30  # of 255: a pixel that moved this much has changed...
+    _patch_change = 0.10  # ...and the scene there has changed when this share of the patch has
+    _max_failed = 16
+
+    def __init__(self, model, name: str = "network", seed: int | list[int] = 0, retry_memory: bool = True):
+        self.retry_memory = retry_memory
+        self._failed: list[_Failed] = []
+        super().__init__(seed)
+        if name not in NETWORK_POLICIES:
+            raise DataError(f"network policy {name!r}: expected one of {', '.join(NETWORK_POLICIES)}")
+        arch = getattr(getattr(model, "config", None), "arch", None)
+        if arch is not None and arch not in NETWORK_POLICIES[name]:
+            raise DataError(f"policy {name!r} needs a checkpoint of arch {' or '.join(NETWORK_POLICIES[name])}, "
+                            f"got a {arch!r} model")
+        self.model, self.name = model, name
+        self.keep_maps = False  # set by a recording evaluation: the 16 maps of the last plan stay in last_maps
+        self.last_maps = None
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, name: str = "network", seed: int | list[int] = 0) -> "NetworkPolicy":
+        return cls(load_model(path), name, seed)
+
+    def reset(self, seed: int | list[int]) -> None:
+        super().reset(seed)
+        self._failed = []
+
+    def plan(self, obs: PolicyObservation) -> GraspPlan:
+        from mgmodel.infer import predict
+
+        exclude = self._excluded(obs.rgb)
+        pred = predict(self.model, obs.rgb, return_maps=self.keep_maps, exclude=exclude)
+        self.last_maps = pred.maps if self.keep_maps else None
+        world = obs.world_point(pred.u, pred.v)
+        extras = {"world_point": [float(x) for x in world], "on_object": bool(obs.mask[pred.v, pred.u])}
+        if exclude is not None:
+            extras["avoided_failures"] = len(self._failed)
+        return GraspPlan(pred.u, pred.v, pred.angle, pred.score, extras)
+
+    def feedback(self, obs: PolicyObservation, plan: GraspPlan, success: bool) -> None:
+        if self.retry_memory and not success:
+            self._failed = self._failed[-(self._max_failed - 1):] + [
+                _Failed(plan.u, plan.v, plan.angle_index, self._patch(obs.rgb, plan.u, plan.v))]
+
+    def _patch(self, rgb: np.ndarray, u: int, v: int) -> np.ndarray:
+        r = self._patch_radius
+        return rgb[max(v - r, 0):v + r + 1, max(u - r, 0):u + r + 1].astype(np.int16)
+
+    def _excluded(self, rgb: np.ndarray) -> np.ndarray | None:
+        """The (16, H, W) grasps not to retry, or None when no remembered failure still applies."""
+        self._failed = [f for f in self._failed if (np.abs(self._patch(rgb, f.u, f.v) - f.patch).max(-1)
+                                                    > self._pixel_change).mean() < self._patch_change]
+        if not self._failed:
+            return None
+        h, w = rgb.shape[:2]
+        exclude = np.zeros((N_ANGLES, h, w), bool)
+        yy, xx = np.ogrid[:h, :w]
+        for f in self._failed:
+            disk = (xx - f.u) ** 2 + (yy - f.v) ** 2 <= self.retry_radius ** 2
+            for dk in (-1, 0, 1, N_ANGLES // 2 - 1, N_ANGLES // 2, N_ANGLES // 2 + 1):
+                exclude[(f.angle_index + dk) % N_ANGLES] |= disk
+        return exclude
+
+
+def load_model(path: str | Path):
+    """The trained network of a checkpoint written by ``metagrasp train`` (:mod:`mgmodel.checkpoint`)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"checkpoint {path}: no such file (train one with `metagrasp train`)")
+    from mgmodel.checkpoint import load_model as load_checkpoint_model
+
+    model, _ = load_checkpoint_model(path)
+    return model
+
+
+def make_policy(name: str, seed: int | list[int] = 0, checkpoint: str | Path | None = None, model=None) -> Policy:
+    """A policy by name; ``network``/``mag`` need a ``checkpoint`` path or an already built ``model``."""
+    if name == "random":
+        return RandomPolicy(seed)
+    if name == "antipodal":
+        return AntipodalPolicy(seed)
+    if name in NETWORK_POLICIES:
+        if model is None and checkpoint is None:
+            raise DataError(f"policy {name!r} needs a checkpoint: pass --checkpoint PATH")
+        return NetworkPolicy(model if model is not None else load_model(checkpoint), name, seed)
+    raise DataError(f"unknown policy {name!r}; choose one of {', '.join(POLICIES)}")

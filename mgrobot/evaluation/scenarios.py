@@ -1,0 +1,379 @@
+"""Evaluation scenarios (paper §IV and VGN's protocol): scenes, attempts and when a round ends.
+
+- ``singular``: each object alone, ``grasps`` attempts on it. A success re-places it at a random
+  pose; a failure leaves it where it is (as in the paper), except that it is re-placed after
+  ``replace_after_failures`` failures in a row (a deterministic policy would otherwise repeat one
+  failure forever) or when it has left the workspace.
+- ``isolated``: ``isolated_objects`` objects placed apart at once; a success removes the lifted
+  object; the round ends when the workspace is empty or after ``isolated_failures`` failures.
+- ``clutter``: ``clutter_objects`` objects dropped one after another (random 3-D orientation)
+  into a box that is then taken away, leaving a pile; a success removes the object that was
+  lifted (the gripper reports which one rose); the round ends when the workspace is empty or
+  after ``clutter_failures`` failures in a row. Objects that fall out of the workspace are
+  removed and count as not decluttered.
+- ``texture``: ``singular`` once per workspace texture of ``textures`` (none seen in training,
+  which is all on the plain grey workspace).
+
+Sets smaller than a round's object count are drawn with repeats; a repeated model gets the
+instance id ``<id>#2`` in the scene, and its attempts count under the model's id. Every attempt
+yields an :class:`Attempt` record and, when asked for, an :class:`mgdata.records.Episode`
+(collector "eval") for MCAP logging. Seeds derive from (seed, set, object or round) — not from
+the policy or the texture — so every policy and texture meets the same first scene of each
+object and round.
+
+SAPIEN (and the mesh loader) are imported where a scene is built or a set is loaded, so the CLI
+can define ``metagrasp evaluate`` from this module's names without starting the simulator.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from mgdata.errors import DataError
+from mgdata.records import Episode, Grasp
+
+from mgrobot.sim.layouts import MIN_VISIBLE, base_id, clear, drop_pile, instances, place_apart, remove_lost
+from mgrobot.evaluation.policies import GraspPlan, Policy, PolicyObservation
+
+if TYPE_CHECKING:
+    from mgrobot.sim.gripper import GraspOutcome
+    from mgrobot.sim.objects import ObjectModel
+
+SCENARIOS = ("singular", "isolated", "clutter", "texture")
+UNSEEN_TEXTURES = ("checker", "wood", "cloth")
+PROFILES = ("default", "fast")
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    grasps: int = 20
+    replace_after_failures: int = 3
+    rounds: int = 10
+    isolated_objects: int = 6
+    isolated_failures: int = 6
+    clutter_objects: int = 10
+    clutter_failures: int = 2
+    textures: tuple[str, ...] = UNSEEN_TEXTURES
+    image_size: int = 224
+    profile: str = "default"
+    seed: int = 0
+
+    def __post_init__(self):
+        object.__setattr__(self, "textures", tuple(self.textures))
+        for name in ("grasps", "replace_after_failures", "rounds", "isolated_objects", "isolated_failures",
+                     "clutter_objects", "clutter_failures"):
+            if getattr(self, name) < 1:
+                raise DataError(f"{name}: must be ≥ 1, got {getattr(self, name)}")
+        if self.image_size < 32:
+            raise DataError(f"image_size: must be ≥ 32, got {self.image_size}")
+        if self.profile not in PROFILES:
+            raise DataError(f"profile: {self.profile!r} is not one of {', '.join(PROFILES)}")
+        if self.seed < 0:
+            raise DataError(f"seed: must be ≥ 0, got {self.seed}")
+        from mgrobot.sim.scene import TEXTURES
+
+        bad = [t for t in self.textures if t not in TEXTURES]
+        if bad or not self.textures:
+            raise DataError(f"textures: {bad or 'none'} not among {', '.join(TEXTURES)}")
+
+
+@dataclass
+class Attempt:
+    """One grasp attempt. ``object_id`` (a model id): the object alone in the scene, else the one
+    lifted, else the one under (or nearest to) the grasp pixel; ``lifted`` is the instance id.
+    ``round``: the object's index (singular, texture) or the round's."""
+
+    policy: str
+    scenario: str
+    set: str
+    object_id: str
+    success: bool
+    reason: str
+    u: int
+    v: int
+    angle: float
+    angle_index: int
+    score: float
+    texture: str
+    round: int
+    lifted: str | None
+    width: float
+    plan_s: float
+    grasp_s: float
+    extras: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass
+class Round:
+    """A multi-object round: how many objects were in play at the start and how many a grasp removed."""
+
+    texture: str
+    index: int
+    placed: int
+    removed: int
+    lost: int  # fell out of the workspace
+    attempts: int
+    ended: str  # empty | failures | no_plan | attempt_cap
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def counted_failures(outcomes: list[bool], consecutive: bool) -> int:
+    """Failures that count against a round's budget: all of them (isolated), or only those since
+    the last success (clutter, VGN's "two failures in a row")."""
+    if not consecutive:
+        return outcomes.count(False)
+    run = 0
+    for ok in outcomes:
+        run = 0 if ok else run + 1
+    return run
+
+
+def resolve_objects(spec: str) -> tuple[str, list[ObjectModel]]:
+    """(set name, models) for an embedded set name or a folder of meshes (unreadable files skipped)."""
+    from mgrobot.sim.objects import SET_NAMES, load_mesh_folder, object_set
+
+    if spec in SET_NAMES:
+        return spec, object_set(spec)
+    path = Path(spec)
+    if path.is_dir():
+        models = load_mesh_folder(path, skip_bad=True)
+        if not models:
+            raise DataError(f"{path}: no readable meshes")
+        return path.name, models
+    raise DataError(f"objects {spec!r}: not a set ({', '.join(SET_NAMES)}) nor a folder of meshes")
+
+
+class _Workspace:
+    """A scene and its gripper for one texture."""
+
+    def __init__(self, config: ScenarioConfig, texture: str):
+        from mgrobot.sim.gripper import build_workspace
+
+        self.texture = texture
+        self.scene, self.gripper = build_workspace(config.image_size, config.profile, texture)
+        self.scene.observe()  # the first render compiles shaders: keep it out of the timed attempts
+
+    def in_play(self) -> list:
+        return [o for o in self.scene.objects if not o.body.kinematic]
+
+    def clear(self):
+        clear(self.scene)
+
+    def drop_lost(self) -> int:
+        """Remove objects that left the workspace or the view; returns how many."""
+        return remove_lost(self.scene)
+
+
+_WARM_SCENE: list = []
+
+
+def _keep_renderer_warm():
+    """Keep one small scene alive for the process: SAPIEN recompiles its shaders (5–10 s here)
+    whenever a scene is built after every earlier one was freed. Each run still gets fresh
+    scenes, so its physics does not depend on what ran before it."""
+    from mgrobot.sim.scene import GraspScene, SceneConfig
+
+    if not _WARM_SCENE:
+        _WARM_SCENE.append(GraspScene(SceneConfig(image_size=32)))
+
+
+class ScenarioRun:
+    """One policy through one scenario on one object set; keeps the attempts and rounds.
+
+    ``on_attempt(attempt)`` is called after every attempt (progress bars); ``on_episode(episode)``
+    receives an Episode per attempt — only then is the after-grasp image rendered. Seeds do not
+    depend on the texture, so every texture starts each object from the same pose.
+    """
+
+    def __init__(self, policy: Policy, scenario: str, models: list[ObjectModel], set_name: str,
+                 config: ScenarioConfig, on_attempt: Callable[[Attempt], None] | None = None,
+                 on_episode: Callable[[Episode], None] | None = None):
+        if scenario not in SCENARIOS:
+            raise DataError(f"unknown scenario {scenario!r}; choose one of {', '.join(SCENARIOS)}")
+        if not models:
+            raise DataError(f"object set {set_name!r} is empty")
+        self.policy, self.scenario, self.models, self.set_name, self.config = policy, scenario, models, set_name, config
+        self.on_attempt, self.on_episode = on_attempt, on_episode
+        self.attempts: list[Attempt] = []
+        self.rounds: list[Round] = []
+        self.replaced_lost = 0  # singular: re-placements because the object left the workspace
+        self.setup_s = 0.0  # scene building, outside the timed attempts
+        self.run_s = 0.0
+        self._set_key = zlib.crc32(set_name.encode())
+        self._episode_id = 0
+
+    def run(self) -> "ScenarioRun":
+        textures = self.config.textures if self.scenario == "texture" else ("grey",)
+        for texture in textures:
+            ws = self._workspace(texture)
+            start = time.perf_counter()
+            if self.scenario in ("singular", "texture"):
+                self._singular(ws)
+            else:
+                for r in range(self.config.rounds):
+                    self._round(ws, r)
+            self.run_s += time.perf_counter() - start
+        return self
+
+    def _workspace(self, texture: str) -> _Workspace:
+        start = time.perf_counter()
+        _keep_renderer_warm()
+        ws = _Workspace(self.config, texture)
+        self.setup_s += time.perf_counter() - start
+        return ws
+
+    def _seed(self, *keys: int) -> list[int]:
+        return [self.config.seed, self._set_key, *keys]
+
+    # ------------------------------------------------------------------ singular
+
+    def _singular(self, ws: _Workspace):
+        c = self.config
+        for i, model in enumerate(self.models):
+            rng = np.random.default_rng(self._seed(i))
+            self.policy.reset(self._seed(i, 1))
+            scene = ws.scene
+            obj = scene.set_object(model)
+            scene.place_object(obj, rng)
+            failures = 0
+            for _ in range(c.grasps):
+                obs = self._view_alone(ws, obj, rng)
+                plan, plan_s = self._plan(obs)
+                if plan is None:
+                    raise DataError(f"policy {self.policy.name!r} made no plan for {model.id}, which is in view")
+                outcome = self._execute(ws, obs, plan, plan_s, i, target=model.id)
+                failures = 0 if outcome.success else failures + 1
+                if outcome.success or failures >= c.replace_after_failures:
+                    scene.place_object(obj, rng)
+                    failures = 0
+            scene.remove_object(obj)
+
+    def _view_alone(self, ws: _Workspace, obj, rng: np.random.Generator) -> PolicyObservation:
+        """The observation with ``obj`` in view, re-placing it if it has left the workspace."""
+        for _ in range(4):
+            if ws.scene.on_table(obj) and ws.scene.observe().mask(obj).sum() >= MIN_VISIBLE:
+                return PolicyObservation.from_scene(ws.scene)
+            self.replaced_lost += 1
+            ws.scene.place_object(obj, rng)
+        raise DataError(f"{obj.model.id}: not in view after 4 placements (larger than the workspace?)")
+
+    # ------------------------------------------------------------------ multi-object rounds
+
+    def _round(self, ws: _Workspace, r: int):
+        c = self.config
+        rng = np.random.default_rng(self._seed(zlib.crc32(self.scenario.encode()), r))
+        self.policy.reset(self._seed(zlib.crc32(self.scenario.encode()), r, 1))
+        isolated = self.scenario == "isolated"
+        chosen = instances(self.models, c.isolated_objects if isolated else c.clutter_objects, rng)
+        if isolated:
+            place_apart(ws.scene, chosen, rng)
+        else:
+            drop_pile(ws.scene, chosen, rng)
+        ws.drop_lost()  # what rolled off while the scene was built was never placed
+        placed = len(ws.in_play())
+        budget = c.isolated_failures if isolated else c.clutter_failures
+        outcomes: list[bool] = []
+        removed = lost = 0
+        ended = "empty"
+        while True:
+            lost += ws.drop_lost()
+            if not ws.in_play():
+                break
+            if counted_failures(outcomes, consecutive=not isolated) >= budget:
+                ended = "failures"
+                break
+            if len(outcomes) >= (placed + 1) * budget:  # unreachable while every success removes an object
+                ended = "attempt_cap"
+                break
+            obs = PolicyObservation.from_scene(ws.scene)
+            plan, plan_s = self._plan(obs)
+            if plan is None:
+                ended = "no_plan"
+                break
+            outcome = self._execute(ws, obs, plan, plan_s, r)
+            outcomes.append(bool(outcome.success))
+            if outcome.success:
+                ws.scene.remove_object(next(o for o in ws.scene.objects if o.model.id == outcome.lifted))
+                removed += 1
+        self.rounds.append(Round(ws.texture, r, placed, removed, lost, len(outcomes), ended))
+        ws.clear()
+
+    # ------------------------------------------------------------------ one attempt
+
+    def _plan(self, obs: PolicyObservation) -> tuple[GraspPlan | None, float]:
+        start = time.perf_counter()
+        plan = self.policy.plan(obs)
+        return plan, time.perf_counter() - start
+
+    def _execute(self, ws: _Workspace, obs: PolicyObservation, plan: GraspPlan, plan_s: float, index: int,
+                 target: str | None = None) -> GraspOutcome:
+        """Execute ``plan``, record the attempt (and its episode), return what the gripper felt."""
+        h, w = obs.mask.shape
+        if not (0 <= plan.u < w and 0 <= plan.v < h):
+            raise DataError(f"policy {self.policy.name!r} planned pixel ({plan.u}, {plan.v}) "
+                            f"outside the {w}x{h} image")
+        nearest = _nearest_object(obs, plan.u, plan.v)
+        in_play = ws.in_play()
+        track = next((o for o in in_play if o.model.id == nearest), None)
+        # the object the grasp aims at goes first: its pose is tracked over the trial for replay
+        before = [o.record() for o in sorted(in_play, key=lambda o: o is not track)]
+        start = time.perf_counter()
+        outcome = ws.gripper.execute_grasp(plan.u, plan.v, plan.angle, track=track)
+        grasp_s = time.perf_counter() - start
+        object_id = base_id(target or (outcome.lifted if outcome.success else None) or nearest)
+        attempt = Attempt(self.policy.name, self.scenario, self.set_name, object_id, bool(outcome.success),
+                          outcome.reason, plan.u, plan.v, plan.angle, plan.angle_index, plan.score, ws.texture,
+                          index, outcome.lifted, outcome.width, plan_s, grasp_s, plan.extras)
+        self.attempts.append(attempt)
+        self.policy.feedback(obs, plan, bool(outcome.success))
+        if self.on_episode is not None:
+            self.on_episode(self._episode(ws, obs, plan, outcome, before))
+        if self.on_attempt is not None:
+            self.on_attempt(attempt)
+        return outcome
+
+    def _episode(self, ws: _Workspace, obs: PolicyObservation, plan: GraspPlan, outcome: GraspOutcome,
+                 objects: list) -> Episode:
+        after = ws.scene.observe()
+        in_play = [o for o in ws.scene.objects if not o.body.kinematic]
+        post_mask = np.isin(after.seg, [o.seg_id for o in in_play])
+        self._episode_id += 1
+        return Episode(
+            episode_id=self._episode_id - 1, shard=f"eval-{self.policy.name}-{self.scenario}-{self.set_name}",
+            seed=self.config.seed, collector="eval", stamp_ns=time.time_ns(), objects=objects,
+            camera=obs.camera,
+            grasp=Grasp(plan.u, plan.v, plan.angle_index, plan.angle, outcome.world_point, outcome.approach_height,
+                        outcome.width, outcome.success, outcome.reason),
+            pre_rgb=obs.rgb, pre_mask=obs.mask, post_rgb=after.rgb, post_mask=post_mask, depth=obs.depth,
+            trajectory=outcome.trajectory, workspace_size=ws.scene.config.workspace, texture_id=ws.texture,
+            lighting_id=ws.scene.config.lighting_id)
+
+
+def _nearest_object(obs: PolicyObservation, u: int, v: int) -> str:
+    """The object under (u, v), else the one with the nearest visible pixel, else ''."""
+    under = obs.object_at(u, v)
+    if under is not None:
+        return under
+    best, best_d = "", math.inf
+    for obj_id, m in obs.masks.items():
+        vs, us = np.nonzero(m)
+        if len(us):
+            d = float(np.min((us - u) ** 2 + (vs - v) ** 2))
+            if d < best_d:
+                best, best_d = obj_id, d
+    return best

@@ -1,0 +1,1 @@
+"""Looking at recordings: Rerun logging of datasets and trials, replays rendered to PNG."""

@@ -1,0 +1,143 @@
+"""Scene layouts with several objects: drawn instances, placed apart, or dropped in a pile.
+
+Shared by the evaluation scenarios (isolated objects, clutter) and the pile collector, so the
+clutter a network is trained on is built exactly like the clutter it is tested on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+if TYPE_CHECKING:
+    from mgrobot.sim.objects import ObjectModel
+    from mgrobot.sim.scene import GraspScene
+
+PILE_BOX_HALF = 0.11  # m: pile objects are dropped into a 22 cm box, taken away before the first grasp
+APART_GAP = 0.03  # m kept free between isolated objects (room for a finger), relaxed if they do not fit
+MIN_VISIBLE = 20  # pixels; fewer means the object fell out of view
+
+
+def remove_lost(scene: GraspScene, min_visible: int = MIN_VISIBLE) -> int:
+    """Remove the objects in play that left the workspace or the view; returns how many."""
+    obs = scene.observe()
+    lost = [o for o in scene.objects
+            if not o.body.kinematic and (not scene.on_table(o) or obs.mask(o).sum() < min_visible)]
+    for obj in lost:
+        scene.remove_object(obj)
+    return len(lost)
+
+
+def clear(scene: GraspScene) -> None:
+    """Take every object out of the scene."""
+    for obj in list(scene.objects):
+        scene.remove_object(obj)
+
+
+
+def instances(models: list[ObjectModel], n: int, rng: np.random.Generator) -> list[ObjectModel]:
+    """``n`` models drawn without repeats where the set allows; repeats get ids ``<id>#k``."""
+    picks = rng.choice(len(models), size=n, replace=n > len(models))
+    seen: dict[str, int] = {}
+    out = []
+    for k in picks:
+        model = models[int(k)]
+        seen[model.id] = seen.get(model.id, 0) + 1
+        out.append(model if seen[model.id] == 1 else dataclasses.replace(model, id=f"{model.id}#{seen[model.id]}"))
+    return out
+
+
+def base_id(instance_id: str) -> str:
+    """The model id of an instance id (``star5#2`` → ``star5``)."""
+    return instance_id.split("#", 1)[0]
+
+
+def _rotated(model: ObjectModel, rot: Rotation) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices turned by ``rot`` and their bounding-box centre (place_object centres the box on xy)."""
+    pts = rot.apply(model.vertices)
+    return pts, (pts.min(0) + pts.max(0)) / 2
+
+
+def place_apart(scene: GraspScene, models: list[ObjectModel], rng: np.random.Generator, res: float = 0.002):
+    """Place the models (largest first) at random poses whose footprints stay ``APART_GAP`` apart.
+
+    Footprints are the convex hulls of the rotated meshes, rasterised at ``res``; the gap shrinks
+    towards 0 while a model does not fit, and a model that never fits is placed anyway.
+    """
+    cfg = scene.config
+    half = cfg.workspace / 2 - cfg.place_margin
+    cells = int(round(cfg.workspace / res))
+    occupied = np.zeros((cells, cells), np.uint8)
+    order = sorted(models, key=lambda m: -float(np.prod(m.extents[:2])))
+    tries = 200
+    for model in order:
+        obj = scene.add_object(model)
+        rest = Rotation.from_quat(np.roll(model.rest_quat, -1))
+        for k in range(tries):
+            yaw = float(rng.uniform(-math.pi, math.pi))
+            pts, centre = _rotated(model, Rotation.from_euler("z", yaw) * rest)
+            foot = pts[:, :2] - centre[:2]
+            room = np.maximum(half - (foot.max(0) - foot.min(0)) / 2, 0.0)
+            xy = rng.uniform(-room, room)
+            hull = cv2.convexHull(np.round((foot + xy + cfg.workspace / 2) / res).astype(np.int32))
+            shape = np.zeros_like(occupied)
+            cv2.fillConvexPoly(shape, hull, 1)
+            gap_px = int(round(APART_GAP * (1 - k / tries) / res))
+            grown = cv2.dilate(shape, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * gap_px + 1,) * 2))
+            if not (grown & occupied).any():
+                break
+        occupied |= shape
+        scene.place_object(obj, rng, xy=tuple(xy), yaw=yaw, settle=False)
+    scene.settle()
+
+
+def _world_top(obj) -> float:
+    p = obj.entity.pose
+    return float((Rotation.from_quat(np.roll(p.q, -1)).apply(obj.model.vertices)[:, 2] + p.p[2]).max())
+
+
+def drop_pile(scene: GraspScene, models: list[ObjectModel], rng: np.random.Generator):
+    """Drop the models one by one, in random 3-D orientations, into a box around the centre, then
+    take the box away: the paper's "shaken in a box and emptied in a pile" (and VGN's pile scenes).
+
+    Each falls from 1 cm above the current top of the pile and comes to rest before the next. The
+    box is collision-only (never rendered) and is gone before the first image.
+    """
+    import sapien
+
+    box = _pile_box(scene)
+    for model in models:
+        obj = scene.add_object(model)
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)  # uniform on SO(3); (w, x, y, z)
+        pts, centre = _rotated(model, Rotation.from_quat(np.roll(q, -1)))
+        room = np.maximum(PILE_BOX_HALF - 0.002 - (pts.max(0) - pts.min(0))[:2] / 2, 0.0)  # inside the walls
+        xy = rng.uniform(-room, room)
+        top = max([_world_top(o) for o in scene.objects if not o.body.kinematic] + [0.0])
+        pos = [xy[0] - centre[0], xy[1] - centre[1], top + 0.01 - pts[:, 2].min()]
+        obj.body.kinematic = False
+        obj.entity.set_pose(sapien.Pose(pos, q))
+        obj.body.set_linear_velocity([0, 0, 0])
+        obj.body.set_angular_velocity([0, 0, 0])
+        scene.touch()
+        scene.settle(max_s=0.6)
+    scene.sim.remove_entity(box)
+    scene.touch()
+    scene.settle(max_s=1.5)
+
+
+def _pile_box(scene: GraspScene, height: float = 0.3, wall: float = 0.01):
+    """Four static walls around a square of side 2·PILE_BOX_HALF at the workspace centre."""
+    import sapien
+
+    builder = scene.sim.create_actor_builder()
+    h = PILE_BOX_HALF + wall / 2
+    for x, y, sx, sy in ((h, 0, wall, 2 * h), (-h, 0, wall, 2 * h), (0, h, 2 * h, wall), (0, -h, 2 * h, wall)):
+        builder.add_box_collision(sapien.Pose([x, y, height / 2]), [sx / 2 + wall / 2, sy / 2 + wall / 2, height / 2],
+                                  material=scene.object_material)
+    return builder.build_static("pile_box")

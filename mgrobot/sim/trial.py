@@ -1,0 +1,109 @@
+"""One collection trial → one :class:`mgdata.records.Episode` (paper §III-B).
+
+Corrective grasp strategy ("cgs"): pick a random object pixel p and angle φ, image I and mask C,
+grasp. On success the fingers have turned the object toward an antipodal pose, so re-image
+(I′, C′) and — as the authors' release does (``confirm=True``) — repeat the same grasp on the
+corrected pose, keeping the positive only if it succeeds again (reason "unconfirmed" otherwise).
+Random rule ("random", the No-CGS ablation): the pre-grasp image serves for both outcomes.
+
+The episode holds pre = (I, C), post = (I′, C′) for a confirmed CGS positive and post = pre
+otherwise, so ``Episode.sample()`` yields (φ, p, C′, I′; 1) or (φ, p, C, I; 0). After the trial
+the object is dropped at a new random pose; its image is rendered lazily by the next trial.
+
+In a pile (``obj=None``) the pixel is drawn on every object in play, masks are their union, and
+the object under the pixel is the one tracked and listed first; a grasp counts whichever object
+it lifts, as the clutter scenario does.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from mgdata.errors import DataError
+from mgdata.records import N_ANGLES, Episode, Grasp, Trajectory, angle_of_index, index_of_angle
+
+from mgrobot.sim.gripper import GraspOutcome, Gripper
+from mgrobot.sim.layouts import MIN_VISIBLE
+from mgrobot.sim.scene import GraspScene, PlacedObject
+
+COLLECTORS = ("cgs", "random")
+
+
+def _visible(scene: GraspScene, obj: PlacedObject, rng: np.random.Generator):
+    """The current observation with ``obj`` in view, re-placing it (a few times) if it is not."""
+    for _ in range(4):
+        if not obj.body.kinematic and scene.on_table(obj):
+            obs = scene.observe()
+            mask = obs.mask(obj)
+            if mask.sum() >= MIN_VISIBLE:
+                return obs, mask
+        scene.place_object(obj, rng)
+    raise DataError(f"{obj.model.id}: not visible after 4 placements (is it larger than the workspace?)")
+
+
+def _chain(first: Trajectory, second: Trajectory, offset_ns: int) -> Trajectory:
+    return Trajectory(np.concatenate([first.t_ns, second.t_ns + offset_ns]),
+                      np.concatenate([first.pose, second.pose]), np.concatenate([first.width, second.width]),
+                      np.concatenate([first.object_pose, second.object_pose]))
+
+
+def run_trial(scene: GraspScene, gripper: Gripper, obj: PlacedObject | None, rng: np.random.Generator,
+              collector: str = "cgs", confirm: bool = True, *, episode_id: int = 0, shard: str = "",
+              seed: int = 0, continuous_angle: bool = False, with_depth: bool = False,
+              stamp_ns: int | None = None, replace: bool = True) -> Episode:
+    """Run one trial on ``obj`` (already in ``scene``; None: on the pile in play) and return its episode.
+
+    ``continuous_angle`` draws φ uniformly in [0, 2π) instead of the 16 bins (the bin index is then
+    the nearest one). ``replace`` drops the object at a new random pose afterwards.
+    """
+    if collector not in COLLECTORS:
+        raise DataError(f"collector {collector!r}: expected one of {', '.join(COLLECTORS)}")
+    if obj is None:
+        obs = scene.observe()
+        pre_mask = obs.mask()
+        if pre_mask.sum() < MIN_VISIBLE:
+            raise DataError("pile trial: no object in view")
+    else:
+        obs, pre_mask = _visible(scene, obj, rng)
+    vs, us = np.nonzero(pre_mask)
+    k = int(rng.integers(len(us)))
+    u, v = int(us[k]), int(vs[k])
+    track = obj if obj is not None else next(o for o in scene.objects if o.seg_id == obs.seg[v, u])
+    in_play = [o for o in scene.objects if not o.body.kinematic]  # parked ones are out of play
+    pre_objects = [o.record() for o in sorted(in_play, key=lambda o: o is not track)]
+    if continuous_angle:
+        angle = float(rng.uniform(0.0, 2 * math.pi)) % (2 * math.pi)
+        index = index_of_angle(angle)
+    else:
+        index = int(rng.integers(N_ANGLES))
+        angle = angle_of_index(index)
+
+    first: GraspOutcome = gripper.execute_grasp(u, v, angle, track=track)
+    success, reason, trajectory = first.success, first.reason, first.trajectory
+    post_rgb, post_mask = obs.rgb, pre_mask
+    if collector == "cgs" and first.success:
+        corrected = scene.observe()
+        post_rgb, post_mask = corrected.rgb, corrected.mask(obj)
+        if confirm:
+            again = gripper.execute_grasp(u, v, angle, track=track)
+            dt_ns = int(round(scene.config.physics.timestep * 1e9))
+            trajectory = _chain(trajectory, again.trajectory, first.steps * dt_ns)
+            if not again.success:
+                success, reason = False, "unconfirmed"
+
+    episode = Episode(
+        episode_id=episode_id, shard=shard, seed=seed, collector=collector,
+        stamp_ns=time.time_ns() if stamp_ns is None else stamp_ns,
+        objects=pre_objects, camera=scene.camera_record(),
+        grasp=Grasp(u, v, index, angle, first.world_point, first.approach_height, first.width, success, reason),
+        pre_rgb=obs.rgb, pre_mask=pre_mask, post_rgb=post_rgb, post_mask=post_mask,
+        depth=obs.depth if with_depth else None, trajectory=trajectory,
+        workspace_size=scene.config.workspace, texture_id=scene.config.texture_id,
+        lighting_id=scene.config.lighting_id,
+    )
+    if replace and obj is not None:
+        scene.place_object(obj, rng)
+    return episode
