@@ -7,7 +7,9 @@ dependencies lazily, so ``metagrasp validate`` never loads torch or sapien.
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
+import os
 import sys
 
 PACKAGES = ("mgdata.cli", "mgrobot.cli", "mgmodel.cli", "metagrasp.demo")
@@ -28,6 +30,33 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+_OS_FIXES = {
+    errno.ENOSPC: "no space left on the device; free some and run again (nothing half-written was kept)",
+    errno.EDQUOT: "disk quota exceeded; free some and run again (nothing half-written was kept)",
+    errno.EROFS: "read-only file system; choose an output on a writable one",
+    errno.EACCES: "permission denied",
+    errno.EPERM: "operation not permitted",
+}
+
+
+def os_error_line(e: OSError) -> str:
+    """One line for an OS failure: the path, what happened and, where known, the fix."""
+    what = _OS_FIXES.get(e.errno, e.strerror or type(e).__name__)
+    where = e.filename if e.filename is not None else ""
+    return f"{where}: {what}" if where else what
+
+
+def _foreign_error(e: Exception) -> str | None:
+    """A library's error that means bad input or a full disk rather than a bug in this code (cv2, torch files)."""
+    module = type(e).__module__ or ""
+    text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    if module.startswith("cv2"):
+        return f"image codec: {text[:200]}"
+    if isinstance(e, RuntimeError) and ("unexpected pos" in text or "No space left" in text):
+        return f"writing failed, the disk is probably full ({text[:120]}); free some and run again"
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     from mgdata.errors import DataError
 
@@ -37,12 +66,23 @@ def main(argv: list[str] | None = None) -> int:
     except DataError as e:
         print(f"metagrasp {args.verb}: error: {e}", file=sys.stderr)
         return 2
-    except (FileNotFoundError, IsADirectoryError, PermissionError) as e:
-        print(f"metagrasp {args.verb}: error: {e.strerror}: {e.filename}", file=sys.stderr)
+    except BrokenPipeError:
+        # the reader of our output went away (`metagrasp inspect ... | head`): stop quietly, as Unix tools do
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141
+    except OSError as e:
+        print(f"metagrasp {args.verb}: error: {os_error_line(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"metagrasp {args.verb}: interrupted", file=sys.stderr)
+        print(f"metagrasp {args.verb}: interrupted{getattr(args, 'interrupted_hint', '')}", file=sys.stderr)
         return 130
+    except Exception as e:
+        line = _foreign_error(e)
+        if line is None:
+            raise
+        print(f"metagrasp {args.verb}: error: {line}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
