@@ -1,4 +1,4 @@
-"""The in-memory grasp episode (DESIGN §3) and the training sample derived from it.
+"""The in-memory grasp episode (docs/DESIGN.md §3), the training sample derived from it and its provenance.
 
 An :class:`Episode` checks itself on construction, so a bad value is caught where it is made
 (the collector, a converter) and not three files later in a training loop. Its metadata maps
@@ -17,7 +17,13 @@ from mgdata import __version__
 from mgdata.errors import DataError
 from mgdata.schema import CURRENT, validate
 
+__all__ = ["ANGLE_STEP", "AUGMENTED_SCHEMA", "EPISODE_SCHEMA", "IMAGE_FIELDS", "N_ANGLES", "REASONS", "Camera",
+           "Episode", "Grasp", "SceneObject", "TrainingSample", "Trajectory", "angle_of_index", "episodes_equal",
+           "index_of_angle", "provenance"]
+
 EPISODE_SCHEMA = "metagrasp.grasp_episode"
+#: The record of where one augmented training sample came from (``schemas/augmented_sample/1.json``).
+AUGMENTED_SCHEMA = "metagrasp.augmented_sample"
 N_ANGLES = 16
 ANGLE_STEP = math.pi / 8  # the paper's 16 bins k·π/8 over [0, 2π)
 IMAGE_FIELDS = ("pre_rgb", "pre_mask", "post_rgb", "post_mask")
@@ -275,3 +281,17 @@ def episodes_equal(a: Episode, b: Episode) -> bool:
     if (a.depth is None) != (b.depth is None):
         return False
     return a.depth is None or a.depth.tobytes() == b.depth.tobytes()
+
+
+def provenance(source_episode_id: int, source_shard: str, flip: bool, degrees: float) -> dict:
+    """The schema-valid provenance record of one augmented sample: its source episode and variant."""
+    doc = {
+        "schema": AUGMENTED_SCHEMA,
+        "schema_version": CURRENT[AUGMENTED_SCHEMA],
+        "source_episode_id": int(source_episode_id),
+        "source_shard": str(source_shard),
+        "flip": bool(flip),
+        "degrees": float(degrees),
+    }
+    validate(AUGMENTED_SCHEMA, doc, "augmented sample")
+    return doc

@@ -192,7 +192,7 @@ def test_a_failed_write_leaves_nothing(source, tmp_path, monkeypatch, exc):
             raise exc("died mid-write")
         return augment(*args)
 
-    monkeypatch.setattr("mgdata.augment.shards.augment", failing)
+    monkeypatch.setattr("mgdata.augment.write.augment", failing)
     dst = tmp_path / "aug.zarr"
     with pytest.raises(exc):
         materialize(paths, dst, block=16, workers=1, task_blocks=2, progress=False)
@@ -201,7 +201,7 @@ def test_a_failed_write_leaves_nothing(source, tmp_path, monkeypatch, exc):
 
 _CHILD = """
 import sys, time
-import mgdata.augment.shards as A
+import mgdata.augment.write as A
 real = A.augment
 def slow(*a):
     time.sleep(0.003)

@@ -1,10 +1,17 @@
-"""The paper's 22× augmentation: the transform, the lazy view over episode shards, materialized shards."""
+"""The paper's 22× augmentation (docs/DESIGN.md §4).
 
-from mgdata.augment.shards import (AUG_COLUMNS, AUGMENTED_KIND, AugmentedShard, AugmentedView, EpisodeTable,
-                                        landing, materialize, open_shard, read_training, shard_kind)
-from mgdata.augment.transform import (AUGMENTED_SCHEMA, DEGREES, VARIANTS, augment, item, matrix, provenance,
-                                      variants_sheet)
+:mod:`~mgdata.augment.transform` is the geometry of one variant, :mod:`~mgdata.augment.view` the
+lazy view over episode shards, :mod:`~mgdata.augment.write` materializes it into an augmented
+shard (read by :mod:`mgdata.zarr.augmented`), :mod:`~mgdata.augment.sheet` draws the variants.
+"""
+
+from mgdata.augment.sheet import overlay, variants_sheet
+from mgdata.augment.transform import DEGREES, VARIANTS, augment, item, matrix
+from mgdata.augment.view import AugmentedView, EpisodeTable, check_variants, landing, read_training
+from mgdata.augment.write import materialize
+from mgdata.records import AUGMENTED_SCHEMA, provenance
+from mgdata.zarr.augmented import AUG_COLUMNS, AUGMENTED_KIND, AugmentedShard, open_shard, shard_kind
 
 __all__ = ["AUG_COLUMNS", "AUGMENTED_KIND", "AUGMENTED_SCHEMA", "DEGREES", "VARIANTS", "AugmentedShard",
-           "AugmentedView", "EpisodeTable", "augment", "item", "landing", "materialize", "matrix", "open_shard",
-           "provenance", "read_training", "shard_kind", "variants_sheet"]
+           "AugmentedView", "EpisodeTable", "augment", "check_variants", "item", "landing", "materialize", "matrix",
+           "open_shard", "overlay", "provenance", "read_training", "shard_kind", "variants_sheet"]

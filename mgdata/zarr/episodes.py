@@ -1,4 +1,4 @@
-"""Zarr v3 shards of grasp episodes: the training format (DESIGN §4).
+"""Zarr v3 shards of grasp episodes: the training format (docs/DESIGN.md §4).
 
 One shard is one Zarr v3 group. Every array runs along a sample axis N:
 
@@ -30,137 +30,34 @@ from __future__ import annotations
 import bisect
 import json
 import os
-import re
 from collections.abc import Iterator, Sequence
 
 import numpy as np
 import zarr
-from zarr.codecs import BloscCodec, ZstdCodec
-from zarr.storage import FsspecStore, LocalStore
+from zarr.codecs import ZstdCodec
 
 from mgdata import __version__
 from mgdata.errors import DataError
-from mgdata.records import EPISODE_SCHEMA, IMAGE_FIELDS, Episode
-from mgdata.schema import CURRENT, validate
+from mgdata.records import EPISODE_SCHEMA, Episode
+from mgdata.schema import CURRENT
+from mgdata.zarr.store import (CODECS, COLUMNS, DATASET_SCHEMA, DEFAULT_BLOCK, DEPTH_CODEC, KIND, META, array_names,
+                               check_attrs, default_name, image_arrays, local_root, open_arrays, open_group,
+                               open_store, remove_partials)
 
-DATASET_SCHEMA = "metagrasp.dataset"
-KIND = "episodes"
-DEFAULT_BLOCK = 64  # measured: 16 → 64 cuts CPU per sample by 15–20 % (fewer calls per sample) and halves the files
-#: Per-sample columns beside the images: name → dtype.
-COLUMNS = {"episode_id": "int64", "label": "uint8", "u": "int32", "v": "int32", "angle_index": "int8",
-           "angle": "float64"}
-META = "meta"
+__all__ = ["COLUMNS", "DATASET_SCHEMA", "DEFAULT_BLOCK", "KIND", "WRITER_KEYS", "Dataset", "ShardReader", "ZarrShard",
+           "ZarrWriter", "open_dataset"]
+
+#: Root attributes the writer owns; ``attrs`` passed in may set the shard name and free-form keys only.
+WRITER_KEYS = frozenset({"schema", "schema_version", "software_version", "kind", "count", "next_episode_id",
+                         "image_height", "image_width", "has_depth", "arrays", "episode_schema_version"})
+#: Arrays grow in steps of this many blocks: a resize rewrites every array's metadata (~1.5 ms each).
+_CAPACITY_BLOCKS = 64
 
 
 def _column_values(e: Episode) -> dict:
     g = e.grasp
     return {"episode_id": e.episode_id, "label": e.label, "u": g.u, "v": g.v, "angle_index": g.angle_index,
             "angle": g.angle}
-
-
-#: Root attributes the writer owns; ``attrs`` passed in may set the shard name and free-form keys only.
-WRITER_KEYS = frozenset({"schema", "schema_version", "software_version", "kind", "count", "next_episode_id",
-                         "image_height", "image_width", "has_depth", "arrays", "episode_schema_version"})
-
-#: Image compressors, picked by measurement (one core, 224², noise-free renders, per image and
-#: sample): blosc-lz4 writes an rgb in ~0.4 ms and reads it in ~0.2 ms at 28 KiB; zstd level 1
-#: needs ~30 % more time for 16 KiB. lz4 is the default because reading is the training loop's
-#: budget; pick zstd for archives and remote stores. Masks are < 1 KiB either way.
-CODECS = {
-    "lz4": (BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"),),
-    "zstd": (ZstdCodec(level=1),),
-}
-#: Byte-shuffle + zstd suits smooth float32 depth (~14 KiB per 224² sample against 196 KiB raw).
-DEPTH_CODEC = (BloscCodec(cname="zstd", clevel=3, shuffle="shuffle"),)
-#: Arrays grow in steps of this many blocks: a resize rewrites every array's metadata (~1.5 ms each).
-_CAPACITY_BLOCKS = 64
-_PARTIAL = re.compile(r"\.[0-9a-f]{32}\.partial$")  # LocalStore's temporary files, left by a kill
-
-
-def _image_arrays(height: int, width: int, has_depth: bool) -> dict[str, tuple[tuple[int, ...], str]]:
-    """name → (shape of one sample, dtype) of the image arrays of a shard."""
-    out = {}
-    for name in IMAGE_FIELDS:
-        out[name] = ((height, width, 3), "uint8") if name.endswith("rgb") else ((height, width), "bool")
-    if has_depth:
-        out["depth"] = ((height, width), "float32")
-    return out
-
-
-def _array_names(has_depth: bool) -> list[str]:
-    return [*IMAGE_FIELDS, *(["depth"] if has_depth else []), *COLUMNS, META]
-
-
-def _local_root(location: str | os.PathLike) -> str | None:
-    """The folder of a local path or ``file://`` URL; None for other URLs."""
-    text = os.fspath(location)
-    if text.startswith("file://"):
-        return text[len("file://"):]
-    return None if "://" in text else text
-
-
-def _store(location: str | os.PathLike, read_only: bool):
-    """A zarr store for a local path or an fsspec URL; ``file://`` goes to LocalStore for its atomic writes."""
-    text = os.fspath(location)
-    local = _local_root(text)
-    if local is not None:
-        return LocalStore(local, read_only=read_only)
-    try:
-        return FsspecStore.from_url(text, read_only=read_only)
-    except (ImportError, ValueError) as e:
-        raise DataError(f"{text}: cannot open this URL ({e})") from None
-
-
-def _open_group(location, read_only: bool) -> zarr.Group | None:
-    """The shard's root group, or None where there is no Zarr node at all."""
-    try:
-        return zarr.open_group(store=_store(location, read_only), mode="r" if read_only else "r+", zarr_format=3)
-    except FileNotFoundError:
-        return None
-    except (OSError, ValueError, TypeError, KeyError) as e:
-        raise DataError(f"{location}: not a Zarr v3 group ({type(e).__name__}); expected a metagrasp shard") from None
-
-
-def _check_attrs(attrs: dict, where: str, kind: str = KIND) -> None:
-    validate(DATASET_SCHEMA, attrs, where)
-    if attrs["kind"] != kind:
-        what = "an episode shard" if kind == KIND else f"a shard of kind {kind!r}"
-        hint = "; open it with mgdata.augment.AugmentedShard" if attrs["kind"] == "augmented" else ""
-        raise DataError(f"{where}: kind is {attrs['kind']!r}, expected {kind!r} ({what}){hint}")
-
-
-def _open_arrays(group: zarr.Group, attrs: dict, where: str, allow_missing: bool) -> dict[str, zarr.Array]:
-    """The shard's arrays, checked against the layout its root attributes promise."""
-    h, w, depth = attrs["image_height"], attrs["image_width"], attrs["has_depth"]
-    listed = set(attrs["arrays"])
-    images = _image_arrays(h, w, depth)
-    arrays = {}
-    for name in _array_names(depth):
-        if name not in listed:
-            raise DataError(f"{where}: root attribute 'arrays' does not list {name!r}")
-        try:
-            arr = group[name]
-        except KeyError:
-            if allow_missing:
-                continue
-            raise DataError(f"{where}: array {name!r} is missing; the shard is incomplete") from None
-        if not isinstance(arr, zarr.Array):
-            raise DataError(f"{where}: {name!r} is a group, expected an array")
-        if name in images:
-            sample, dtype = images[name]
-            if arr.shape[1:] != sample or arr.dtype != np.dtype(dtype):
-                raise DataError(f"{where}: array {name!r} is {arr.dtype} {arr.shape[1:]}, expected {dtype} {sample}")
-        elif len(arr.shape) != 1:
-            raise DataError(f"{where}: array {name!r} has shape {arr.shape}, expected one value per sample")
-        if arr.shape[0] < attrs["count"]:
-            raise DataError(f"{where}: array {name!r} holds {arr.shape[0]} samples but count is {attrs['count']}")
-        arrays[name] = arr
-    return arrays
-
-
-def _default_name(location) -> str:
-    base = os.fspath(location).rstrip("/").rsplit("/", 1)[-1]
-    return base[:-len(".zarr")] if base.endswith(".zarr") else base or "shard"
 
 
 class ZarrWriter:
@@ -185,11 +82,11 @@ class ZarrWriter:
         if block < 1:
             raise DataError(f"block: {block} must be at least 1")
         height, width = (int(x) for x in image_size)
-        self._group = _open_group(self.path, read_only=False)
+        self._group = open_group(self.path, read_only=False)
         if self._group is None:
             self._group = self._create(attrs, block, height, width, bool(has_depth))
         stored = dict(self._group.attrs)
-        _check_attrs(stored, self.path)
+        check_attrs(stored, self.path)
         if (stored["image_height"], stored["image_width"], stored["has_depth"]) != (height, width, bool(has_depth)):
             raise DataError(f"{self.path}: the shard holds {stored['image_width']}x{stored['image_height']} images "
                             f"(depth: {stored['has_depth']}); the writer was asked for {width}x{height} "
@@ -199,12 +96,12 @@ class ZarrWriter:
         self._arrays = self._prepare_arrays(stored, codec, block)
         if attrs.keys() - stored.keys() or any(stored[k] != v for k, v in attrs.items() if k in stored):
             merged = {**stored, **attrs}
-            _check_attrs(merged, self.path)
+            check_attrs(merged, self.path)
             self._group.update_attributes(merged)
         self._block = self._arrays["pre_rgb"].shards[0]
         self._capacity_step = _CAPACITY_BLOCKS * self._block
         self._resize(self._count)  # drop what a killed writer left beyond the commit
-        self._images = _image_arrays(height, width, bool(has_depth))
+        self._images = image_arrays(height, width, bool(has_depth))
         layout = {**self._images, **{name: ((), dtype) for name, dtype in COLUMNS.items()}}
         self._buffers = {name: np.empty((self._block, *shape), dtype) for name, (shape, dtype) in layout.items()}
         self._meta: list[str] = []
@@ -212,16 +109,16 @@ class ZarrWriter:
 
     def _create(self, attrs: dict, block: int, height: int, width: int, has_depth: bool) -> zarr.Group:
         """Write the root attributes (count 0) first; the arrays follow in :meth:`_prepare_arrays`."""
-        local = _local_root(self.path)
+        local = local_root(self.path)
         if local and os.path.isdir(local) and os.listdir(local):
             raise DataError(f"{self.path}: the folder is not empty and holds no Zarr group; choose a new path")
         root = {"schema": DATASET_SCHEMA, "schema_version": CURRENT[DATASET_SCHEMA], "software_version": __version__,
-                "kind": KIND, "shard": _default_name(self.path), "count": 0, "next_episode_id": 0,
+                "kind": KIND, "shard": default_name(self.path), "count": 0, "next_episode_id": 0,
                 "image_height": height, "image_width": width, "has_depth": has_depth,
-                "arrays": _array_names(has_depth), "episode_schema_version": CURRENT[EPISODE_SCHEMA], **attrs}
-        _check_attrs(root, self.path)
+                "arrays": array_names(has_depth), "episode_schema_version": CURRENT[EPISODE_SCHEMA], **attrs}
+        check_attrs(root, self.path)
         try:
-            return zarr.open_group(store=_store(self.path, read_only=False), mode="w-", zarr_format=3,
+            return zarr.open_group(store=open_store(self.path, read_only=False), mode="w-", zarr_format=3,
                                    attributes=root)
         except (ValueError, FileExistsError) as e:
             raise DataError(f"{self.path}: cannot create a shard here ({type(e).__name__}); choose a new path") \
@@ -232,13 +129,13 @@ class ZarrWriter:
         if attrs["count"] == 0:
             arrays = self._create_arrays(attrs, codec, block)
         else:
-            arrays = _open_arrays(self._group, attrs, self.path, allow_missing=False)
-            self._remove_partials()
+            arrays = open_arrays(self._group, attrs, self.path, allow_missing=False)
+            remove_partials(self.path)
         return {name: arr.with_config({"write_empty_chunks": True}) for name, arr in arrays.items()}
 
     def _create_arrays(self, attrs: dict, codec: str, block: int) -> dict[str, zarr.Array]:
         arrays = {}
-        images = _image_arrays(attrs["image_height"], attrs["image_width"], attrs["has_depth"])
+        images = image_arrays(attrs["image_height"], attrs["image_width"], attrs["has_depth"])
         for name, (sample, dtype) in images.items():
             arrays[name] = self._group.create_array(
                 name, shape=(0, *sample), dtype=dtype, chunks=(1, *sample), shards=(block, *sample),
@@ -249,14 +146,6 @@ class ZarrWriter:
         arrays[META] = self._group.create_array(META, shape=(0,), dtype=str, chunks=(block,),
                                                 compressors=[ZstdCodec(level=3)], overwrite=True)
         return arrays
-
-    def _remove_partials(self) -> None:
-        """Delete temporary files a killed LocalStore write left behind (never a committed file)."""
-        root = _local_root(self.path)
-        for folder, _, files in os.walk(root) if root else ():
-            for name in files:
-                if _PARTIAL.search(name):
-                    os.remove(os.path.join(folder, name))
 
     @property
     def count(self) -> int:
@@ -347,13 +236,13 @@ class ShardReader:
 
     def __init__(self, path_or_url: str | os.PathLike):
         self.path = os.fspath(path_or_url)
-        self._group = _open_group(self.path, read_only=True)
+        self._group = open_group(self.path, read_only=True)
         if self._group is None:
             raise DataError(f"{self.path}: no Zarr store here; expected a metagrasp shard")
         attrs = dict(self._group.attrs)
         if "schema" not in attrs:
             raise DataError(f"{self.path}: a Zarr group without metagrasp root attributes; not a metagrasp shard")
-        _check_attrs(attrs, self.path, self.KIND)
+        check_attrs(attrs, self.path, self.KIND)
         self._attrs, self._count = attrs, attrs["count"]
         self._columns: dict[str, np.ndarray] = {}
 
@@ -379,13 +268,13 @@ class ZarrShard(ShardReader):
     def __init__(self, path_or_url: str | os.PathLike):
         super().__init__(path_or_url)
         attrs = self._attrs
-        self._arrays = _open_arrays(self._group, attrs, self.path, allow_missing=self._count == 0)
-        self._images = tuple(_image_arrays(attrs["image_height"], attrs["image_width"], attrs["has_depth"]))
+        self._arrays = open_arrays(self._group, attrs, self.path, allow_missing=self._count == 0)
+        self._images = tuple(image_arrays(attrs["image_height"], attrs["image_width"], attrs["has_depth"]))
 
     @property
     def fields(self) -> tuple[str, ...]:
         """Names of the arrays, images first."""
-        return tuple(_array_names(self._attrs["has_depth"]))
+        return tuple(array_names(self._attrs["has_depth"]))
 
     @property
     def block_size(self) -> int:
@@ -420,7 +309,7 @@ class ZarrShard(ShardReader):
 
     def _empty(self, name: str) -> np.ndarray:
         """A zero-length array for a shard whose writer died before creating its arrays (count 0)."""
-        images = _image_arrays(self._attrs["image_height"], self._attrs["image_width"], self._attrs["has_depth"])
+        images = image_arrays(self._attrs["image_height"], self._attrs["image_width"], self._attrs["has_depth"])
         if name in images:
             return np.zeros((0, *images[name][0]), images[name][1])
         return np.zeros(0, COLUMNS[name]) if name in COLUMNS else np.array([], dtype=np.dtypes.StringDType())

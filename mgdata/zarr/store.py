@@ -1,0 +1,145 @@
+"""What every metagrasp Zarr shard shares (docs/DESIGN.md §4): opening the store, the root attributes, the layout.
+
+The episode shard (:mod:`mgdata.zarr.episodes`) and the augmented shard
+(:mod:`mgdata.zarr.augmented`) are both one Zarr v3 group with the root attributes of the
+``metagrasp.dataset`` schema; this module opens such a group, checks those attributes and
+the arrays they promise, and holds the codecs both writers pick from.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+
+import numpy as np
+import zarr
+from zarr.codecs import BloscCodec, ZstdCodec
+from zarr.storage import FsspecStore, LocalStore
+
+from mgdata.errors import DataError
+from mgdata.records import IMAGE_FIELDS
+from mgdata.schema import validate
+
+__all__ = ["CODECS", "COLUMNS", "DATASET_SCHEMA", "DEFAULT_BLOCK", "DEPTH_CODEC", "KIND", "META", "array_names",
+           "check_attrs", "default_name", "image_arrays", "local_root", "open_arrays", "open_group", "open_store",
+           "remove_partials"]
+
+DATASET_SCHEMA = "metagrasp.dataset"
+#: The ``kind`` of an episode shard.
+KIND = "episodes"
+DEFAULT_BLOCK = 64  # measured: 16 → 64 cuts CPU per sample by 15–20 % (fewer calls per sample) and halves the files
+#: Per-sample columns of an episode shard beside the images: name → dtype.
+COLUMNS = {"episode_id": "int64", "label": "uint8", "u": "int32", "v": "int32", "angle_index": "int8",
+           "angle": "float64"}
+#: The array of an episode shard that holds each episode's JSON.
+META = "meta"
+
+#: Image compressors, picked by measurement (one core, 224², noise-free renders, per image and
+#: sample): blosc-lz4 writes an rgb in ~0.4 ms and reads it in ~0.2 ms at 28 KiB; zstd level 1
+#: needs ~30 % more time for 16 KiB. lz4 is the default because reading is the training loop's
+#: budget; pick zstd for archives and remote stores. Masks are < 1 KiB either way.
+CODECS = {
+    "lz4": (BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"),),
+    "zstd": (ZstdCodec(level=1),),
+}
+#: Byte-shuffle + zstd suits smooth float32 depth (~14 KiB per 224² sample against 196 KiB raw).
+DEPTH_CODEC = (BloscCodec(cname="zstd", clevel=3, shuffle="shuffle"),)
+_PARTIAL = re.compile(r"\.[0-9a-f]{32}\.partial$")  # LocalStore's temporary files, left by a kill
+
+
+def image_arrays(height: int, width: int, has_depth: bool) -> dict[str, tuple[tuple[int, ...], str]]:
+    """name → (shape of one sample, dtype) of the image arrays of an episode shard."""
+    out = {}
+    for name in IMAGE_FIELDS:
+        out[name] = ((height, width, 3), "uint8") if name.endswith("rgb") else ((height, width), "bool")
+    if has_depth:
+        out["depth"] = ((height, width), "float32")
+    return out
+
+
+def array_names(has_depth: bool) -> list[str]:
+    """Every array of an episode shard, images first."""
+    return [*IMAGE_FIELDS, *(["depth"] if has_depth else []), *COLUMNS, META]
+
+
+def local_root(location: str | os.PathLike) -> str | None:
+    """The folder of a local path or ``file://`` URL; None for other URLs."""
+    text = os.fspath(location)
+    if text.startswith("file://"):
+        return text[len("file://"):]
+    return None if "://" in text else text
+
+
+def default_name(location) -> str:
+    """The shard name a path gives when none is set: its last part without ``.zarr``."""
+    base = os.fspath(location).rstrip("/").rsplit("/", 1)[-1]
+    return base[:-len(".zarr")] if base.endswith(".zarr") else base or "shard"
+
+
+def open_store(location: str | os.PathLike, read_only: bool):
+    """A zarr store for a local path or an fsspec URL; ``file://`` goes to LocalStore for its atomic writes."""
+    text = os.fspath(location)
+    local = local_root(text)
+    if local is not None:
+        return LocalStore(local, read_only=read_only)
+    try:
+        return FsspecStore.from_url(text, read_only=read_only)
+    except (ImportError, ValueError) as e:
+        raise DataError(f"{text}: cannot open this URL ({e})") from None
+
+
+def open_group(location, read_only: bool) -> zarr.Group | None:
+    """The shard's root group, or None where there is no Zarr node at all."""
+    try:
+        return zarr.open_group(store=open_store(location, read_only), mode="r" if read_only else "r+", zarr_format=3)
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, TypeError, KeyError) as e:
+        raise DataError(f"{location}: not a Zarr v3 group ({type(e).__name__}); expected a metagrasp shard") from None
+
+
+def check_attrs(attrs: dict, where: str, kind: str = KIND) -> None:
+    """Refuse root attributes that break the dataset schema or belong to another kind of shard."""
+    validate(DATASET_SCHEMA, attrs, where)
+    if attrs["kind"] != kind:
+        what = "an episode shard" if kind == KIND else f"a shard of kind {kind!r}"
+        hint = "; open it with mgdata.augment.AugmentedShard" if attrs["kind"] == "augmented" else ""
+        raise DataError(f"{where}: kind is {attrs['kind']!r}, expected {kind!r} ({what}){hint}")
+
+
+def open_arrays(group: zarr.Group, attrs: dict, where: str, allow_missing: bool) -> dict[str, zarr.Array]:
+    """An episode shard's arrays, checked against the layout its root attributes promise."""
+    h, w, depth = attrs["image_height"], attrs["image_width"], attrs["has_depth"]
+    listed = set(attrs["arrays"])
+    images = image_arrays(h, w, depth)
+    arrays = {}
+    for name in array_names(depth):
+        if name not in listed:
+            raise DataError(f"{where}: root attribute 'arrays' does not list {name!r}")
+        try:
+            arr = group[name]
+        except KeyError:
+            if allow_missing:
+                continue
+            raise DataError(f"{where}: array {name!r} is missing; the shard is incomplete") from None
+        if not isinstance(arr, zarr.Array):
+            raise DataError(f"{where}: {name!r} is a group, expected an array")
+        if name in images:
+            sample, dtype = images[name]
+            if arr.shape[1:] != sample or arr.dtype != np.dtype(dtype):
+                raise DataError(f"{where}: array {name!r} is {arr.dtype} {arr.shape[1:]}, expected {dtype} {sample}")
+        elif len(arr.shape) != 1:
+            raise DataError(f"{where}: array {name!r} has shape {arr.shape}, expected one value per sample")
+        if arr.shape[0] < attrs["count"]:
+            raise DataError(f"{where}: array {name!r} holds {arr.shape[0]} samples but count is {attrs['count']}")
+        arrays[name] = arr
+    return arrays
+
+
+def remove_partials(location: str | os.PathLike) -> None:
+    """Delete the temporary files a killed LocalStore write left in a local shard (never a committed file)."""
+    root = local_root(location)
+    for folder, _, files in os.walk(root) if root else ():
+        for name in files:
+            if _PARTIAL.search(name):
+                os.remove(os.path.join(folder, name))
