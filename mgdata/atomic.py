@@ -29,6 +29,11 @@ def temporary_name(path: str | os.PathLike, pid: int | None = None) -> Path:
     return path.with_name(f".{stem}.tmp-{os.getpid() if pid is None else pid}{ext}")
 
 
+def _aside_name(path: Path, pid: int | None = None) -> Path:
+    """Where :func:`atomic_path` moves a folder it replaces until the new one is in place."""
+    return temporary_name(path.with_name(f"{path.name}.old"), pid)
+
+
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -56,7 +61,8 @@ def remove_stale(path: str | os.PathLike) -> list[Path]:
         return removed
     for entry in entries:
         m = _TEMP.match(entry.name)
-        if not m or temporary_name(path, int(m["pid"])).name != entry.name:
+        if not m or entry.name not in (temporary_name(path, int(m["pid"])).name,
+                                       _aside_name(path, int(m["pid"])).name):
             continue
         if int(m["pid"]) != os.getpid() and not _alive(int(m["pid"])):
             _remove(entry)
@@ -70,6 +76,8 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
 
     On any exception the temporary is removed and ``path`` is untouched. The parent folder is
     created. Whether an existing ``path`` may be replaced is the caller's decision, made before.
+    A folder being replaced is first renamed aside and deleted only once the new one is in place,
+    so a kill never leaves half of the old folder.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -79,8 +87,12 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     try:
         yield tmp
         if tmp.is_dir() and path.is_dir():
-            shutil.rmtree(path)
-        os.replace(tmp, path)
+            aside = _aside_name(path)
+            os.replace(path, aside)
+            os.replace(tmp, path)
+            _remove(aside)
+        else:
+            os.replace(tmp, path)
     except BaseException:
         _remove(tmp)
         raise

@@ -18,8 +18,8 @@ from mcap.stream_reader import StreamReader
 from mcap_protobuf.decoder import DecoderFactory
 
 from mgdata.errors import DataError, VersionError
-from mgdata.mcap.io import (IMAGE_TOPICS, McapReader, McapWriter, TruncatedMcapWarning, _quat_xyzw, mcap_summary,
-                            read_mcap)
+from mgdata.mcap import IMAGE_TOPICS, McapReader, McapWriter, TruncatedMcapWarning, mcap_summary, read_mcap
+from mgdata.mcap.writer import _quat_xyzw
 from mgdata.records import Episode, episodes_equal
 from mgdata.synthetic import synthetic_episode
 

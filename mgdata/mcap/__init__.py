@@ -1,7 +1,12 @@
-"""MCAP logs in the Foxglove schemas, one file per collector session (docs/DESIGN.md §4)."""
+"""MCAP logs in the Foxglove schemas, one file per collector session (docs/DESIGN.md §4).
 
-from mgdata.mcap.io import (EPISODE_TOPIC, IMAGE_TOPICS, McapReader, McapWriter, TruncatedMcapWarning, mcap_summary,
-                            read_mcap)
+:mod:`~mgdata.mcap.topics` holds the layout both sides share, :mod:`~mgdata.mcap.writer` writes
+episodes, :mod:`~mgdata.mcap.reader` reads them back (also from a truncated file).
+"""
 
-__all__ = ["EPISODE_TOPIC", "IMAGE_TOPICS", "McapReader", "McapWriter", "TruncatedMcapWarning", "mcap_summary",
-           "read_mcap"]
+from mgdata.mcap.reader import McapReader, Scan, TruncatedMcapWarning, mcap_summary, read_mcap
+from mgdata.mcap.topics import EPISODE_TOPIC, IMAGE_TOPICS
+from mgdata.mcap.writer import McapWriter
+
+__all__ = ["EPISODE_TOPIC", "IMAGE_TOPICS", "McapReader", "McapWriter", "Scan", "TruncatedMcapWarning",
+           "mcap_summary", "read_mcap"]

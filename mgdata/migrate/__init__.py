@@ -1,6 +1,6 @@
-"""Schema migration: the registered hops (kept forever) and the rewriting of whole files."""
+"""Schema migration (docs/DESIGN.md §4): the registered hops, kept forever, and the rewriting of whole files."""
 
 from mgdata.migrate.files import migrate_path, rewrite_mcap
-from mgdata.migrate.hops import HOPS, chain, upgrade
+from mgdata.migrate.hops import HOPS, Hop, chain, upgrade
 
-__all__ = ["HOPS", "chain", "migrate_path", "rewrite_mcap", "upgrade"]
+__all__ = ["HOPS", "Hop", "chain", "migrate_path", "rewrite_mcap", "upgrade"]

@@ -1,7 +1,7 @@
-"""``metagrasp migrate``: run the hops of :mod:`mgdata.migrate` over a whole MCAP file or Zarr shard.
+"""``metagrasp migrate``: run the hops of :mod:`mgdata.migrate.hops` over a whole MCAP file or Zarr shard.
 
-The upgraded copy is written beside the original and renamed over it only when complete, so an
-interrupted migration leaves the old file as it was.
+The upgraded copy is written beside the original through :func:`mgdata.atomic.atomic_path` and
+renamed over it only when complete, so an interrupted migration leaves the old file as it was.
 """
 
 from __future__ import annotations
@@ -9,13 +9,17 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from pathlib import Path
 from typing import Callable, Iterator
 
+from mgdata.atomic import atomic_path
 from mgdata.errors import DataError, VersionError
 from mgdata.formats import kind
 from mgdata.migrate.hops import chain, upgrade
 from mgdata.records import EPISODE_SCHEMA
 from mgdata.schema import CURRENT, load, parse_version
+
+__all__ = ["VersionError", "migrate_path", "rewrite_mcap"]
 
 DATASET_SCHEMA = "metagrasp.dataset"
 
@@ -28,7 +32,8 @@ def migrate_path(path: str, out: str | None = None, dry_run: bool = False) -> It
         name = EPISODE_SCHEMA
     else:  # a shard's root and its episode records carry versions of their own
         attrs = _zarr_attrs(path)
-        hops = chain(DATASET_SCHEMA, str(attrs.get("schema_version", "?"))) + chain(EPISODE_SCHEMA, _zarr_episode_version(path))
+        hops = (chain(DATASET_SCHEMA, str(attrs.get("schema_version", "?")))
+                + chain(EPISODE_SCHEMA, _zarr_episode_version(path)))
         name = DATASET_SCHEMA
     if not hops:
         yield f"{path}: already at {name} v{CURRENT[name]}, nothing to do"
@@ -43,23 +48,12 @@ def migrate_path(path: str, out: str | None = None, dry_run: bool = False) -> It
     target = out or path
     if out and os.path.exists(out):
         raise DataError(f"{out}: already exists; choose a new --out")
-    tmp = f"{target}.migrating-{os.getpid()}"
-    try:
+    with atomic_path(target) as tmp:
         if fmt == "mcap":
-            rewrite_mcap(path, tmp, upgrade)
+            rewrite_mcap(path, str(tmp), upgrade)
         else:
             shutil.copytree(path, tmp)
-            _migrate_zarr(tmp)
-        if not out:
-            backup = f"{path}.old-{os.getpid()}"
-            os.replace(path, backup)
-            os.replace(tmp, path)
-            _remove(backup)
-        else:
-            os.replace(tmp, out)
-    except BaseException:
-        _remove(tmp)
-        raise
+            _migrate_zarr(str(tmp))
     yield f"migrated {path} → {target} (v{CURRENT[name]})"
 
 
@@ -69,19 +63,18 @@ def rewrite_mcap(src: str, dst: str, transform: Callable[[dict], dict]) -> int:
     Images and transforms are copied byte for byte; the episode channel gets the current schema
     file; a chunk ends after every episode as in :class:`mgdata.mcap.McapWriter`.
     """
-    from pathlib import Path
-
     from mcap.records import Message, Metadata
     from mcap.well_known import MessageEncoding, SchemaEncoding
     from mcap.writer import CompressionType, Writer
 
-    from mgdata.mcap.io import EPISODE_TOPIC, _Scan
+    from mgdata.mcap import EPISODE_TOPIC, Scan
+    from mgdata.mcap.writer import CHUNK_SIZE
 
-    scan = _Scan(Path(src))
+    scan = Scan(Path(src))
     channels = {}
     n = 0
     with open(dst, "wb") as f:
-        w = Writer(f, chunk_size=256 << 20, compression=CompressionType.ZSTD, enable_crcs=True, enable_data_crcs=True)
+        w = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD, enable_crcs=True, enable_data_crcs=True)
         w.start(profile="", library="metagrasp migrate")
         for rec in scan:
             if isinstance(rec, Metadata):
@@ -117,13 +110,11 @@ def rewrite_mcap(src: str, dst: str, transform: Callable[[dict], dict]) -> int:
 
 def _mcap_version(path: str) -> str:
     """The episode schema version of an MCAP file, from its first episode message."""
-    from pathlib import Path
-
     from mcap.records import Message
 
-    from mgdata.mcap.io import EPISODE_TOPIC, _Scan
+    from mgdata.mcap import EPISODE_TOPIC, Scan
 
-    scan = _Scan(Path(path))
+    scan = Scan(Path(path))
     for rec in scan:
         if isinstance(rec, Message) and getattr(scan.channels.get(rec.channel_id), "topic", None) == EPISODE_TOPIC:
             doc = json.loads(rec.data)
@@ -177,14 +168,5 @@ def _migrate_zarr(path: str) -> None:
 def _copy(src: str, dst: str) -> None:
     if os.path.exists(dst):
         raise DataError(f"{dst}: already exists; choose a new --out")
-    (shutil.copytree if os.path.isdir(src) else shutil.copyfile)(src, dst)
-
-
-def _remove(path: str) -> None:
-    if os.path.isdir(path):
-        shutil.rmtree(path, ignore_errors=True)
-    elif os.path.exists(path):
-        os.unlink(path)
-
-
-__all__ = ["migrate_path", "rewrite_mcap", "VersionError"]
+    with atomic_path(dst) as tmp:
+        (shutil.copytree if os.path.isdir(src) else shutil.copyfile)(src, tmp)

@@ -1,8 +1,9 @@
-"""Schema migrations: a registry of version hops, kept forever.
+"""Schema migrations: a registry of version hops, kept forever (docs/DESIGN.md §4).
 
-Each hop upgrades one record type by one version step as a pure function on its JSON dict.
-Files are migrated by chaining hops up to :data:`mgdata.schema.CURRENT`; LeRobot dropped old hops
-and stranded users with old data, so a hop is never removed here, only added.
+Each hop upgrades one record type by one version step as a pure function on its JSON dict, named
+``RECORD_vA_B_to_vC_D`` after the versions it joins. Files are migrated by chaining hops up to
+:data:`mgdata.schema.CURRENT`; LeRobot dropped old hops and stranded users with old data, so a hop
+is never removed here, only added.
 """
 
 from __future__ import annotations
@@ -13,9 +14,14 @@ from typing import Callable
 from mgdata.errors import VersionError
 from mgdata.schema import CURRENT, parse_version
 
+__all__ = ["HOPS", "Hop", "chain", "dataset_v1_0_to_v1_1", "episode_v1_0_to_v1_1", "episode_v1_1_to_v1_2", "hop",
+           "upgrade"]
+
 
 @dataclass(frozen=True)
 class Hop:
+    """One registered step: ``upgrade`` takes a ``schema`` record from ``source`` to ``target``."""
+
     schema: str
     source: str
     target: str
@@ -27,6 +33,7 @@ HOPS: dict[tuple[str, str], Hop] = {}
 
 
 def hop(schema: str, source: str, target: str, why: str):
+    """Register the decorated function as the hop of ``schema`` from ``source`` to ``target``."""
     def register(fn: Callable[[dict], dict]):
         HOPS[(schema, source)] = Hop(schema, source, target, fn, why)
         return fn
@@ -34,7 +41,7 @@ def hop(schema: str, source: str, target: str, why: str):
 
 
 @hop("metagrasp.grasp_episode", "1.0", "1.1", "scene gained texture_id and lighting_id (texture-change scenario)")
-def _episode_1_0(doc: dict) -> dict:
+def episode_v1_0_to_v1_1(doc: dict) -> dict:
     scene = dict(doc["scene"])
     scene.setdefault("texture_id", "grey")
     scene.setdefault("lighting_id", "default")
@@ -42,12 +49,12 @@ def _episode_1_0(doc: dict) -> dict:
 
 
 @hop("metagrasp.grasp_episode", "1.1", "1.2", "trajectory gained object_pose (3D replay of the grasped object)")
-def _episode_1_1(doc: dict) -> dict:
+def episode_v1_1_to_v1_2(doc: dict) -> dict:
     return {**doc, "trajectory": {**doc["trajectory"], "object_pose": []}, "schema_version": "1.2"}
 
 
 @hop("metagrasp.dataset", "1.0", "1.1", "root gained next_episode_id (resume) and episode_schema_version")
-def _dataset_1_0(doc: dict) -> dict:
+def dataset_v1_0_to_v1_1(doc: dict) -> dict:
     # next_episode_id needs the episode_id array; the Zarr migrator fills it in after this hop.
     return {**doc, "next_episode_id": doc.get("next_episode_id", 0),
             "episode_schema_version": CURRENT["metagrasp.grasp_episode"], "schema_version": "1.1"}
