@@ -8,6 +8,8 @@ import sys
 
 from mgdata.cliargs import at_least, one_line_errors
 
+__all__ = ["register"]
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("validate", help="check MCAP files / Zarr shards against the schemas",

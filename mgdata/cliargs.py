@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+__all__ = ["at_least", "one_line_errors"]
+
 
 def at_least(low: int):
     """An argparse ``type`` for a whole number ≥ ``low``, with a message that says so."""

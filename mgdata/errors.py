@@ -1,5 +1,7 @@
 """One exception type for every bad input, so the CLI can print one line and exit non-zero."""
 
+__all__ = ["DataError", "VersionError"]
+
 
 class DataError(ValueError):
     """Bad or unreadable data; the message is one line that says what and, where known, the fix."""

@@ -1,12 +1,15 @@
-"""Which format a path holds, and one way to read or write episodes whatever the format."""
+"""Which format a path holds, and one way to read or write episodes whatever the format (docs/DESIGN.md §4)."""
 
 from __future__ import annotations
 
 import os
 from typing import Iterable, Iterator
 
+from mgdata.atomic import atomic_path
 from mgdata.errors import DataError
 from mgdata.records import Episode
+
+__all__ = ["MCAP_MAGIC", "iter_episodes", "kind", "write_episodes"]
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -42,10 +45,11 @@ def iter_episodes(paths: str | list[str]) -> Iterator[Episode]:
 
 
 def write_episodes(path: str, episodes: Iterable[Episode], out_kind: str | None = None, **zarr_attrs) -> int:
-    """Write ``episodes`` to a new MCAP file or Zarr shard (chosen by ``out_kind`` or the suffix)."""
-    from mgdata.mcap import McapWriter
-    from mgdata.zarr import ZarrWriter
+    """Write ``episodes`` to a new MCAP file or Zarr shard (chosen by ``out_kind`` or the suffix).
 
+    A local output is written through :func:`mgdata.atomic.atomic_path`: a failed or killed
+    write leaves no ``path``. A URL is written in place (object stores have no rename).
+    """
     out_kind = out_kind or ("mcap" if path.endswith(".mcap") else "zarr")
     local = path[len("file://"):] if path.startswith("file://") else path
     if os.path.exists(local):
@@ -54,39 +58,31 @@ def write_episodes(path: str, episodes: Iterable[Episode], out_kind: str | None 
     first = next(it, None)
     if first is None:
         raise DataError("no episodes to write")
-    remote = "://" in path and not path.startswith("file://")
-    target = path if remote else f"{local}.partial-{os.getpid()}"
+    episodes = _chain(first, it)
+    if "://" in path and not path.startswith("file://"):
+        return _write(path, local, episodes, first, out_kind, zarr_attrs)
+    with atomic_path(local) as tmp:
+        return _write(str(tmp), local, episodes, first, out_kind, zarr_attrs)
+
+
+def _write(target: str, local: str, episodes: Iterator[Episode], first: Episode, out_kind: str, zarr_attrs) -> int:
+    from mgdata.mcap import McapWriter
+    from mgdata.zarr import ZarrWriter
+
     n = 0
-    try:
-        if out_kind == "mcap":
-            with McapWriter(target) as w:
-                for ep in _chain(first, it):
-                    w.write(ep)
-                    n += 1
-        else:
-            attrs = {"shard": local.rstrip("/").rsplit("/", 1)[-1], **zarr_attrs}
-            with ZarrWriter(target, image_size=(first.camera.height, first.camera.width),
-                            has_depth=first.depth is not None, attrs=attrs) as w:
-                for ep in _chain(first, it):
-                    w.append(ep)
-                    n += 1
-    except BaseException:
-        if not remote:
-            _remove(target)
-        raise
-    if not remote:
-        os.replace(target, local)
+    if out_kind == "mcap":
+        with McapWriter(target) as w:
+            for ep in episodes:
+                w.write(ep)
+                n += 1
+    else:
+        attrs = {"shard": local.rstrip("/").rsplit("/", 1)[-1], **zarr_attrs}
+        with ZarrWriter(target, image_size=(first.camera.height, first.camera.width),
+                        has_depth=first.depth is not None, attrs=attrs) as w:
+            for ep in episodes:
+                w.append(ep)
+                n += 1
     return n
-
-
-def _remove(path: str) -> None:
-    """Delete a half-written output so a failed write leaves nothing behind."""
-    import shutil
-
-    if os.path.isdir(path):
-        shutil.rmtree(path, ignore_errors=True)
-    elif os.path.exists(path):
-        os.unlink(path)
 
 
 def _chain(first, rest):

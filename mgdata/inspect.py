@@ -5,18 +5,21 @@ from __future__ import annotations
 import collections
 import math
 from dataclasses import dataclass, field
-from typing import Iterable
 
 import cv2
 import numpy as np
 
 from mgdata.records import Episode
 
+__all__ = ["GREEN", "RED", "Stats", "contact_sheet", "draw_grasp", "pixels_per_metre", "tile", "write_png"]
+
 GREEN, RED = (40, 200, 40), (220, 40, 40)
 
 
 @dataclass
 class Stats:
+    """Running totals over episodes, filled one :meth:`add` at a time (a dataset never has to fit in memory)."""
+
     episodes: int = 0
     positives: int = 0
     image_sizes: collections.Counter = field(default_factory=collections.Counter)
@@ -69,13 +72,6 @@ class Stats:
         for k, (p, n) in sorted(self.per_object.items()):
             lines.append(f"  {k:<{width}}  {p:>3}  {n:>3}")
         return "\n".join(lines)
-
-
-def collect_stats(episodes: Iterable[Episode]) -> Stats:
-    stats = Stats()
-    for ep in episodes:
-        stats.add(ep)
-    return stats
 
 
 def draw_grasp(rgb: np.ndarray, u: int, v: int, angle: float, label: int, half_width: float = 12.0) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""The per-pixel training label map of one grasp sample (DESIGN §3, paper eq. 3–8).
+"""The per-pixel training label map of one grasp sample (docs/DESIGN.md §3, paper eq. 3–8).
 
 Conventions, used by :mod:`mgdata.augment` and the network alike:
 
@@ -33,6 +33,9 @@ import numpy as np
 
 from mgdata.errors import DataError
 from mgdata.records import ANGLE_STEP
+
+__all__ = ["BACKGROUND", "GRASPABLE", "TABLE_GREY", "TAU", "UNGRASPABLE", "UNLABELED", "LabelConfig", "LabeledSample",
+           "label_map", "snap", "wrap"]
 
 GRASPABLE, UNGRASPABLE, BACKGROUND, UNLABELED = 0, 1, 2, 255
 #: The grey of the synthetic and simulated table (RGB); fills area rotated in from outside.

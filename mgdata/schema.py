@@ -15,6 +15,8 @@ import jsonschema
 
 from mgdata.errors import DataError, VersionError
 
+__all__ = ["CURRENT", "check_version", "load", "parse_version", "validate"]
+
 #: The version this code writes, per record type.
 CURRENT = {
     "metagrasp.grasp_episode": "1.2",
@@ -57,7 +59,8 @@ def check_version(name: str, found_name: object, found_version: object, where: s
     got = parse_version(str(found_version))
     if got[0] > have[0] or (got[0] == have[0] and got[1] > have[1]):
         raise VersionError(
-            f"{where}: {name} v{found_version} is newer than this metagrasp reads (v{CURRENT[name]}); upgrade metagrasp")
+            f"{where}: {name} v{found_version} is newer than this metagrasp reads (v{CURRENT[name]}); "
+            f"upgrade metagrasp")
     if got != have:
         raise VersionError(
             f"{where}: {name} v{found_version} is older than v{CURRENT[name]}; run `metagrasp migrate PATH` first")

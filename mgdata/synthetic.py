@@ -12,6 +12,8 @@ import numpy as np
 
 from mgdata.records import Camera, Episode, Grasp, SceneObject, Trajectory, angle_of_index
 
+__all__ = ["default_camera", "synthetic_episode"]
+
 
 def default_camera(size: int = 224) -> Camera:
     f = size / 2 / math.tan(math.radians(16))
@@ -54,7 +56,8 @@ def synthetic_episode(episode_id: int, seed: int = 0, size: int = 224, depth: bo
     pose[:, 2] = np.linspace(0.3, 0.05, traj_len)
     pose[:, 3] = 1.0
     return Episode(
-        episode_id=episode_id, shard=shard, seed=seed, collector="synthetic", stamp_ns=1_700_000_000_000_000_000 + episode_id,
+        episode_id=episode_id, shard=shard, seed=seed, collector="synthetic",
+        stamp_ns=1_700_000_000_000_000_000 + episode_id,
         objects=[SceneObject(f"box-{episode_id % 7}", "synthetic", f"{episode_id % 7:016x}", 1.0,
                              np.array([rng.uniform(-.1, .1), rng.uniform(-.1, .1), 0.02, 1, 0, 0, 0]))],
         camera=default_camera(size),

@@ -8,6 +8,8 @@ from dataclasses import dataclass, field
 from mgdata.errors import DataError
 from mgdata.formats import kind
 
+__all__ = ["MAX_LISTED", "Report", "validate_path"]
+
 MAX_LISTED = 5
 
 

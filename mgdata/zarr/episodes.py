@@ -41,8 +41,8 @@ from mgdata.errors import DataError
 from mgdata.records import EPISODE_SCHEMA, Episode
 from mgdata.schema import CURRENT
 from mgdata.zarr.store import (CODECS, COLUMNS, DATASET_SCHEMA, DEFAULT_BLOCK, DEPTH_CODEC, KIND, META, array_names,
-                               check_attrs, default_name, image_arrays, local_root, open_arrays, open_group,
-                               open_store, remove_partials)
+                               check_attrs, default_name, image_arrays, local_root, open_arrays, open_group, open_store,
+                               remove_partials)
 
 __all__ = ["COLUMNS", "DATASET_SCHEMA", "DEFAULT_BLOCK", "KIND", "WRITER_KEYS", "Dataset", "ShardReader", "ZarrShard",
            "ZarrWriter", "open_dataset"]
