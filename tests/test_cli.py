@@ -5,7 +5,6 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import textwrap
 import time
 from pathlib import Path
@@ -21,14 +20,9 @@ from mgdata.records import episodes_equal
 from mgdata.synthetic import synthetic_episode
 from mgdata.zarr import ZarrShard
 
+from helpers import cli, sigkill
+
 FIXTURES = Path(__file__).parent / "fixtures" / "v1_0"
-
-
-def cli(*args, check=None):
-    proc = subprocess.run([sys.executable, "-m", "metagrasp.cli", *map(str, args)], capture_output=True, text=True)
-    if check is not None:
-        assert proc.returncode == check, proc.stdout + proc.stderr
-    return proc
 
 
 def assert_one_line_error(proc):
@@ -56,9 +50,9 @@ def test_round_trip_mcap_zarr_mcap(tmp_path, episodes_nodepth):
     cli("convert", tmp_path / "b.zarr", tmp_path / "c.mcap", check=0)
     back = list(read_mcap(tmp_path / "c.mcap"))
     assert len(back) == len(episodes_nodepth)
-    assert all(episodes_equal(a, b) for a, b in zip(episodes_nodepth, back))
+    assert all(episodes_equal(a, b) for a, b in zip(episodes_nodepth, back, strict=True))
     via_zarr = list(ZarrShard(str(tmp_path / "b.zarr")).iter_episodes())
-    assert all(episodes_equal(a, b) for a, b in zip(episodes_nodepth, via_zarr))
+    assert all(episodes_equal(a, b) for a, b in zip(episodes_nodepth, via_zarr, strict=True))
     assert ZarrShard(str(tmp_path / "b.zarr")).attrs["shard"] == "b.zarr"
 
 
@@ -67,7 +61,7 @@ def test_round_trip_with_depth(tmp_path):
     write_episodes(str(tmp_path / "d.mcap"), eps)
     cli("convert", tmp_path / "d.mcap", tmp_path / "d.zarr", check=0)
     cli("convert", tmp_path / "d.zarr", tmp_path / "e.mcap", check=0)
-    assert all(episodes_equal(a, b) for a, b in zip(eps, read_mcap(tmp_path / "e.mcap")))
+    assert all(episodes_equal(a, b) for a, b in zip(eps, read_mcap(tmp_path / "e.mcap"), strict=True))
 
 
 def test_several_shards_into_one(tmp_path):
@@ -78,7 +72,7 @@ def test_several_shards_into_one(tmp_path):
     cli("convert", tmp_path / "a.zarr", tmp_path / "b.mcap", tmp_path / "all.zarr", check=0)
     merged = list(ZarrShard(str(tmp_path / "all.zarr")).iter_episodes())
     assert [e.episode_id for e in merged] == list(range(9))
-    assert all(episodes_equal(x, y) for x, y in zip(a + b, merged))
+    assert all(episodes_equal(x, y) for x, y in zip(a + b, merged, strict=True))
 
 
 def test_validate_and_inspect(tmp_path, episodes_nodepth):
@@ -242,7 +236,7 @@ def test_migrate_chain_from_fixture(tmp_path, name):
     fresh = [synthetic_episode(i, seed=7, size=32, shard="fixture-v1_0") for i in range(3)]
     from mgdata.formats import iter_episodes
     back = list(iter_episodes(str(old)))
-    assert all(episodes_equal(a, b) for a, b in zip(fresh, back)) and len(back) == 3
+    assert all(episodes_equal(a, b) for a, b in zip(fresh, back, strict=True)) and len(back) == 3
     assert "nothing to do" in cli("migrate", old, check=0).stdout
 
 
@@ -280,14 +274,13 @@ WRITER = textwrap.dedent("""
 """)
 
 
-def test_sigkill_mid_stream_keeps_every_committed_episode(tmp_path):
-    proc = subprocess.Popen([sys.executable, "-c", WRITER, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+def test_sigkill_mid_stream_keeps_every_committed_episode(tmp_path, python_child):
+    proc = python_child("-c", WRITER, tmp_path, stdout=subprocess.PIPE, text=True)
     written = -1
     deadline = time.time() + 60
     while written < 45 and time.time() < deadline:
         written = int(proc.stdout.readline())
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    assert sigkill(proc) == -signal.SIGKILL
     assert written >= 45
     with pytest.warns(UserWarning, match="truncated"):
         logged = list(read_mcap(tmp_path / "log.mcap"))

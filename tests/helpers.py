@@ -1,0 +1,87 @@
+"""Plain helpers the test files share: paths, the CLI in a fresh process, shard and log writers, children to kill.
+
+Fixtures built on them are in ``conftest.py``; the grasp-marker images are in ``markers.py``.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Iterable
+
+from mgdata.mcap import McapWriter
+from mgdata.zarr import ZarrWriter
+
+REPO = Path(__file__).resolve().parents[1]
+KIT = REPO.parent / "shared" / "objects" / "kit"  # real KIT scans where shared/ lies beside the repository
+CLI_TIMEOUT = 300  # s: a verb at test size takes seconds; a hung one fails the test instead of stalling the suite
+
+
+def cli(*args, check: int | None = None, timeout: float = CLI_TIMEOUT, **run_kw) -> subprocess.CompletedProcess:
+    """``python -m metagrasp.cli ARGS`` in a fresh process from the repository root, output captured as text.
+
+    ``check``: the exit code it must end with (the assertion shows its output).
+    """
+    proc = subprocess.run([sys.executable, "-m", "metagrasp.cli", *map(str, args)], cwd=REPO, capture_output=True,
+                          text=True, timeout=timeout, **run_kw)
+    if check is not None:
+        assert proc.returncode == check, proc.stdout + proc.stderr
+    return proc
+
+
+def write_shard(path, episodes: Iterable, size: int = 64, block: int = 8, **writer_kw) -> list:
+    """Append ``episodes`` to the Zarr shard at ``path`` (made or resumed) of ``size``² images; returns them."""
+    episodes = list(episodes)
+    with ZarrWriter(path, block=block, image_size=(size, size), **writer_kw) as w:
+        for e in episodes:
+            w.append(e)
+    return episodes
+
+
+def write_log(path, episodes: Iterable, **writer_kw):
+    """Write ``episodes`` to a new MCAP log at ``path``; returns the path."""
+    with McapWriter(path, **writer_kw) as w:
+        for e in episodes:
+            w.write(e)
+    return path
+
+
+def start_python(*argv, env: dict | None = None, **popen_kw) -> subprocess.Popen:
+    """``python ARGV`` (``-c CODE …`` or ``-m MODULE …``) from the repository root with this checkout importable."""
+    path = os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])
+    return subprocess.Popen([sys.executable, *map(str, argv)], cwd=REPO,
+                            env={**os.environ, "PYTHONPATH": path, **(env or {})}, **popen_kw)
+
+
+def wait_for(proc: subprocess.Popen, condition: Callable[[], bool], timeout: float, what: str = "the child") -> None:
+    """Poll ``condition`` until it holds; fail if ``proc`` ends first or ``timeout`` seconds pass."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if proc.poll() is not None:
+            err = proc.stderr.read()[-2000:] if proc.stderr else ""
+            raise AssertionError(f"{what} ended (exit {proc.returncode}) before it got there: {err}")
+        assert time.monotonic() < deadline, f"{what} made no progress in {timeout} s"
+        time.sleep(0.005)
+
+
+def sigkill(proc: subprocess.Popen, group: bool = False, timeout: float = 30) -> int:
+    """SIGKILL ``proc`` (with ``group``, its whole process group) unless it ended, reap it, close its pipes.
+
+    Returns its exit status: ``-signal.SIGKILL`` when this kill ended it.
+    """
+    try:
+        if group:
+            os.killpg(proc.pid, signal.SIGKILL)
+        elif proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+    except ProcessLookupError:  # the group is gone already
+        pass
+    proc.wait(timeout=timeout)
+    for pipe in (proc.stdin, proc.stdout, proc.stderr):
+        if pipe is not None:
+            pipe.close()
+    return proc.returncode
