@@ -7,7 +7,6 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import time
 import uuid
 from pathlib import Path
@@ -23,8 +22,9 @@ from mgdata.schema import validate
 from mgdata.synthetic import synthetic_episode
 from mgdata.zarr import COLUMNS, Dataset, ZarrShard, ZarrWriter, open_dataset
 
+from helpers import sigkill, wait_for, write_shard
+
 SIZE = 64  # small images keep the suite fast; the layout does not depend on the size
-REPO = Path(__file__).resolve().parents[1]
 
 
 def episode(i: int, seed: int = 0, depth: bool = False):
@@ -32,11 +32,7 @@ def episode(i: int, seed: int = 0, depth: bool = False):
 
 
 def write(path, ids, block=8, depth=False, seed=0, **kw) -> list:
-    eps = [episode(i, seed, depth) for i in ids]
-    with ZarrWriter(path, block=block, image_size=(SIZE, SIZE), has_depth=depth, **kw) as w:
-        for e in eps:
-            w.append(e)
-    return eps
+    return write_shard(path, [episode(i, seed, depth) for i in ids], SIZE, block, has_depth=depth, **kw)
 
 
 def root_attrs(path) -> dict:
@@ -97,9 +93,9 @@ def test_block_and_columns_match_the_episodes(tmp_path):
     assert shard.block_size == 8
     with pytest.raises(IndexError):
         shard.block(15, 21)
-    with pytest.raises(DataError):
+    with pytest.raises(DataError, match="no array 'nope'"):
         shard.block(0, 2, ["nope"])
-    with pytest.raises(DataError):
+    with pytest.raises(DataError, match="'meta' is not a column"):
         shard.column("meta")
 
 
@@ -147,7 +143,7 @@ def test_flush_commits_a_partial_block_that_readers_see(tmp_path):
     w.close()
     shard = ZarrShard(path)
     assert len(shard) == 12 and all(episodes_equal(shard.episode(i), e) for i, e in enumerate(eps))
-    with pytest.raises(DataError):
+    with pytest.raises(DataError, match="the writer is closed"):
         w.append(episode(12))
 
 
@@ -168,7 +164,7 @@ def test_writer_refuses_mismatched_episodes_and_layouts(tmp_path):
         one_line_error(e)
         with pytest.raises(DataError, match="depth"):
             w.append(episode(0, depth=True))
-        with pytest.raises(DataError):
+        with pytest.raises(DataError, match="expected an Episode, got str"):
             w.append("not an episode")
         w.append(episode(0))
     with pytest.raises(DataError, match="32x32"):
@@ -261,23 +257,12 @@ def _committed(path: Path) -> int:
         return 0
 
 
-def test_sigkilled_writer_leaves_a_readable_prefix_and_resumes(tmp_path):
+def test_sigkilled_writer_leaves_a_readable_prefix_and_resumes(tmp_path, python_child):
     path, block = tmp_path / "s.zarr", 4
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
-    child = subprocess.Popen([sys.executable, "-c", _CHILD, str(path), str(block), str(SIZE)], env=env,
-                             stderr=subprocess.PIPE)
-    try:
-        deadline = time.monotonic() + 20
-        while _committed(path) < 5 * block:
-            assert child.poll() is None, child.stderr.read().decode()
-            assert time.monotonic() < deadline, "the child writer made no progress"
-            time.sleep(0.005)
-        time.sleep(np.random.default_rng().uniform(0, 0.05))  # land anywhere in the write loop
-    finally:
-        child.send_signal(signal.SIGKILL)
-        child.wait()
-        child.stderr.close()
-    assert child.returncode == -signal.SIGKILL
+    child = python_child("-c", _CHILD, path, block, SIZE, stderr=subprocess.PIPE)
+    wait_for(child, lambda: _committed(path) >= 5 * block, timeout=20, what="the child writer")
+    time.sleep(np.random.default_rng().uniform(0, 0.05))  # land anywhere in the write loop
+    assert sigkill(child) == -signal.SIGKILL
     shard = ZarrShard(path)
     n = len(shard)
     assert n >= 5 * block and n % block == 0  # only whole blocks were ever committed
@@ -348,7 +333,7 @@ def test_newer_major_version_is_refused(shard_path):
     with pytest.raises(VersionError, match="newer") as e:
         ZarrShard(shard_path)
     one_line_error(e)
-    with pytest.raises(VersionError):
+    with pytest.raises(VersionError, match="newer"):
         ZarrWriter(shard_path, image_size=(SIZE, SIZE))
 
 
@@ -370,7 +355,12 @@ def test_bad_root_attrs_are_refused(shard_path):
         ZarrShard(shard_path)
 
 
-@pytest.mark.parametrize("make", ["missing", "garbage-files", "garbage-json", "plain-zarr", "a-file"])
+NOT_A_SHARD = {"missing": "no Zarr store here", "garbage-files": "no Zarr store here",
+               "garbage-json": "not a Zarr v3 group", "plain-zarr": "without metagrasp root attributes",
+               "a-file": "no Zarr store here"}
+
+
+@pytest.mark.parametrize("make", list(NOT_A_SHARD))
 def test_not_a_shard_is_refused(tmp_path, make):
     path = tmp_path / "x"
     if make == "garbage-files":
@@ -383,7 +373,7 @@ def test_not_a_shard_is_refused(tmp_path, make):
         zarr.open_group(str(path), mode="w").create_array("a", shape=(3,), dtype="i4")
     elif make == "a-file":
         path.write_text("hello")
-    with pytest.raises(DataError) as e:
+    with pytest.raises(DataError, match=NOT_A_SHARD[make]) as e:
         ZarrShard(path)
     one_line_error(e)
 
@@ -423,7 +413,7 @@ def test_dataset_refuses_mixed_layouts_and_bad_members(tmp_path):
         open_dataset([tmp_path / "a.zarr", tmp_path / "d.zarr"])
     with pytest.raises(DataError, match="nowhere"):
         open_dataset([tmp_path / "a.zarr", tmp_path / "nowhere"])
-    with pytest.raises(DataError):
+    with pytest.raises(DataError, match="no shard paths given"):
         open_dataset([])
 
 
