@@ -158,7 +158,7 @@ def predict_file(image_path: str, checkpoint: str, out: str, grid: bool = False,
     from mgdata.errors import DataError
 
     from mgmodel.checkpoint import load_model
-    from mgmodel.data import pad_image
+    from mgmodel.loader import pad_image
     from mgmodel.infer import predict, prediction_grid
 
     image = load_image(image_path)

@@ -1,13 +1,12 @@
-"""Training samples for torch from metagrasp Zarr shards: whole-block reads, shuffled blocks, label maps.
+"""The torch side of training data: :class:`GraspDataset` over Zarr shards, batches, and the trainer's split.
 
 :class:`GraspDataset` is a ``torch.utils.data.IterableDataset`` over one or many shards of kind
-"episodes" or "augmented" (local paths or fsspec URLs). A random single-sample read of a sharded
-array costs 0.9–2 ms, a contiguous block ≈ 0.5 ms per sample (DESIGN §4), so it never indexes at
-random. Each epoch it shuffles the order of the blocks (a block = one shard file), deals them out
-to the DataLoader workers round-robin, so every sample comes exactly once per epoch and no two
-workers read the same block, reads ``buffer_blocks`` blocks at a time and shuffles the items of
-that window. Each worker opens its own stores on first use: the dataset pickles with no open
-handle.
+"episodes" or "augmented" (local paths or fsspec URLs). It never indexes at random: each epoch
+it shuffles the order of the blocks (a block = one shard file), deals them out to the DataLoader
+workers round-robin, so every sample comes exactly once per epoch and no two workers read the
+same block, reads ``buffer_blocks`` blocks at a time and shuffles the items of that window (the
+index math is :mod:`mgdata.sampler`). Each worker opens its own stores on first use: the dataset
+pickles with no open handle.
 
 On episode shards, ``augment`` picks the items: ``False`` (default) one per trainable episode;
 ``"random"`` (or ``True``) one random variant of the 22 per episode and epoch, drawn among those
@@ -52,7 +51,16 @@ module never calls it); a worker forked before any cv2 call starts a pool of its
 predictable one thread per worker, call ``cv2.setNumThreads(1)`` in the main process before the
 first cv2 call (as ``tools/bench_loader.py`` does).
 
-torch is imported on first use of :class:`GraspDataset`, never when this module is imported.
+What the trainer takes from the shards is :func:`open_training_data`: ``train`` batches of the
+training objects (uint8 images, optionally augmented and balanced), ``val`` the held-out
+objects' label maps, unaugmented, in order (split by :func:`mgdata.splits.split_by_object`: no
+validation sample shares an object with a training sample), ``predict_samples`` held-out
+positives as unrotated training samples for the 16-rotation check, and ``info`` for the
+checkpoint. Validation reads episode shards: the given ones, or for augmented shards the source
+shards their attributes name (where those are gone: all variants of the held-out objects,
+warned). ``image_size`` larger than the shards' pads every image (table grey; background class
+and weight) to that square, centred, as the official release pads its 200² crop to 288²;
+smaller is refused (cropping would cut grasps away).
 """
 
 from __future__ import annotations
@@ -61,34 +69,32 @@ import math
 import os
 import warnings
 from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
 
 import numpy as np
+import torch
+import torch.nn.functional as F
+import torch.utils.data
 
-from mgdata.augment import VARIANTS, augment
-from mgdata.augment import AUGMENTED_KIND, AugmentedShard, AugmentedView, read_training, shard_kind
+from mgdata import sampler
+from mgdata.augment import (AUGMENTED_KIND, VARIANTS, AugmentedShard, AugmentedView, augment, open_shard,
+                            read_training, shard_kind)
 from mgdata.errors import DataError
-from mgdata.labels import LabelConfig, LabeledSample, label_map
+from mgdata.labels import BACKGROUND, TABLE_GREY, LabelConfig, LabeledSample, label_map
 from mgdata.records import TrainingSample
+from mgdata.sampler import AUGMENT_MODES
+from mgdata.splits import object_mask, split_by_object
+from mgdata.zarr import ZarrShard
 
-AUGMENT_MODES = (False, "random", "all")
-SPLITS = ("scene", "target")  # what a held-out object split looks at (split_by_object)
+__all__ = ["AUGMENT_MODES", "BUFFER_BLOCKS", "GraspDataset", "Packed", "TrainingData", "expand", "labeled_batch",
+           "labeled_item", "open_training_data", "pad_image", "pad_sample"]
+
 #: Default window, in blocks: episode blocks are worth 22 items each under "all"; augmented ones are not.
 BUFFER_BLOCKS = {"episodes": 4, AUGMENTED_KIND: 16}
 _META = ("index", "episode_id", "flip", "degrees", "angle", "label")
 
 
-def __getattr__(name: str):
-    if name == "GraspDataset":
-        import torch.utils.data
-
-        cls = type("GraspDataset", (_GraspDataset, torch.utils.data.IterableDataset),
-                   {"__module__": __name__, "__doc__": _GraspDataset.__doc__})
-        globals()["GraspDataset"] = cls  # pickle finds instances' class here, in the workers too
-        return cls
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-class _GraspDataset:
+class GraspDataset(torch.utils.data.IterableDataset):
     """Label-mapped training samples of Zarr shards, read block by block (module docstring).
 
     ``paths``: shards of one kind. ``augment``: False, True/"random" or "all" (episode shards).
@@ -96,7 +102,7 @@ class _GraspDataset:
     block order and window shuffle. ``buffer_blocks``: blocks per window (memory vs. mixing).
     ``batch_size``/``drop_last``/``balanced``: yield whole batches. ``image_dtype``/``targets``:
     the output layout. ``objects``: keep only samples whose objects are all in this set (one side
-    of :func:`split_by_object`; ``split`` says which objects of a scene count).
+    of :func:`mgdata.splits.split_by_object`; ``split`` says which objects of a scene count).
     """
 
     def __init__(self, paths, *, augment=False, variants: Sequence = VARIANTS,
@@ -173,28 +179,16 @@ class _GraspDataset:
 
     def _make_units(self) -> list[tuple[int, int, int]]:
         """(shard, start, stop) of every block that holds a kept sample (and, for "all", an item)."""
-        units = []
-        for k, step in enumerate(self._blocks):
-            n = int(self._starts[k + 1] - self._starts[k])
-            for a in range(0, n, step):
-                unit = (k, a, min(a + step, n))
-                if len(self._items(unit, None)[0]):
-                    units.append(unit)
-        return units
+        blocks = sampler.block_ranges(np.diff(self._starts), self._blocks)
+        return [unit for unit in blocks if len(self._items(unit, None)[0])]
 
     def _items(self, unit, choice) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(index, position in the block, variant or −1) of the unit's items."""
         k, a, b = unit
         ga, gb = int(self._starts[k]) + a, int(self._starts[k]) + b
         if self.augment == "all":
-            j0, j1 = np.searchsorted(self._view.source, [ga, gb])
-            j = np.arange(j0, j1)
-            src = self._view.source[j0:j1]
-            m = self._keep[src]
-            return j[m], src[m] - ga, self._view.variant[j[m]]
-        i = ga + np.flatnonzero(self._keep[ga:gb])
-        var = choice[i] if self.augment == "random" and choice is not None else np.full(len(i), -1, np.int64)
-        return i, i - ga, var
+            return sampler.block_items(ga, gb, self._keep, self._view.source, self._view.variant)
+        return sampler.block_items(ga, gb, self._keep, choice=choice if self.augment == "random" else None)
 
     # ---- public ----
 
@@ -236,8 +230,6 @@ class _GraspDataset:
     def _shards(self) -> list:
         """This process's open stores: opened on first use, again after a fork, never pickled."""
         if self._open is None or self._open[0] != os.getpid():
-            from mgdata.zarr import ZarrShard
-
             opener = ZarrShard if self.kind == "episodes" else AugmentedShard
             self._open = (os.getpid(), [opener(p) for p in self.paths])
         return self._open[1]
@@ -245,16 +237,8 @@ class _GraspDataset:
     def _epoch_key(self, info) -> list[int]:
         """The seed of this epoch's order, the same in every worker of one DataLoader iterator."""
         self._iterations += 1  # per copy: a persistent worker's copy counts its epochs
-        if info is None:
-            return [self._epoch if self._epoch is not None else self._iterations - 1]
-        base = self._epoch if self._epoch is not None else int(info.seed - info.id)  # the iterator's base seed
-        return [base, self._iterations - 1]
-
-    def _choose_variants(self, rng: np.random.Generator) -> np.ndarray:
-        """Per sample, one variant drawn uniformly among those that keep its grasp in the image."""
-        inside = self._view.inside
-        pick = (rng.random(len(inside)) * inside.sum(1)).astype(np.int64)
-        return np.argmax(np.cumsum(inside, 1) > pick[:, None], axis=1)
+        return sampler.epoch_key(self._epoch, self._iterations - 1,
+                                 None if info is None else int(info.seed - info.id))  # the iterator's base seed
 
     def _read(self, unit) -> dict[str, np.ndarray]:
         k, a, b = unit
@@ -285,31 +269,23 @@ class _GraspDataset:
 
     def _order(self, labels: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """The window's item order: shuffled, or balanced batches of half positives, half negatives."""
-        order = rng.permutation(len(labels)) if self.shuffle else np.arange(len(labels))
-        if not self.balanced:
-            return order
-        half = self.batch_size // 2
-        pos, neg = order[labels[order] == 1], order[labels[order] == 0]
-        if not len(pos) or not len(neg):
+        order = sampler.window_order(labels, rng, self.shuffle, self.batch_size // 2 if self.balanced else None)
+        if self.balanced and not len(order):
             warnings.warn(f"GraspDataset: a window of {len(labels)} items holds only "
-                          f"{'negatives' if len(neg) else 'positives'}; its items are dropped from balanced batches "
-                          f"(raise buffer_blocks)", stacklevel=2)
-            return order[:0]
-        n_batches = -(-max(len(pos), len(neg)) // half)
-        pos, neg = (_cycle(x, n_batches * half, rng) for x in (pos, neg))
-        return np.concatenate([pos.reshape(n_batches, half), neg.reshape(n_batches, half)], axis=1).reshape(-1)
+                          f"{'positives' if (labels == 1).any() else 'negatives'}; its items are dropped from "
+                          f"balanced batches (raise buffer_blocks)", stacklevel=2)
+        return order
 
     def _stream(self, info) -> Iterator[tuple[LabeledSample, tuple]]:
         wid, nw = (info.id, info.num_workers) if info is not None else (0, 1)
         key = self._epoch_key(info)
         rng = np.random.default_rng([self.seed, 0, *key])
-        order = rng.permutation(len(self._units)) if self.shuffle else np.arange(len(self._units))
-        choice = self._choose_variants(np.random.default_rng([self.seed, 1, *key])) \
+        order = sampler.shuffled(len(self._units), rng, self.shuffle)
+        choice = sampler.choose_variants(self._view.inside, np.random.default_rng([self.seed, 1, *key])) \
             if self.augment == "random" else None
         local = np.random.default_rng([self.seed, 2, wid, *key])
-        mine = [self._units[u] for u in order[wid::nw]]
-        for w0 in range(0, len(mine), self.buffer_blocks):
-            window = mine[w0:w0 + self.buffer_blocks]
+        mine = [self._units[u] for u in sampler.deal(order, wid, nw)]
+        for window in sampler.windows(mine, self.buffer_blocks):
             datas, parts = [], []
             for w, (k, a, b) in enumerate(window):
                 index, pos, var = self._items((k, a, b), choice)
@@ -322,8 +298,6 @@ class _GraspDataset:
                 yield self._sample(window[w], datas[w], int(pos[q]), int(index[q]), int(var[q]))
 
     def __iter__(self):
-        import torch.utils.data
-
         info = torch.utils.data.get_worker_info()
         stream = self._stream(info)
         if self.batch_size is None:
@@ -341,12 +315,6 @@ class _GraspDataset:
             yield labeled_batch(labs, metas, self.image_dtype, self.targets, shared=info is not None)
 
 
-def _cycle(items: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """``items`` then fresh random orders of them, to length ``n``."""
-    reps = [items] + [rng.permutation(items) for _ in range(-(-n // len(items)) - 1)]
-    return np.concatenate(reps)[:n]
-
-
 def _image(lab: LabeledSample, out: np.ndarray) -> None:
     """HWC uint8 → CHW into ``out`` (float32 in [0, 1] or uint8)."""
     chw = lab.image.transpose(2, 0, 1)
@@ -358,8 +326,6 @@ def _image(lab: LabeledSample, out: np.ndarray) -> None:
 
 def labeled_item(lab: LabeledSample, meta: tuple, image_dtype: str = "float32", targets: str = "full") -> "Packed":
     """One label map as the dict of tensors of the module docstring."""
-    import torch
-
     h, w = lab.cls.shape
     image = np.empty((3, h, w), np.uint8 if image_dtype == "uint8" else np.float32)
     _image(lab, image)
@@ -378,8 +344,6 @@ def labeled_item(lab: LabeledSample, meta: tuple, image_dtype: str = "float32", 
 
 def _empty(shape: tuple[int, ...], dtype, shared: bool):
     """A tensor, in shared memory when ``shared`` (as default_collate does in a worker: no copy later)."""
-    import torch
-
     if not shared:
         return torch.empty(shape, dtype=dtype)
     elem = torch.empty(0, dtype=dtype)
@@ -390,8 +354,6 @@ def _empty(shape: tuple[int, ...], dtype, shared: bool):
 def labeled_batch(labs: Sequence[LabeledSample], metas: Sequence[tuple], image_dtype: str = "float32",
                   targets: str = "full", shared: bool = False) -> "Packed":
     """Label maps stacked into one batch, each big field allocated once and filled in place."""
-    import torch
-
     n, (h, w) = len(labs), labs[0].cls.shape
     compact = targets == "compact"
     out = Packed(image=_empty((n, 3, h, w), torch.uint8 if image_dtype == "uint8" else torch.float32, shared),
@@ -439,8 +401,6 @@ class Packed(dict):
 
 
 def _unpack(big: dict, packed: bytes, spec: list) -> Packed:
-    import torch
-
     out, offset = Packed(big), 0
     for name, dtype, shape in spec:
         dt = np.dtype(dtype)
@@ -453,8 +413,6 @@ def _unpack(big: dict, packed: bytes, spec: list) -> Packed:
 def expand(batch: dict, label_config: LabelConfig = LabelConfig(), device=None) -> dict:
     """A batch of ``targets="compact"`` (uint8 cls, no weight) or uint8 images made whole on ``device``:
     image float32 in [0, 1], cls int64 and weight float32 from ``label_config``'s class weights."""
-    import torch
-
     out = {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
     if out["image"].dtype == torch.uint8:
         out["image"] = out["image"].float().div_(255)
@@ -465,76 +423,142 @@ def expand(batch: dict, label_config: LabelConfig = LabelConfig(), device=None) 
     return out
 
 
-# ---- object-level splits ----
+# ---- what the trainer takes
 
-def _object_ids_of(dataset) -> list[tuple[str, ...]]:
-    if hasattr(dataset, "object_ids"):
-        return list(dataset.object_ids())
-    if isinstance(dataset, (str, os.PathLike)):
-        dataset = [dataset]
-    items = list(dataset)
-    if items and isinstance(items[0], (str, os.PathLike)):
-        from mgdata.augment import open_shard
+@dataclass
+class TrainingData:
+    """The trainer's datasets (:func:`open_training_data`) and how to put their batches on a device."""
 
-        return [ids for p in items for ids in open_shard(p).object_ids()]
-    return [tuple(ids) for ids in items]
+    train: GraspDataset
+    val: GraspDataset
+    image_size: int  # the network's input side, after any padding
+    pad: tuple[int, int]  # (top, left) of the shards' images inside the padded input
+    info: dict
+    _raw: object  # AugmentedView of identity variants, or the augmented shards
+    _raw_index: np.ndarray  # raw indices of the held-out positives
+
+    def predict_samples(self, n: int, seed: int = 0) -> list:
+        """``n`` held-out positives (a fixed choice per seed), unrotated, padded like the inputs."""
+        if n <= 0 or not len(self._raw_index):
+            return []
+        chosen = np.sort(np.random.default_rng([seed, 2]).permutation(self._raw_index)[:n])
+        return [pad_sample(self._raw_sample(int(j)), self.image_size, self.pad) for j in chosen]
+
+    def _raw_sample(self, j: int):
+        raw = self._raw
+        if isinstance(raw, list):  # augmented shards
+            k = int(np.searchsorted(np.cumsum([len(s) for s in raw]), j, side="right"))
+            return raw[k].sample(j - sum(len(s) for s in raw[:k]))
+        return raw[j]
+
+    def batch_to(self, items: dict, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(image float [0, 1], cls int64, weight float32) on ``device`` (:func:`expand`), padded to ``image_size``."""
+        whole = expand({k: items[k] for k in _BIG if k in items}, device=device)
+        x, cls, weight = whole["image"], whole["cls"], whole["weight"]
+        h, w = cls.shape[-2:]
+        if (h, w) != (self.image_size, self.image_size):
+            top, left = self.pad
+            pads = (left, self.image_size - w - left, top, self.image_size - h - top)
+            grey = torch.tensor(TABLE_GREY, dtype=x.dtype, device=device).view(1, 3, 1, 1) / 255
+            x = F.pad(x - grey, pads) + grey
+            cls = F.pad(cls, pads, value=BACKGROUND)
+            weight = F.pad(weight, pads, value=LabelConfig().w_bg)
+        return x, cls, weight
 
 
-def split_keys(object_ids: Sequence[tuple[str, ...]], split: str = "scene") -> list[tuple[str, ...]]:
-    """The ids a split looks at per sample: the whole scene's, or (``"target"``) only the grasped
-    object's, which every episode lists first."""
-    if split not in SPLITS:
-        raise DataError(f"split: {split!r} is not one of {', '.join(SPLITS)}")
-    return [tuple(ids) for ids in object_ids] if split == "scene" else [tuple(ids[:1]) for ids in object_ids]
+def pad_image(rgb: np.ndarray, size: int, pad: tuple[int, int]) -> np.ndarray:
+    """An H×W×3 image at (top, left) = ``pad`` on a ``size``² table-grey canvas."""
+    h, w = rgb.shape[:2]
+    top, left = pad
+    out = np.empty((size, size, 3), np.uint8)
+    out[:] = TABLE_GREY
+    out[top:top + h, left:left + w] = rgb
+    return out
 
 
-def split_by_object(dataset, val_fraction: float, seed: int = 0,
-                    split: str = "scene") -> tuple[frozenset[str], frozenset[str]]:
-    """(train object ids, validation object ids): a seeded split of the objects, not of the samples.
+def pad_sample(s, size: int, pad: tuple[int, int]):
+    """A TrainingSample padded as :func:`pad_image` (the identity when it fits already)."""
+    h, w = s.mask.shape
+    if (h, w) == (size, size):
+        return s
+    top, left = pad
+    rgb = pad_image(s.rgb, size, pad)
+    mask = np.zeros((size, size), bool)
+    mask[top:top + h, left:left + w] = s.mask
+    return TrainingSample(rgb, mask, s.u + left, s.v + top, s.angle, s.label)
 
-    ``dataset`` is anything with ``object_ids()`` (GraspDataset, AugmentedView, Dataset, shards),
-    shard paths, or per-sample id tuples. ``split="scene"``: objects that share a scene go to the
-    same side, so no object is ever on both. Piles of many objects chain nearly every object into
-    one scene group; ``split="target"`` splits by the grasped object alone — a held-out object is
-    then never grasped in training but may lie beside a grasped one. About ``val_fraction`` of the
-    objects go to validation (at least one and not all, when 0 < val_fraction < 1 and the scenes
-    allow); the result depends only on the set of objects and the seed, not on the order of the
-    samples.
+
+def open_training_data(paths, val_fraction: float = 0.15, seed: int = 0, augment=False, batch: int = 8,
+                       balanced: bool = False, image_size: int | None = None, split: str = "scene") -> TrainingData:
+    """The train/val datasets of ``paths`` (episode or augmented shards, one kind), split by object.
+
+    Validation reads episode shards: ``paths`` themselves, or the source shards an augmented
+    shard names in its attributes. Where those are gone, all 22 variants of the held-out objects
+    are validated instead (22x slower, same objects), with a warning.
     """
-    if not (isinstance(val_fraction, (int, float)) and 0 <= val_fraction <= 1):
-        raise DataError(f"split_by_object: val_fraction {val_fraction!r} must be in [0, 1]")
-    parent: dict[str, str] = {}
+    paths = [os.fspath(p) for p in paths]
+    if augment not in AUGMENT_MODES:
+        raise DataError(f"augment: {augment!r} is not one of none, random, all")
+    kinds = {shard_kind(p) for p in paths}
+    if len(kinds) > 1:
+        raise DataError(f"data: the shards mix kinds {sorted(kinds)}; train from episode or augmented shards, not both")
+    kind = kinds.pop()
+    if kind == AUGMENTED_KIND and augment:
+        raise DataError("data: augmented shards are augmented already; leave out --augment")
+    shards = [open_shard(p) for p in paths]
+    objects = [ids for s in shards for ids in s.object_ids()]
+    train_objects, val_objects = split_by_object(objects, val_fraction, seed, split)
+    if not train_objects or not val_objects:
+        n = len(train_objects) + len(val_objects)
+        hint = (f"their {n} objects share scenes so that all form one group: hold out grasped objects with "
+                "--split target" if n > 1 and split == "scene" else f"the shards have {n}")
+        raise DataError(f"data: a held-out object split needs at least two objects (or scenes); {hint}")
+    episode_paths = paths if kind == "episodes" else _sources(shards)
+    if episode_paths is None:
+        warnings.warn("data: the augmented shards' source episode shards are not reachable; validating on all "
+                      "variants of the held-out objects", stacklevel=2)
+        raw = shards
+        identity = np.concatenate([~s.column("flip") & (s.column("degrees") == 0) for s in shards])
+        raw_labels = np.concatenate([s.labels() for s in shards])
+        raw_index = np.flatnonzero(identity & object_mask(objects, val_objects, split) & (raw_labels == 1))
+        val_paths = paths
+    else:
+        raw = AugmentedView(episode_paths, variants=[(False, 0)])
+        raw_index = np.flatnonzero(object_mask(raw.object_ids(), val_objects, split) & (raw.labels() == 1))
+        val_paths = episode_paths
+    train = GraspDataset(paths, augment=augment, seed=seed, batch_size=batch, balanced=balanced, drop_last=True,
+                         image_dtype="uint8", objects=train_objects, split=split)
+    val = GraspDataset(val_paths, shuffle=False, batch_size=batch, image_dtype="uint8", objects=val_objects,
+                       split=split)
+    h, w = train.height, train.width
+    size = image_size or max(h, w)
+    if size < max(h, w):
+        raise DataError(f"image_size: {size} is smaller than the shards' {w}x{h} images; only padding is supported")
+    if train.num_samples < batch:
+        raise DataError(f"data: {train.num_samples} training items, fewer than one batch of {batch}")
+    if val.num_samples == 0:
+        raise DataError("data: the held-out objects have no samples")
+    versions = sorted({s.attrs["schema_version"] for s in shards})
+    info = {"shards": paths, "kind": kind, "schema": shards[0].attrs["schema"],
+            "schema_version": versions[0] if len(versions) == 1 else versions, "image_size": [h, w],
+            "input_size": size, "augment": augment or "none", "validation_shards": val_paths, "split": split,
+            "train_objects": sorted(train_objects), "val_objects": sorted(val_objects),
+            "train_items": int(train.num_samples), "val_items": int(val.num_samples),
+            "val_positives_checked_by_rotation": int(len(raw_index))}
+    pad = ((size - h) // 2, (size - w) // 2)
+    return TrainingData(train, val, size, pad, info, raw, raw_index)
 
-    def find(x: str) -> str:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
 
-    for ids in split_keys(_object_ids_of(dataset), split):
-        for x in ids:
-            parent.setdefault(x, x)
-        for x in ids[1:]:
-            parent[find(x)] = find(ids[0])
-    groups: dict[str, list[str]] = {}
-    for x in parent:
-        groups.setdefault(find(x), []).append(x)
-    groups_sorted = sorted(tuple(sorted(g)) for g in groups.values())
-    n = len(parent)
-    target = round(val_fraction * n)
-    if 0 < val_fraction < 1 and len(groups_sorted) > 1:
-        target = max(target, 1)
-    val: set[str] = set()
-    order = np.random.default_rng(seed).permutation(len(groups_sorted))
-    for taken, g in enumerate(order):
-        if len(val) >= target or (val_fraction < 1 and taken == len(order) - 1 and val):
-            break
-        val.update(groups_sorted[g])
-    return frozenset(parent.keys() - val), frozenset(val)
-
-
-def object_mask(object_ids: Sequence[tuple[str, ...]], allowed: Iterable[str], split: str = "scene") -> np.ndarray:
-    """Per sample: True when every object of its scene (``split="target"``: the grasped object) is
-    in ``allowed`` (e.g. one side of a split)."""
-    allowed = frozenset(allowed)
-    return np.array([bool(ids) and all(x in allowed for x in ids) for ids in split_keys(object_ids, split)], bool)
+def _sources(shards) -> list[str] | None:
+    """The episode shards the augmented ``shards`` were made from, if all are still readable."""
+    seen = []
+    for s in shards:
+        for src in s.attrs.get("sources", []):
+            if src["path"] not in seen:
+                seen.append(src["path"])
+    try:
+        for p in seen:
+            ZarrShard(p)
+    except DataError:
+        return None
+    return seen or None

@@ -61,7 +61,7 @@ from torch.utils.data import DataLoader
 from mgdata.errors import DataError
 
 from mgmodel.checkpoint import load_checkpoint, make_checkpoint, save_checkpoint, set_rng_state
-from mgmodel.data import TrainingData, open_training_data
+from mgmodel.loader import TrainingData, open_training_data
 from mgmodel.infer import predict
 from mgmodel.loss import CLIP, REDUCTIONS, affordance_loss
 from mgmodel.metrics import AffordanceMetrics, grasp_point_hits

@@ -23,7 +23,8 @@ from mgdata.augment import AugmentedView, materialize
 from mgdata.errors import DataError
 from mgdata.labels import LabelConfig, label_map
 from mgdata.synthetic import synthetic_episode
-from mgmodel.loader import GraspDataset, Packed, expand, object_mask, split_by_object
+from mgdata.splits import object_mask, split_by_object
+from mgmodel.loader import GraspDataset, Packed, expand
 from mgdata.zarr import ZarrWriter, open_dataset
 
 SIZE = 64
@@ -84,7 +85,8 @@ def check(item: dict, want: dict) -> None:
 
 
 def test_importing_the_data_modules_loads_no_torch():
-    code = "import sys, mgmodel.loader, mgdata.augment, mgdata.cli; assert 'torch' not in sys.modules, 'torch'"
+    code = ("import sys, mgdata.sampler, mgdata.splits, mgdata.augment, mgdata.cli; "
+            "assert 'torch' not in sys.modules, 'torch'")
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
