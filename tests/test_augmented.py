@@ -7,8 +7,6 @@ import math
 import os
 import signal
 import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -23,10 +21,11 @@ from mgdata.labels import LabelConfig, label_map
 from mgdata.records import TrainingSample
 from mgdata.schema import CURRENT, validate
 from mgdata.synthetic import synthetic_episode
-from mgdata.zarr import ZarrShard, ZarrWriter, open_dataset
+from mgdata.zarr import ZarrShard, open_dataset
+
+from helpers import sigkill, wait_for, write_shard
 
 SIZE = 64
-REPO = Path(__file__).resolve().parents[1]
 FAST = settings(max_examples=30, deadline=None)
 
 
@@ -40,10 +39,7 @@ def episode(i: int, reason: str | None = None, corner: bool = False):
 
 
 def write(path, eps, block=8) -> list:
-    with ZarrWriter(path, block=block, image_size=(SIZE, SIZE)) as w:
-        for e in eps:
-            w.append(e)
-    return eps
+    return write_shard(path, eps, SIZE, block)
 
 
 @pytest.fixture(scope="module")
@@ -91,7 +87,7 @@ def test_index_is_22_per_trainable_sample_with_the_leftovers_counted(source):
     assert view.labels().tolist() == [eps[i].label for i, _ in pairs]
     assert view.object_ids() == [tuple(o.id for o in eps[i].objects) for i, _ in pairs]
     assert view.item(-1) == view.item(len(view) - 1)
-    with pytest.raises(IndexError):
+    with pytest.raises(IndexError, match=f"augmented item {len(view)} is outside"):
         view[len(view)]
 
 
@@ -194,7 +190,7 @@ def test_a_failed_write_leaves_nothing(source, tmp_path, monkeypatch, exc):
 
     monkeypatch.setattr("mgdata.augment.write.augment", failing)
     dst = tmp_path / "aug.zarr"
-    with pytest.raises(exc):
+    with pytest.raises(exc, match="died mid-write"):
         materialize(paths, dst, block=16, workers=1, task_blocks=2, progress=False)
     assert not dst.exists() and not Path(str(dst) + ".partial").exists()
 
@@ -211,22 +207,13 @@ A.materialize(sys.argv[1:-1], sys.argv[-1], block=8, workers=1, progress=False)
 """
 
 
-def test_a_killed_write_leaves_no_store_and_the_next_run_completes(source, tmp_path):
+def test_a_killed_write_leaves_no_store_and_the_next_run_completes(source, tmp_path, python_child):
     paths, _ = source
     dst = tmp_path / "aug.zarr"
     partial = Path(str(dst) + ".partial")
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
-    child = subprocess.Popen([sys.executable, "-c", _CHILD, *paths, str(dst)], env=env, stderr=subprocess.PIPE)
-    try:
-        deadline = time.monotonic() + 30
-        while not (partial / "image" / "c").exists():
-            assert child.poll() is None, child.stderr.read().decode()
-            assert time.monotonic() < deadline, "the child writer made no progress"
-            time.sleep(0.005)
-    finally:
-        child.send_signal(signal.SIGKILL)
-        child.wait()
-        child.stderr.close()
+    child = python_child("-c", _CHILD, *paths, dst, stderr=subprocess.PIPE)
+    wait_for(child, (partial / "image" / "c").exists, timeout=30, what="the child writer")
+    assert sigkill(child) == -signal.SIGKILL
     assert not dst.exists() and partial.exists()
     assert json.loads((partial / "zarr.json").read_text())["attributes"]["count"] == 0
     assert len(AugmentedShard(partial)) == 0  # uncommitted: reads as empty, never as a torn store …
