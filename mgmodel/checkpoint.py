@@ -10,8 +10,8 @@ version) and the code version (``mgdata.__version__`` plus ``git describe`` wher
 Only plain containers, numbers, strings and tensors go in, so :func:`load_checkpoint` can use
 ``torch.load(weights_only=True)``: opening a checkpoint never runs code from the file. A newer
 major format is refused (its layout is unknown); a newer minor one loads, as minors only add keys.
-Writes go to a temporary file that is renamed into place, so a killed run keeps its previous
-checkpoint intact.
+Writes go to a temporary file that is renamed into place (:mod:`mgdata.atomic`), so a killed run
+keeps its previous checkpoint intact.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from mgdata import __version__ as MGDATA_VERSION
+from mgdata.atomic import atomic_path
 from mgdata.errors import DataError
 
 from mgmodel.nets import ModelConfig
@@ -87,16 +88,10 @@ def make_checkpoint(*, model_config: ModelConfig, model_state: dict, optimizer_s
 
 
 def save_checkpoint(path: str | os.PathLike, checkpoint: dict) -> Path:
-    """Write atomically: a temporary file in the same folder, then a rename over ``path``."""
+    """Write atomically (:func:`mgdata.atomic.atomic_path`): a killed run keeps its previous checkpoint."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
+    with atomic_path(path) as tmp:
         torch.save(checkpoint, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return path
 
 

@@ -220,9 +220,3 @@ def save_prediction_grid(path: str | Path, image: np.ndarray, pred: Prediction, 
         raise OSError(f"could not write {path}")
     return path
 
-
-def predict_to_png(model: torch.nn.Module, image: np.ndarray, path: str | Path, **kwargs) -> Prediction:
-    """One call for the CLI: predict, write the 16-map grid, return the grasp."""
-    pred = predict(model, image, return_maps=True, **kwargs)
-    save_prediction_grid(path, image, pred)
-    return pred

@@ -29,9 +29,11 @@ import math
 import torch
 import torch.nn.functional as F
 
-UNLABELED = 255
+from mgdata.labels import UNLABELED
+
+from mgmodel.choices import REDUCTIONS
+
 CLIP = (1e-3, 0.999)
-REDUCTIONS = ("official", "labeled", "weight", "sum")
 
 
 def affordance_loss(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor,

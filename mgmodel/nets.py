@@ -32,8 +32,8 @@ from torch import nn
 
 from mgdata.errors import DataError
 
-ARCHS = ("metagrasp", "mag", "mag-bg")
-PRESETS = ("small", "full")
+from mgmodel.choices import ARCHS, PRESETS
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 N_CLASSES = 3

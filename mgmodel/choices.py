@@ -1,0 +1,17 @@
+"""The values mgmodel's options take, importable without torch: the verbs offer them, the code checks them."""
+
+from __future__ import annotations
+
+from mgdata.sampler import AUGMENT_MODES
+
+__all__ = ["AMP_MODES", "ARCHS", "AUGMENT_CHOICES", "DEVICES", "PRESETS", "REDUCTIONS", "SIZE_MISMATCH"]
+
+ARCHS = ("metagrasp", "mag", "mag-bg")
+PRESETS = ("small", "full")
+REDUCTIONS = ("official", "labeled", "weight", "sum")  # loss normalisations (mgmodel.loss)
+AMP_MODES = ("auto", "off", "bf16", "fp16")
+DEVICES = ("auto", "cpu", "cuda")
+#: The loader's AUGMENT_MODES as a command line and a run config spell them ("none" for False).
+AUGMENT_CHOICES = tuple(mode or "none" for mode in AUGMENT_MODES)
+#: What ``predict`` does with an image of another size than the network was trained on.
+SIZE_MISMATCH = ("refuse", "resize", "native")
