@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import shutil
 import signal
 import subprocess
@@ -23,14 +22,7 @@ from mgdata.mcap.writer import _quat_xyzw
 from mgdata.records import Episode, episodes_equal
 from mgdata.synthetic import synthetic_episode
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _write(path: Path, episodes, **kw) -> Path:
-    with McapWriter(path, **kw) as w:
-        for ep in episodes:
-            w.write(ep)
-    return path
+from helpers import sigkill, write_log
 
 
 def _read_recording(path: Path) -> tuple[list[Episode], list[warnings.WarningMessage]]:
@@ -50,7 +42,7 @@ def _assert_same(got: list[Episode], want: list[Episode]) -> None:
                                                  ("png", True, 64)])
 def test_round_trip_is_bit_exact(tmp_path, encoding, depth, size):
     episodes = [synthetic_episode(i, seed=3, size=size, depth=depth) for i in range(4)]
-    path = _write(tmp_path / "run.mcap", episodes, image_encoding=encoding)
+    path = write_log(tmp_path / "run.mcap", episodes, image_encoding=encoding)
     got, caught = _read_recording(path)
     _assert_same(got, episodes)
     assert not caught, [str(w.message) for w in caught]
@@ -67,7 +59,7 @@ def test_round_trip_is_bit_exact(tmp_path, encoding, depth, size):
 
 
 def test_file_layout_chunk_per_episode_with_crcs(tmp_path):
-    path = _write(tmp_path / "run.mcap", [synthetic_episode(i, size=32) for i in range(3)])
+    path = write_log(tmp_path / "run.mcap", [synthetic_episode(i, size=32) for i in range(3)])
     with open(path, "rb") as f:
         summary = SeekingReader(f).get_summary()
     assert summary.statistics.chunk_count == 3
@@ -79,7 +71,7 @@ def test_file_layout_chunk_per_episode_with_crcs(tmp_path):
 
 def test_generic_reader_decodes_the_foxglove_messages(tmp_path):
     ep = synthetic_episode(0, size=32)
-    path = _write(tmp_path / "run.mcap", [ep])
+    path = write_log(tmp_path / "run.mcap", [ep])
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         topics = ["/pre/rgb", "/pre/mask", "/pre/annotations"]
@@ -96,7 +88,7 @@ def test_reads_in_file_order_not_log_time_order(tmp_path):
     episodes = [synthetic_episode(i, size=32) for i in range(4)]
     for k, ep in enumerate(episodes):
         ep.stamp_ns = 10**18 - k * 10**9  # each episode logged before the one written ahead of it
-    got, _ = _read_recording(_write(tmp_path / "run.mcap", episodes))
+    got, _ = _read_recording(write_log(tmp_path / "run.mcap", episodes))
     assert [e.episode_id for e in got] == [0, 1, 2, 3]
     _assert_same(got, episodes)
 
@@ -123,7 +115,7 @@ def _chunk_ends(path: Path) -> list[int]:
 
 def test_truncated_file_yields_the_complete_prefix_and_one_warning(tmp_path):
     episodes = [synthetic_episode(i, size=24, depth=i % 2 == 1, traj_len=3) for i in range(5)]
-    full = _write(tmp_path / "full.mcap", episodes)
+    full = write_log(tmp_path / "full.mcap", episodes)
     data = full.read_bytes()
     ends = _chunk_ends(full)  # an episode is committed once its chunk is complete
     cuts = {0, 5, 8, 30, ends[0] - 1, ends[0], ends[0] + 1, (ends[1] + ends[2]) // 2, ends[2], ends[3] + 7,
@@ -146,7 +138,7 @@ def test_truncated_file_yields_the_complete_prefix_and_one_warning(tmp_path):
 
 
 def test_damaged_chunk_is_an_error_not_a_silent_cut(tmp_path):
-    path = _write(tmp_path / "run.mcap", [synthetic_episode(i, size=32) for i in range(3)])
+    path = write_log(tmp_path / "run.mcap", [synthetic_episode(i, size=32) for i in range(3)])
     data = bytearray(path.read_bytes())
     middle = (_chunk_ends(path)[0] + _chunk_ends(path)[1]) // 2
     data[middle] ^= 0xFF
@@ -179,7 +171,7 @@ def test_missing_file_is_a_data_error(tmp_path):
 def test_foreign_or_newer_episode_record_is_refused(tmp_path, monkeypatch, change, error, message):
     honest = Episode.meta
     monkeypatch.setattr(Episode, "meta", lambda self: {**honest(self), **change})
-    path = _write(tmp_path / "run.mcap", [synthetic_episode(0, size=16)])
+    path = write_log(tmp_path / "run.mcap", [synthetic_episode(0, size=16)])
     monkeypatch.setattr(Episode, "meta", honest)
     with pytest.raises(error, match=message) as err:
         list(read_mcap(path))
@@ -206,24 +198,15 @@ with McapWriter(sys.argv[1]) as w:
 """
 
 
-def test_sigkill_mid_stream_loses_at_most_the_episode_in_flight(tmp_path):
+def test_sigkill_mid_stream_loses_at_most_the_episode_in_flight(tmp_path, python_child):
     path = tmp_path / "killed.mcap"
-    proc = subprocess.Popen([sys.executable, "-c", _CHILD, str(path)], cwd=REPO, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    try:
-        done = -1
-        while done < 20:
-            line = proc.stdout.readline()
-            assert line, f"writer died early: {proc.stderr.read()[-2000:]}"
-            done = int(line)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.stdout.close()
-        proc.stderr.close()
-    assert proc.returncode == -signal.SIGKILL
+    proc = python_child("-c", _CHILD, path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    done = -1
+    while done < 20:
+        line = proc.stdout.readline()
+        assert line, f"writer died early: {proc.stderr.read()[-2000:]}"
+        done = int(line)
+    assert sigkill(proc, timeout=10) == -signal.SIGKILL
     reader = McapReader(path)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -255,7 +238,7 @@ def _rerun_binary() -> str | None:
 @pytest.mark.skipif(_rerun_binary() is None, reason="the `rerun` CLI from rerun-sdk is not installed")
 @pytest.mark.parametrize("encoding,component", [("raw", "Image:buffer"), ("png", "EncodedImage:blob")])
 def test_rerun_converts_the_file_headless(tmp_path, encoding, component):
-    src = _write(tmp_path / "run.mcap", [synthetic_episode(i, size=32, depth=True) for i in range(2)],
+    src = write_log(tmp_path / "run.mcap", [synthetic_episode(i, size=32, depth=True) for i in range(2)],
                  image_encoding=encoding)
     rrd = tmp_path / "run.rrd"
     rerun = _rerun_binary()
