@@ -19,7 +19,7 @@ from mgmodel.checkpoint import FORMAT, load_checkpoint, save_checkpoint
 from mgmodel.loader import open_training_data
 from mgmodel.loss import model_loss
 from mgmodel.nets import ModelConfig
-from mgmodel.train import amp_dtype, grasp_score, pick_device, segment_distance, DistEnv
+from mgmodel.trainer import amp_dtype, grasp_score, pick_device, segment_distance, DistEnv
 
 SIZE = 64
 FAST = ["--batch", "4", "--predict-episodes", "2", "--no-progress"]
@@ -376,7 +376,7 @@ def test_ddp_on_two_processes_takes_the_single_process_gradient_step(shards, tmp
 
 def test_mgmodel_cli_imports_no_torch_and_mgmodel_no_mgrobot():
     code = ("import sys; import mgmodel.cli; assert 'torch' not in sys.modules, 'torch'; "
-            "import mgmodel.train, mgmodel.checkpoint, mgmodel.loader; "
+            "import mgmodel.trainer, mgmodel.checkpoint, mgmodel.loader, mgmodel.predict; "
             "bad = [m for m in sys.modules if m.startswith('mgrobot')]; assert not bad, bad")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr[-1000:]

@@ -1,0 +1,108 @@
+"""``metagrasp predict``'s work: a checkpoint's best grasp and affordance maps for one image file."""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import torch
+
+from mgdata.errors import DataError
+
+from mgmodel.checkpoint import load_model
+from mgmodel.infer import draw_affordance, predict, prediction_grid
+from mgmodel.loader import pad_image
+
+__all__ = ["load_image", "predict_file"]
+
+
+def load_image(path: str):
+    """An RGB uint8 image from a PNG/JPEG file (grey or 16-bit files are converted, alpha dropped)."""
+    if not os.path.exists(path):
+        raise DataError(f"{path}: no such image file")
+    if os.path.isdir(path):
+        raise DataError(f"{path}: is a folder; pass an image file (PNG or JPEG)")
+    bgr = cv2.imread(path, cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise DataError(f"{path}: not a readable image (PNG or JPEG expected)")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def predict_file(image_path: str, checkpoint: str, out: str, grid: bool = False, size_mismatch: str = "refuse",
+                 device: str = "auto") -> dict:
+    """Load, check the size, predict, write the picture; the grasp in the original image's pixels.
+
+    The trained size is the shards' image size the checkpoint records (the network's input may be
+    larger: ``--image-size`` pads, and so does this, the same way). ``size_mismatch``: an image
+    of another size is refused (default: the network's pixel scale is only right at the trained
+    resolution), resized to the trained size (``resize``: the grasp pixel and angle are mapped
+    back to the original image, the maps are drawn resized back), or run as it is (``native``:
+    fully convolutional; right only when the mm per pixel is the same).
+    """
+    image = load_image(image_path)
+    if device == "cuda" and not torch.cuda.is_available():
+        raise DataError("device: cuda asked for, but torch sees no CUDA device; use --device cpu or auto")
+    folder = os.path.dirname(os.path.abspath(out))
+    if not os.path.isdir(folder):
+        raise DataError(f"{out}: the folder {folder} does not exist")
+    dev = "cuda" if device in ("auto", "cuda") and torch.cuda.is_available() else "cpu"
+    model, ckpt = load_model(checkpoint, dev)
+    size = ckpt["model_config"].input_size
+    th, tw = (ckpt.get("data") or {}).get("image_size") or (size, size)
+    h, w = image.shape[:2]
+    sx = sy = 1.0
+    top = left = 0
+    net_image = image
+    if (h, w) != (th, tw) and size_mismatch == "refuse":
+        raise DataError(f"{image_path}: image is {w}x{h}, the network was trained on {tw}x{th} images; "
+                        f"pass --size-mismatch resize (or native) to run anyway")
+    if (h, w) != (th, tw) and size_mismatch == "resize":
+        net_image = cv2.resize(image, (tw, th), interpolation=cv2.INTER_AREA)
+        sx, sy = w / tw, h / th
+    if net_image.shape[:2] == (th, tw) and (th, tw) != (size, size):
+        top, left = (size - th) // 2, (size - tw) // 2
+        net_image = pad_image(net_image, size, (top, left))
+    pred = predict(model, net_image, return_maps=True)
+    nh, nw = net_image.shape[:2] if (top, left) == (0, 0) else (th, tw)
+    if (top, left) != (0, 0):  # the best grasp inside the camera's image, not on the padding
+        g = pred.maps[:, 0, top:top + nh, left:left + nw]
+        k, vv, uu = np.unravel_index(int(np.argmax(g)), g.shape)
+        pred = replace(pred, u=int(uu) + left, v=int(vv) + top, angle_index=int(k),
+                       angle=float(k * 2 * math.pi / len(pred.maps)), score=float(g[k, vv, uu]))
+    u = int(min(w - 1, max(0, round((pred.u - left + 0.5) * sx - 0.5))))
+    v = int(min(h - 1, max(0, round((pred.v - top + 0.5) * sy - 0.5))))
+    angle = math.atan2(math.sin(pred.angle) * sy, math.cos(pred.angle) * sx) % (2 * math.pi)
+    if grid:
+        picture = prediction_grid(net_image, pred)
+    else:
+        maps = pred.maps[pred.angle_index][:, top:top + nh, left:left + nw]
+        if maps.shape[1:] != (h, w):
+            maps = np.stack([cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR) for m in maps])
+        picture = _side_by_side(image, maps, (u, v, angle),
+                                f"u={u} v={v} k={pred.angle_index} ({math.degrees(angle):.1f} deg) p={pred.score:.3f}")
+    try:
+        ok = cv2.imwrite(out, cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
+    except cv2.error:
+        ok = False
+    if not ok:
+        raise DataError(f"{out}: cannot write an image here (use a .png or .jpg name in a writable folder)")
+    return {"u": u, "v": v, "angle_index": pred.angle_index, "angle_deg": math.degrees(angle), "score": pred.score,
+            "image_size": [w, h], "network_size": [size, size], "resized": (sx, sy) != (1.0, 1.0)}
+
+
+def _side_by_side(image, maps, grasp, caption: str, min_side: int = 224):
+    """The input and its affordance maps (paper colours, grasp drawn) side by side, enlarged
+    (nearest) to at least ``min_side`` px so a 64² image stays legible, with a caption strip."""
+    f = max(1, math.ceil(min_side / min(image.shape[:2])))
+    big = cv2.resize(image, None, fx=f, fy=f, interpolation=cv2.INTER_NEAREST)
+    big_maps = np.stack([cv2.resize(m, None, fx=f, fy=f, interpolation=cv2.INTER_NEAREST) for m in maps])
+    u, v, angle = grasp
+    overlay = draw_affordance(big, big_maps, (u * f + (f - 1) // 2, v * f + (f - 1) // 2, angle))
+    h, w = big.shape[:2]
+    out = np.full((h + 22, 2 * w + 4, 3), 255, np.uint8)
+    out[:h, :w], out[:h, w + 4:] = big, overlay
+    cv2.putText(out, caption, (4, h + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    return out

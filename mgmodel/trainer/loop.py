@@ -1,0 +1,299 @@
+"""The training loop (docs/DESIGN.md §6): SGD with exponential decay, checkpoints, exact resume,
+held-out-object metrics, CPU or CUDA (mixed precision), one process or torch DDP (torchrun).
+
+A run is one folder ``RUN``: ``last.pt`` (after every evaluation, every ``save_every`` steps and
+at the end), ``best.pt`` (the evaluation with the highest aligned grasp-point precision within ``radius``
+px, ties broken by the lower validation loss), ``metrics.jsonl`` (one line per step, ``"kind": "train"``,
+and one per evaluation, ``"kind": "val"``, whose metrics :mod:`mgmodel.trainer.evaluation` describes)
+and ``curves.png``.
+
+Exact resume. The batches of epoch e are a function of (seed, e, workers) alone
+(:class:`mgmodel.loader.GraspDataset` with ``set_epoch``), so a resumed run reads past the
+``batch_in_epoch`` batches already done (they are decoded, not trained on: at most one epoch of
+reading) and sees the rest in the same order; the model, optimizer, scheduler, scaler and every
+RNG (per rank) come back from the checkpoint; data loaders get their own seeded generators, so
+neither loading nor evaluation draws from the global RNG. On the CPU, with the same thread
+count, S steps straight and S/2 + S/2 resumed give the same losses bit for bit
+(``tests/test_train.py``). Lines that a killed run logged after its last checkpoint are dropped
+from ``metrics.jsonl`` when it resumes. Resuming with another ``--workers`` is allowed but changes
+the order of the remaining batches (a warning says so).
+
+DDP: under ``torchrun`` (WORLD_SIZE > 1) every rank iterates the same global batch stream and
+keeps the slice ``batch[rank::world]`` of each global batch, so ``batch`` is the global batch,
+the run's batches are those of a single process, and each rank's share keeps the 8+8 balance;
+gradients are averaged by DDP (batch norm stays per rank on the CPU and is synchronised on
+CUDA). Every rank thus decodes the whole global batch: simple and exact, but world× the
+decoding; a rank split of GraspDataset's blocks would remove that. Rank 0 alone evaluates and
+writes files. The same code runs with the gloo backend on CPU, which is how it is tested.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torch.utils.data import DataLoader
+
+from mgdata.errors import DataError
+
+from mgmodel.checkpoint import load_checkpoint, make_checkpoint, rng_state, save_checkpoint, set_rng_state
+from mgmodel.loader import TrainingData, open_training_data
+from mgmodel.nets import ModelConfig
+from mgmodel.trainer.config import TrainConfig
+from mgmodel.trainer.curves import write_curves
+from mgmodel.trainer.distributed import (DistEnv, amp_dtype, average, gather, pick_device, process_group,
+                                         seeded_generator)
+from mgmodel.trainer.evaluation import better, evaluate, run_loss
+
+__all__ = ["Trainer", "train"]
+
+
+class Trainer:
+    """Holds model, optimizer, scheduler and progress; :meth:`fit` runs to ``steps`` or ``epochs``."""
+
+    def __init__(self, cfg: TrainConfig, data: TrainingData, env: DistEnv | None = None,
+                 checkpoint: dict | None = None):
+        self.cfg, self.data, self.env = cfg, data, env or DistEnv()
+        self.device = pick_device(cfg.device, self.env)
+        self.amp = amp_dtype(cfg.amp, self.device)
+        self.out = Path(cfg.out)
+        if cfg.batch % self.env.world:
+            raise DataError(f"batch: {cfg.batch} is not divisible by the {self.env.world} processes")
+        torch.manual_seed(cfg.seed)
+        mcfg = ModelConfig.from_preset(cfg.preset, cfg.arch, input_size=data.image_size, input_noise=cfg.input_noise)
+        model = mcfg.build().to(self.device)
+        if self.env.world > 1 and self.device.type == "cuda":
+            model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+        self.module = model
+        self.optimizer = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum)
+        self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, cfg.decay ** (1 / cfg.decay_steps))
+        self.scaler = torch.amp.GradScaler(self.device.type, enabled=self.amp == torch.float16)
+        self.step = self.epoch = self.batch_in_epoch = 0
+        self.best: dict | None = None
+        self.last_metrics: dict | None = None
+        if checkpoint is not None:
+            self._restore(checkpoint)
+        else:  # the training stream (input noise) is per rank; the initialisation above is shared
+            torch.manual_seed(cfg.seed + 1 + self.env.rank)
+        if self.env.world > 1:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.model = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
+        else:
+            self.model = model
+        self.epochs = None if cfg.steps is not None else (cfg.epochs or 1)
+        self._log = None
+
+    def finished(self) -> bool:
+        return self.step >= self.cfg.steps if self.epochs is None else self.epoch >= self.epochs
+
+    def expected_steps(self) -> int:
+        """The run's length in steps: exact with --steps, estimated from the item count with --epochs."""
+        if self.epochs is None:
+            return self.cfg.steps
+        return max(self.step, self.epochs * (self.data.info["train_items"] // self.cfg.batch))
+
+    # -- state
+
+    def _restore(self, ckpt: dict) -> None:
+        self.module.load_state_dict(ckpt["model_state"])
+        self.optimizer.load_state_dict(ckpt["optimizer_state"])
+        self.scheduler.load_state_dict(ckpt["scheduler_state"])
+        if ckpt.get("scaler_state") and self.scaler.is_enabled():
+            self.scaler.load_state_dict(ckpt["scaler_state"])
+        self.step, self.epoch, self.batch_in_epoch = ckpt["step"], ckpt["epoch"], ckpt["batch_in_epoch"]
+        self.best, self.last_metrics = ckpt.get("best"), ckpt.get("metrics")
+        states = ckpt.get("rng_ranks") or [ckpt["rng"]]
+        if len(states) == self.env.world:
+            set_rng_state(states[self.env.rank])
+        else:  # another world size: per-rank streams cannot continue, start fresh ones per (seed, step)
+            torch.manual_seed(self.cfg.seed + 1 + self.env.rank + 7919 * self.step)
+
+    def checkpoint(self) -> dict:
+        ranks = gather(rng_state(), self.env)
+        ckpt = make_checkpoint(
+            model_config=self.module.config, model_state=self.module.state_dict(),
+            optimizer_state=self.optimizer.state_dict(), scheduler_state=self.scheduler.state_dict(),
+            scaler_state=self.scaler.state_dict() if self.scaler.is_enabled() else None, step=self.step,
+            epoch=self.epoch, batch_in_epoch=self.batch_in_epoch, train_config=self.cfg.to_dict(),
+            data=self.data.info, best=self.best, metrics=self.last_metrics)
+        ckpt["rng_ranks"] = ranks
+        return ckpt
+
+    def save(self, best: bool = False) -> None:
+        """All ranks call this (the RNG states are gathered); rank 0 writes."""
+        ckpt = self.checkpoint()
+        if self.env.main:
+            save_checkpoint(self.out / "last.pt", ckpt)
+            if best:
+                save_checkpoint(self.out / "best.pt", ckpt)
+
+    # -- logging
+
+    def _open_log(self) -> None:
+        """metrics.jsonl, minus what a killed run logged after the checkpoint being resumed."""
+        if not self.env.main:
+            return
+        path = self.out / "metrics.jsonl"
+        kept = []
+        if path.exists():
+            for line in path.read_text().splitlines():
+                try:
+                    rec = json.loads(line)
+                except json.JSONDecodeError:
+                    continue  # a line torn by a kill
+                if rec.get("step", 0) <= self.step:
+                    kept.append(line)
+        path.write_text("".join(k + "\n" for k in kept))
+        self._log = path.open("a", buffering=1)
+
+    def log(self, record: dict) -> None:
+        if self._log is not None:
+            self._log.write(json.dumps(record) + "\n")
+
+    # -- steps
+
+    def train_step(self, items: dict) -> float:
+        if self.env.world > 1:
+            items = {k: items[k][self.env.rank::self.env.world] for k in ("image", "cls", "weight")}
+        x, target, weight = self.data.batch_to(items, self.device)
+        self.model.train()
+        with torch.autocast(self.device.type, dtype=self.amp, enabled=self.amp is not None):
+            logits = self.model(x)
+        # Every rank's share has the same size, so DDP's average of the ranks' mean losses is the global mean.
+        loss = run_loss(self.module, logits, target, weight, self.cfg)
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.scheduler.step()
+        return float(average(loss.detach(), self.env))
+
+    def _batches(self):
+        """This epoch's remaining global batches, after the ``batch_in_epoch`` already trained on."""
+        self.data.train.set_epoch(self.epoch)
+        loader = DataLoader(self.data.train, batch_size=None, num_workers=self.cfg.workers,
+                            pin_memory=self.device.type == "cuda",
+                            generator=seeded_generator(self.cfg.seed, self.epoch, self.env.rank))
+        for k, items in enumerate(loader):
+            if k >= self.batch_in_epoch:
+                yield items
+
+    def fit(self) -> dict:
+        """Train to the step or epoch count, evaluating each epoch (or every ``eval_every`` steps) and at the end."""
+        from tqdm import tqdm
+
+        cfg = self.cfg
+        if self.env.main:
+            self.out.mkdir(parents=True, exist_ok=True)
+        self._open_log()
+        show = self.env.main and cfg.progress is not False
+        bar = tqdm(total=self.expected_steps(), initial=self.step, desc=f"train {cfg.arch}", unit="step",
+                   disable=None if show else True, dynamic_ncols=True, file=sys.stderr)
+        last_eval = -1
+        tick, done_since = time.perf_counter(), 0
+        try:
+            while not self.finished():
+                trained = 0
+                for items in self._batches():
+                    loss = self.train_step(items)
+                    if not math.isfinite(loss):
+                        raise DataError(f"step {self.step + 1}: the loss is {loss}; lower --lr or check the data")
+                    self.step += 1
+                    self.batch_in_epoch += 1
+                    trained += 1
+                    done_since += 1
+                    rate = done_since * cfg.batch / max(time.perf_counter() - tick, 1e-9)
+                    self.log({"kind": "train", "step": self.step, "epoch": self.epoch, "loss": loss,
+                              "lr": self.scheduler.get_last_lr()[0], "samples_per_s": round(rate, 2)})
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{loss:.4f}", epoch=self.epoch, refresh=False)
+                    if self.epochs is None and self.finished():
+                        break
+                    if cfg.eval_every and self.step % cfg.eval_every == 0:
+                        self.evaluate_and_save()
+                        last_eval, tick, done_since = self.step, time.perf_counter(), 0
+                    elif self.step % cfg.save_every == 0:
+                        self.save()
+                else:  # the epoch's batches are used up
+                    if trained == 0 and self.batch_in_epoch == 0:
+                        raise DataError("the training data yields no batch; lower --batch or add data")
+                    self.epoch += 1
+                    self.batch_in_epoch = 0
+                    if not cfg.eval_every and not self.finished():
+                        self.evaluate_and_save()
+                        last_eval, tick, done_since = self.step, time.perf_counter(), 0
+            if last_eval != self.step:
+                self.evaluate_and_save()
+        except KeyboardInterrupt:
+            if self.env.world == 1:
+                self.save()
+            raise
+        finally:
+            bar.close()
+            if self._log is not None:
+                self._log.close()
+                self._log = None
+        return {"step": self.step, "epoch": self.epoch, "metrics": self.last_metrics, "best": self.best}
+
+    def evaluate_and_save(self) -> None:
+        metrics = None
+        if self.env.main:
+            metrics = evaluate(self.module, self.data, self.cfg, self.device, self.amp)
+            metrics.update(step=self.step, epoch=self.epoch)
+            self.last_metrics = metrics
+            self.log({"kind": "val", **metrics})
+        key = f"grasp_point_precision_r{self.cfg.radius}"
+        is_better = self.env.main and better(metrics, self.best, key)
+        if is_better:
+            self.best = {"step": metrics["step"], "metric": key, "value": metrics[key], "val_loss": metrics["val_loss"]}
+        self.save(best=is_better)
+        if self.env.main:
+            write_curves(self.out / "metrics.jsonl", self.out / "curves.png")
+
+
+def train(cfg: TrainConfig, data: TrainingData | None = None) -> dict:
+    """Run (or resume) a training run; returns the final step, epoch, metrics and best.
+
+    Under torchrun this joins the process group (gloo on the CPU, NCCL on CUDA) and leaves it at
+    the end. ``data`` is for tests and notebooks; by default it is opened from ``cfg.data``.
+    """
+    env = DistEnv.from_env()
+    out = Path(cfg.out)
+    checkpoint = None
+    if cfg.resume:
+        last = out / "last.pt"
+        if not last.exists():
+            raise DataError(f"{out}: no last.pt to resume; train without --resume first")
+        checkpoint = load_checkpoint(last, arch=cfg.arch, preset=cfg.preset)
+        before = checkpoint["train_config"].get("workers")
+        if cfg.workers is not None and cfg.workers != before:
+            print(f"metagrasp train: warning: --workers {cfg.workers} differs from the run's {before}: the rest of "
+                  f"this epoch comes in another order than an uninterrupted run would give", file=sys.stderr)
+        cfg = cfg.resolved(checkpoint["train_config"])
+    else:
+        if (out / "last.pt").exists():
+            raise DataError(f"{out}: already holds a run (last.pt); pass --resume to continue it or choose a new --out")
+        if out.exists() and not out.is_dir():
+            raise DataError(f"{out}: exists and is not a folder; choose a new --out")
+        cfg = cfg.resolved()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    with process_group(env, cfg.device):
+        data = data or open_training_data(cfg.data, val_fraction=cfg.val_fraction, seed=cfg.seed,
+                                          augment=False if cfg.augment == "none" else cfg.augment,
+                                          batch=cfg.batch, balanced=cfg.balanced, image_size=cfg.image_size,
+                                          split=cfg.split)
+        if checkpoint is not None:
+            _check_same_data(checkpoint["data"], data.info)
+        return Trainer(cfg, data, env, checkpoint).fit()
+
+
+def _check_same_data(old: dict, new: dict) -> None:
+    for key in ("train_objects", "val_objects", "train_items", "val_items"):
+        if old.get(key) != new.get(key):
+            raise DataError(f"resume: the data's {key.replace('_', ' ')} differ from the checkpoint's "
+                            f"(shards changed since?); resume with the same shards or train a new --out")
