@@ -25,7 +25,9 @@ from mgdata.labels import LabelConfig, label_map
 from mgdata.synthetic import synthetic_episode
 from mgdata.splits import object_mask, split_by_object
 from mgmodel.loader import GraspDataset, Packed, expand
-from mgdata.zarr import ZarrWriter, open_dataset
+from mgdata.zarr import open_dataset
+
+from helpers import write_shard
 
 SIZE = 64
 FAST = settings(max_examples=12, deadline=None)
@@ -40,10 +42,7 @@ def write(path, ids, block=8, unconfirmed=(), positives=None) -> list:
         if positives is not None:
             e.grasp.success = i in positives
         eps.append(e)
-    with ZarrWriter(path, block=block, image_size=(SIZE, SIZE)) as w:
-        for e in eps:
-            w.append(e)
-    return eps
+    return write_shard(path, eps, SIZE, block)
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +86,7 @@ def check(item: dict, want: dict) -> None:
 def test_importing_the_data_modules_loads_no_torch():
     code = ("import sys, mgdata.sampler, mgdata.splits, mgdata.augment, mgdata.cli; "
             "assert 'torch' not in sys.modules, 'torch'")
-    subprocess.run([sys.executable, "-c", code], check=True)
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
 
 
 def test_lazy_items_are_the_label_maps_of_the_view_and_of_the_store(data):
@@ -182,7 +181,7 @@ def test_balanced_batches_are_8_positives_and_8_negatives(tmp_path, workers, pos
         assert b["image"].shape == (16, 3, SIZE, SIZE)
     counts = collections.Counter(int(j) for b in batches for j in b["index"])
     assert len(counts) == 22 * 40  # every item at least once
-    labels = {int(j): int(lab) for b in batches for j, lab in zip(b["index"], b["label"])}
+    labels = {int(j): int(lab) for b in batches for j, lab in zip(b["index"], b["label"], strict=True)}
     repeats = {lab: sum(counts[j] - 1 for j, x in labels.items() if x == lab) for lab in (0, 1)}
     if positives < 0.5:  # the minority is cycled to match the majority
         assert repeats[1] > repeats[0]
@@ -225,7 +224,7 @@ def test_a_target_split_never_shares_a_grasped_object(scenes, fraction, seed):
         assert train and val
     in_train, in_val = object_mask(scenes, train, "target"), object_mask(scenes, val, "target")
     assert not (in_train & in_val).any() and (in_train | in_val).all()
-    assert all((s[0] in val) == v for s, v in zip(scenes, in_val))
+    assert all((s[0] in val) == v for s, v in zip(scenes, in_val, strict=True))
 
 
 def test_piles_chain_a_scene_split_into_one_group_and_an_unknown_split_is_refused():
@@ -312,9 +311,12 @@ def test_bad_arguments(data, tmp_path):
         GraspDataset(data["paths"], balanced=True)
     with pytest.raises(DataError, match="mix kinds"):
         GraspDataset([data["aug"], data["paths"][0]])
-    for kwargs in (dict(augment="some"), dict(image_dtype="float16"), dict(targets="tiny"), dict(batch_size=0),
-                   dict(buffer_blocks=-1)):
-        with pytest.raises(DataError):
+    for kwargs, says in ((dict(augment="some"), "augment='some'"),
+                         (dict(image_dtype="float16"), "image_dtype 'float16'"),
+                         (dict(targets="tiny"), "targets 'tiny'"),
+                         (dict(batch_size=0), "batch_size 0"),
+                         (dict(buffer_blocks=-1), "buffer_blocks -1")):
+        with pytest.raises(DataError, match=says):
             GraspDataset(data["paths"], **kwargs)
     with pytest.raises(DataError, match="no shard"):
         GraspDataset([])
