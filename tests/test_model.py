@@ -17,16 +17,7 @@ from mgmodel.loss import affordance_loss, model_loss
 from mgmodel.metrics import AffordanceMetrics, class_counts, grasp_point_hits
 from mgmodel.nets import ARCHS, PRESETS, AffordanceNet, MAGNet, ModelConfig, build_model, count_parameters
 
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Small convolutions on one thread: two OpenMP threads on a shared 2-core box spin-wait
-    each other into 10× slower steps (measured here); the results are the same."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 # ---------------------------------------------------------------- networks
@@ -435,7 +426,7 @@ def test_prediction_grid_png_holds_16_tiles_and_frames_the_choice(tmp_path):
     np.testing.assert_array_equal(back, prediction_grid(img, p))
     r, c = divmod(p.angle_index, 4)
     assert tuple(back[r * 52, c * 52]) == (255, 220, 0)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="prediction has no maps"):
         prediction_grid(img, Prediction(0, 0, 0, 0.0, 0.0, None))
 
 
@@ -444,5 +435,5 @@ def test_prediction_grid_png_holds_16_tiles_and_frames_the_choice(tmp_path):
 def test_mgmodel_never_imports_mgrobot():
     code = ("import sys, mgmodel.nets, mgmodel.loss, mgmodel.infer, mgmodel.metrics; "
             "print(sorted(m for m in sys.modules if m.split('.')[0] == 'mgrobot'))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
     assert out.stdout.strip() == "[]"
