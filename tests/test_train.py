@@ -14,25 +14,19 @@ import mgdata
 from metagrasp.cli import main
 from mgdata.records import TrainingSample
 from mgdata.synthetic import synthetic_episode
-from mgdata.zarr import ZarrShard, ZarrWriter
+from mgdata.zarr import ZarrShard
 from mgmodel.checkpoint import FORMAT, load_checkpoint, save_checkpoint
 from mgmodel.loader import open_training_data
 from mgmodel.loss import model_loss
 from mgmodel.nets import ModelConfig
 from mgmodel.trainer import amp_dtype, grasp_score, pick_device, segment_distance, DistEnv
 
+from helpers import write_shard
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 SIZE = 64
 FAST = ["--batch", "4", "--predict-episodes", "2", "--no-progress"]
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Small convolutions on one thread: two OpenMP threads on a shared 2-core box spin-wait each
-    other into 10× slower steps (measured here); the results are the same."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")
@@ -42,9 +36,8 @@ def shards(tmp_path_factory):
     paths = []
     for k in range(2):
         path = root / f"shard-{k:03d}.zarr"
-        with ZarrWriter(path, image_size=(SIZE, SIZE), block=8) as w:
-            for i in range(24 * k, 24 * (k + 1)):
-                w.append(synthetic_episode(i, seed=3, size=SIZE, traj_len=2, shard=f"shard-{k:03d}"))
+        write_shard(path, (synthetic_episode(i, seed=3, size=SIZE, traj_len=2, shard=f"shard-{k:03d}")
+                           for i in range(24 * k, 24 * (k + 1))), SIZE)
         paths.append(str(path))
     return paths
 
@@ -109,7 +102,7 @@ def test_train_and_val_objects_are_disjoint_and_cover_the_data(shards):
     objects = {}
     for p in shards:
         s = ZarrShard(p)
-        objects.update(zip(s.episode_ids().tolist(), [ids[0] for ids in s.object_ids()]))
+        objects.update(zip(s.episode_ids().tolist(), [ids[0] for ids in s.object_ids()], strict=True))
     assert train_obj | val_obj == set(objects.values())
     seen = {"train": set(), "val": set()}
     for side, ds in (("train", data.train), ("val", data.val)):
@@ -126,19 +119,21 @@ def test_pile_scenes_need_the_target_split_and_train_with_it(tmp_path, capsys):
     --split target holds out grasped objects, and validation sees exactly those."""
     import dataclasses
 
+    def pile(i):
+        ep = synthetic_episode(i, seed=3, size=SIZE, traj_len=2)
+        neighbour = dataclasses.replace(ep.objects[0], id=f"box-{(i + 1) % 7}")
+        return dataclasses.replace(ep, objects=[ep.objects[0], neighbour])
+
     path = tmp_path / "piles.zarr"
-    with ZarrWriter(path, image_size=(SIZE, SIZE), block=8) as w:
-        for i in range(28):
-            ep = synthetic_episode(i, seed=3, size=SIZE, traj_len=2)
-            neighbour = dataclasses.replace(ep.objects[0], id=f"box-{(i + 1) % 7}")
-            w.append(dataclasses.replace(ep, objects=[ep.objects[0], neighbour]))
+    write_shard(path, map(pile, range(28)), SIZE)
     capsys.readouterr()
     assert main(["train", "--data", str(path), "--out", str(tmp_path / "a"), "--steps", "1", *FAST]) == 2
     assert "--split target" in _one_line(capsys)
     out = tmp_path / "b"
     assert main(["train", "--data", str(path), "--out", str(out), "--steps", "2", "--split", "target", *FAST]) == 0
     info = torch.load(out / "last.pt", weights_only=True)["data"]
-    assert info["split"] == "target" and info["val_objects"] and not set(info["val_objects"]) & set(info["train_objects"])
+    assert info["split"] == "target" and info["val_objects"]
+    assert not set(info["val_objects"]) & set(info["train_objects"])
     shard = ZarrShard(path)
     targets = [ids[0] for ids in shard.object_ids()]
     assert info["val_items"] == sum(t in info["val_objects"] for t in targets)
@@ -151,7 +146,7 @@ def test_materialized_augmented_shards_train_and_validate_on_their_unaugmented_s
     from mgdata.augment import materialize
 
     sources = [str(tmp_path / os.path.basename(p)) for p in shards]
-    for a, b in zip(shards, sources):
+    for a, b in zip(shards, sources, strict=True):
         shutil.copytree(a, b)
     aug = tmp_path / "aug.zarr"
     materialize(sources, aug, block=32, workers=1, progress=False)
@@ -182,7 +177,7 @@ def _skipped(aug, val_objects) -> int:
     objects = {}
     for src in attrs["sources"]:
         shard = ZarrShard(src["path"])
-        objects.update(zip(shard.episode_ids().tolist(), [ids[0] for ids in shard.object_ids()]))
+        objects.update(zip(shard.episode_ids().tolist(), [ids[0] for ids in shard.object_ids()], strict=True))
     return sum(objects[eid] not in val_objects for eid, *_ in attrs["skipped_outside"])
 
 
@@ -280,9 +275,8 @@ def test_bad_train_input_is_one_line(case, shards, run, tmp_path, capsys):
     fresh = str(tmp_path / "new")
     one = tmp_path / "one.zarr"
     if case == "one-object":
-        with ZarrWriter(one, image_size=(SIZE, SIZE), block=8) as w:
-            for i in range(0, 70, 7):  # ids 0, 7, 14…: all box-0
-                w.append(synthetic_episode(i, seed=3, size=SIZE, traj_len=2))
+        write_shard(one, (synthetic_episode(i, seed=3, size=SIZE, traj_len=2) for i in range(0, 70, 7)),  # all box-0
+                    SIZE)
     argv = {"no-shard": ["--data", str(tmp_path / "missing.zarr"), "--out", fresh],
             "not-a-shard": ["--data", str(tmp_path), "--out", fresh],
             "odd-balanced": ["--data", *shards, "--out", fresh, "--balanced", "--batch", "3"],
