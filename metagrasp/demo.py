@@ -32,7 +32,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "and write a report folder (table, plots, contact sheet, affordance maps, .rrd).")
     p.add_argument("--out", default="metagrasp-demo", metavar="DIR", help="report folder (default ./metagrasp-demo)")
     p.add_argument("--samples", type=at_least(64), default=1500, metavar="N", help="episodes to collect (default 1500)")
-    p.add_argument("--steps", type=at_least(1), default=1500, metavar="S", help="training steps of batch 8 (default 1500)")
+    p.add_argument("--steps", type=at_least(1), default=1500, metavar="S",
+                   help="training steps of batch 8 (default 1500)")
     p.add_argument("--grasps", type=at_least(1), default=5, metavar="G",
                    help="evaluation grasps per household object (default 5)")
     p.add_argument("--workers", type=at_least(1), default=2, metavar="N", help="collector processes (default 2)")
@@ -53,6 +54,8 @@ def _step(title: str, argv: list[str]) -> None:
 
 
 def run_demo(args) -> int:
+    from mgdata.atomic import write_text
+
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     data, run, ev = out / "data", out / "run", out / "eval"
@@ -62,7 +65,8 @@ def run_demo(args) -> int:
           ["collect", "--objects", "train", "--samples", str(args.samples), "--workers", str(args.workers),
            "--seed", str(args.seed), "--out", str(data), *resume])
     shards = sorted(str(p) for p in data.glob("shard-*.zarr"))
-    _step("2/6 inspect the dataset", ["inspect", *shards, "--grid", str(out / "contact_sheet.png"), "--seed", str(args.seed)])
+    _step("2/6 inspect the dataset",
+          ["inspect", *shards, "--grid", str(out / "contact_sheet.png"), "--seed", str(args.seed)])
     resume = ["--resume"] if (run / "last.pt").exists() else []
     _step("3/6 train the affordance interpreter network (small preset, 22× augmentation on the fly)",
           ["train", "--data", *shards, "--out", str(run), "--preset", "small", "--arch", "metagrasp",
@@ -71,7 +75,8 @@ def run_demo(args) -> int:
     image = _held_out_image(data, checkpoint, out / "held_out.png")
     if image is not None:
         _step("4/6 predict the affordance maps of a held-out image",
-              ["predict", str(image), "--checkpoint", str(checkpoint), "--out", str(out / "affordance.png")])
+              ["predict", str(image), "--checkpoint", str(checkpoint), "--out", str(out / "affordance.png"),
+               "--force"])
     trials = ev / "trials.mcap"
     ev.mkdir(exist_ok=True)
     trials.unlink(missing_ok=True)
@@ -85,10 +90,10 @@ def run_demo(args) -> int:
                         "--frames", str(out / "frames")])
     minutes = (time.perf_counter() - started) / 60
     table = json.loads((ev / "results.json").read_text())["table"]
-    report = out / "REPORT.md"
-    report.write_text(f"# MetaGrasp demo\n\n```\n{table}\n```\n\n" + "\n".join(f"- `{p.relative_to(out)}`" for p in sorted(
-        [out / "contact_sheet.png", out / "affordance.png", run / "curves.png", ev / "success_rate.png",
-         ev / "results.json", out / "dataset.rrd", out / "trials.rrd", out / "frames", data, run]) if p.exists()) + "\n")
+    made = sorted([out / "contact_sheet.png", out / "affordance.png", run / "curves.png", ev / "success_rate.png",
+                   ev / "results.json", out / "dataset.rrd", out / "trials.rrd", out / "frames", data, run])
+    listing = "\n".join(f"- `{p.relative_to(out)}`" for p in made if p.exists())
+    write_text(out / "REPORT.md", f"# MetaGrasp demo\n\n```\n{table}\n```\n\n{listing}\n")
     print(f"\n{table}\n\ndemo finished in {minutes:.1f} min; everything is in {out}/:")
     for name, what in (("REPORT.md", "the table and this list"), ("contact_sheet.png", "64 collected samples"),
                        ("run/curves.png", "training loss and held-out metrics"),

@@ -79,7 +79,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "to run at its own size (the network is fully convolutional; right only at the same mm/px).")
     p.add_argument("image", metavar="IMAGE", help="RGB image file (PNG or JPEG)")
     p.add_argument("--checkpoint", required=True, metavar="CKPT", help="RUN/best.pt or RUN/last.pt")
-    p.add_argument("--out", required=True, metavar="MAPS.png", help="output picture")
+    p.add_argument("--out", required=True, metavar="MAPS.png",
+                   help="output picture (.png or .jpg, in an existing folder; never the input image; an existing "
+                        "file only with --force; written to a temporary name and renamed)")
+    p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.add_argument("--grid", action="store_true", help="write the 16 orientations as a grid")
     p.add_argument("--size-mismatch", choices=SIZE_MISMATCH, default="refuse",
                    help="image not at the trained size: refuse (default), resize to it, or run at native size")
@@ -114,7 +117,7 @@ def _predict(args) -> int:
     from mgmodel.predict import predict_file
 
     result = predict_file(args.image, args.checkpoint, args.out, grid=args.grid, size_mismatch=args.size_mismatch,
-                          device=args.device)
+                          device=args.device, force=args.force)
     if args.json:
         import json
 

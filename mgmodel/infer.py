@@ -27,6 +27,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from mgdata.atomic import atomic_path
+from mgdata.errors import DataError
 from mgdata.labels import TABLE_GREY
 from mgdata.records import N_ANGLES
 
@@ -210,13 +212,23 @@ def prediction_grid(image: np.ndarray, pred: Prediction, cols: int = 4, length_p
     return grid
 
 
+def write_image(path: str | Path, rgb: np.ndarray) -> Path:
+    """Write an RGB picture atomically (:mod:`mgdata.atomic`: a failed write leaves the old file or none);
+    cv2 picks the format by the extension, which the temporary keeps."""
+    path = Path(path)
+    if not cv2.haveImageWriter(str(path)):
+        raise DataError(f"{path}: no image format for this name; use a .png or .jpg file name")
+    with atomic_path(path) as tmp:
+        try:
+            ok = cv2.imwrite(str(tmp), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        except cv2.error:
+            ok = False
+        if not ok:
+            raise DataError(f"{path}: cannot write an image here (use a .png or .jpg name in a writable folder)")
+    return path
+
+
 def save_prediction_grid(path: str | Path, image: np.ndarray, pred: Prediction, cols: int = 4,
                          length_px: int | None = None) -> Path:
     """Write :func:`prediction_grid` as a PNG (what ``metagrasp predict`` shows the user)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    grid = prediction_grid(image, pred, cols, length_px)
-    if not cv2.imwrite(str(path), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"could not write {path}")
-    return path
-
+    return write_image(path, prediction_grid(image, pred, cols, length_px))

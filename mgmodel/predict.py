@@ -11,12 +11,13 @@ import numpy as np
 import torch
 
 from mgdata.errors import DataError
+from mgdata.outputs import claim_output
 
 from mgmodel.checkpoint import load_model
-from mgmodel.infer import draw_affordance, predict, prediction_grid
+from mgmodel.infer import draw_affordance, predict, prediction_grid, write_image
 from mgmodel.loader import pad_image
 
-__all__ = ["load_image", "predict_file"]
+__all__ = ["check_output", "load_image", "predict_file"]
 
 
 def load_image(path: str):
@@ -31,8 +32,19 @@ def load_image(path: str):
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
+def check_output(out: str, inputs=(), force: bool = False) -> None:
+    """Refuse, before any work, a picture ``out`` that is one of ``inputs``, exists (unless ``force``), is a
+    folder, lies in a missing folder or has no image format (:func:`mgdata.outputs.claim_output`)."""
+    folder = os.path.dirname(os.path.abspath(out))
+    if not os.path.isdir(folder):
+        raise DataError(f"{out}: the folder {folder} does not exist")
+    claim_output(out, inputs, force=force)
+    if not cv2.haveImageWriter(out):
+        raise DataError(f"{out}: no image format for this name; use a .png or .jpg file name")
+
+
 def predict_file(image_path: str, checkpoint: str, out: str, grid: bool = False, size_mismatch: str = "refuse",
-                 device: str = "auto") -> dict:
+                 device: str = "auto", force: bool = False) -> dict:
     """Load, check the size, predict, write the picture; the grasp in the original image's pixels.
 
     The trained size is the shards' image size the checkpoint records (the network's input may be
@@ -40,14 +52,13 @@ def predict_file(image_path: str, checkpoint: str, out: str, grid: bool = False,
     of another size is refused (default: the network's pixel scale is only right at the trained
     resolution), resized to the trained size (``resize``: the grasp pixel and angle are mapped
     back to the original image, the maps are drawn resized back), or run as it is (``native``:
-    fully convolutional; right only when the mm per pixel is the same).
+    fully convolutional; right only when the mm per pixel is the same). ``out`` is checked
+    (:func:`check_output`) before the model is loaded and written atomically.
     """
     image = load_image(image_path)
     if device == "cuda" and not torch.cuda.is_available():
         raise DataError("device: cuda asked for, but torch sees no CUDA device; use --device cpu or auto")
-    folder = os.path.dirname(os.path.abspath(out))
-    if not os.path.isdir(folder):
-        raise DataError(f"{out}: the folder {folder} does not exist")
+    check_output(out, (image_path, checkpoint), force)
     dev = "cuda" if device in ("auto", "cuda") and torch.cuda.is_available() else "cpu"
     model, ckpt = load_model(checkpoint, dev)
     size = ckpt["model_config"].input_size
@@ -83,12 +94,7 @@ def predict_file(image_path: str, checkpoint: str, out: str, grid: bool = False,
             maps = np.stack([cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR) for m in maps])
         picture = _side_by_side(image, maps, (u, v, angle),
                                 f"u={u} v={v} k={pred.angle_index} ({math.degrees(angle):.1f} deg) p={pred.score:.3f}")
-    try:
-        ok = cv2.imwrite(out, cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
-    except cv2.error:
-        ok = False
-    if not ok:
-        raise DataError(f"{out}: cannot write an image here (use a .png or .jpg name in a writable folder)")
+    write_image(out, picture)
     return {"u": u, "v": v, "angle_index": pred.angle_index, "angle_deg": math.degrees(angle), "score": pred.score,
             "image_size": [w, h], "network_size": [size, size], "resized": (sx, sy) != (1.0, 1.0)}
 

@@ -256,7 +256,8 @@ def test_predict_resizes_only_when_asked_and_maps_the_grasp_back(run, image, tmp
     assert "image is 128x128, the network was trained on 64x64 images" in _one_line(capsys)
     assert main(["predict", str(image), "--checkpoint", ckpt, "--out", out, "--json"]) == 0
     small = json.loads(capsys.readouterr().out)
-    assert main(["predict", str(big), "--checkpoint", ckpt, "--out", out, "--json", "--size-mismatch", "resize"]) == 0
+    assert main(["predict", str(big), "--checkpoint", ckpt, "--out", out, "--json", "--size-mismatch", "resize",
+                 "--force"]) == 0
     resized = json.loads(capsys.readouterr().out)
     assert resized["resized"] and resized["angle_index"] == small["angle_index"]
     assert abs(resized["u"] - (2 * small["u"] + 0.5)) <= 1 and abs(resized["v"] - (2 * small["v"] + 0.5)) <= 1
