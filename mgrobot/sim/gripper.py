@@ -20,6 +20,7 @@ import sapien.physx as physx
 from mgdata.records import Trajectory
 
 from mgrobot.sim.antipodal import chord
+from mgrobot.sim.constants import MAX_OPENING
 from mgrobot.sim.scene import GraspScene, Observation
 
 _Q_DOWN = [math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0]  # joint x axis → world −z
@@ -29,7 +30,7 @@ _Q_DOWN = [math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0]  # joint x ax
 class GripperConfig:
     """Geometry, drives and the motion of one attempt (speeds m/s, durations s)."""
 
-    max_opening: float = 0.085
+    max_opening: float = MAX_OPENING
     min_gap: float = 0.005  # success needs the finger gap strictly inside (min_gap, max_opening)
     pad_width: float = 0.02  # finger pad extent across the closing direction
     finger_length: float = 0.06
@@ -61,7 +62,8 @@ class GripperConfig:
         return replace(cls(descend_speed=0.5, lift_height=0.10, lift_speed=0.5, hold_s=0.15), **overrides)
 
 
-def build_workspace(image_size: int, profile: str = "default", texture_id: str = "grey") -> tuple[GraspScene, "Gripper"]:
+def build_workspace(image_size: int, profile: str = "default",
+                    texture_id: str = "grey") -> tuple[GraspScene, "Gripper"]:
     """A scene and its gripper for a physics and motion profile: "default", or "fast" (fewer
     solver iterations and :meth:`GripperConfig.fast` motions, sapien-notes)."""
     from mgrobot.sim.scene import PhysicsConfig, SceneConfig

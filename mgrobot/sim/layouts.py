@@ -14,9 +14,14 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from mgdata.errors import DataError
+
 if TYPE_CHECKING:
     from mgrobot.sim.objects import ObjectModel
-    from mgrobot.sim.scene import GraspScene
+    from mgrobot.sim.scene import GraspScene, Observation, PlacedObject
+
+__all__ = ["APART_GAP", "MIN_VISIBLE", "PILE_BOX_HALF", "base_id", "clear", "drop_pile", "instances", "keep_in_view",
+           "place_apart", "remove_lost"]
 
 PILE_BOX_HALF = 0.11  # m: pile objects are dropped into a 22 cm box, taken away before the first grasp
 APART_GAP = 0.03  # m kept free between isolated objects (room for a finger), relaxed if they do not fit
@@ -26,18 +31,29 @@ MIN_VISIBLE = 20  # pixels; fewer means the object fell out of view
 def remove_lost(scene: GraspScene, min_visible: int = MIN_VISIBLE) -> int:
     """Remove the objects in play that left the workspace or the view; returns how many."""
     obs = scene.observe()
-    lost = [o for o in scene.objects
-            if not o.body.kinematic and (not scene.on_table(o) or obs.mask(o).sum() < min_visible)]
+    lost = [o for o in scene.in_play() if not scene.on_table(o) or obs.mask(o).sum() < min_visible]
     for obj in lost:
         scene.remove_object(obj)
     return len(lost)
+
+
+def keep_in_view(scene: GraspScene, obj: PlacedObject, rng: np.random.Generator,
+                 tries: int = 4) -> tuple[Observation, int]:
+    """(the current observation with ``obj`` in view, how many times it had to be re-placed):
+    an object that left the workspace or the view is dropped afresh, up to ``tries`` times."""
+    for placed in range(tries):
+        if not obj.body.kinematic and scene.on_table(obj):
+            obs = scene.observe()
+            if obs.mask(obj).sum() >= MIN_VISIBLE:
+                return obs, placed
+        scene.place_object(obj, rng)
+    raise DataError(f"{obj.model.id}: not in view after {tries} placements (is it larger than the workspace?)")
 
 
 def clear(scene: GraspScene) -> None:
     """Take every object out of the scene."""
     for obj in list(scene.objects):
         scene.remove_object(obj)
-
 
 
 def instances(models: list[ObjectModel], n: int, rng: np.random.Generator) -> list[ObjectModel]:
@@ -118,7 +134,7 @@ def drop_pile(scene: GraspScene, models: list[ObjectModel], rng: np.random.Gener
         pts, centre = _rotated(model, Rotation.from_quat(np.roll(q, -1)))
         room = np.maximum(PILE_BOX_HALF - 0.002 - (pts.max(0) - pts.min(0))[:2] / 2, 0.0)  # inside the walls
         xy = rng.uniform(-room, room)
-        top = max([_world_top(o) for o in scene.objects if not o.body.kinematic] + [0.0])
+        top = max([_world_top(o) for o in scene.in_play()] + [0.0])
         pos = [xy[0] - centre[0], xy[1] - centre[1], top + 0.01 - pts[:, 2].min()]
         obj.body.kinematic = False
         obj.entity.set_pose(sapien.Pose(pos, q))

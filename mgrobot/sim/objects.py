@@ -21,10 +21,11 @@ from scipy.spatial.transform import Rotation
 
 from mgdata.errors import DataError
 
+from mgrobot.sim.constants import SET_NAMES
+
 MESH_SUFFIXES = (".obj", ".stl", ".glb")
 MIN_MASS = 0.02  # kg; lighter objects get kicked away by the fingers (sapien-notes)
 MAX_MASS = 0.4
-SET_NAMES = ("train", "household", "adversarial", "blocks")
 _SET_SEEDS = {"train": 35, "household": 16, "adversarial": 8, "blocks": 4}
 
 
@@ -443,3 +444,19 @@ def load_mesh_folder(path: str | Path, skip_bad: bool = False, **kwargs) -> list
         raise DataError(f"{folder}: no {'/'.join(MESH_SUFFIXES)} files")
     models = [load_mesh(f, skip_bad=skip_bad, **kwargs) for f in files]
     return [m for m in models if m is not None]
+
+
+def resolve_objects(spec: str, skip_bad: bool = False) -> tuple[str, list[ObjectModel]]:
+    """(set name, models) for an embedded set name or a folder of meshes (named after the folder).
+
+    ``skip_bad`` skips unreadable mesh files with a warning instead of failing on the first one.
+    """
+    if spec in SET_NAMES:
+        return spec, object_set(spec)
+    path = Path(spec)
+    if path.is_dir():
+        models = load_mesh_folder(path, skip_bad=skip_bad)
+        if not models:
+            raise DataError(f"{path}: no readable meshes")
+        return path.name, models
+    raise DataError(f"objects {spec!r}: not a set ({', '.join(SET_NAMES)}) nor a folder of meshes")

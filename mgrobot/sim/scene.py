@@ -27,6 +27,7 @@ from scipy.spatial.transform import Rotation
 from mgdata.errors import DataError
 from mgdata.records import Camera, SceneObject
 
+from mgrobot.sim.constants import TEXTURES
 from mgrobot.sim.objects import ObjectModel
 
 TABLE_HALF = 0.6  # the table is larger than the view so nothing is ever seen falling off an edge
@@ -131,7 +132,6 @@ def _texture(texture_id: str, size: int = 256) -> np.ndarray | None:
     return rgba.astype(np.uint8)
 
 
-TEXTURES = ("grey", "checker", "wood", "speckle", "cloth")
 LIGHTS = {"default": ([0.45, 0.45, 0.45], [0.3, 0.2, -1.0], [0.75, 0.75, 0.75]),
           "dim": ([0.25, 0.25, 0.25], [-0.4, 0.3, -1.0], [0.5, 0.5, 0.5])}
 
@@ -256,6 +256,15 @@ class GraspScene:
             self.objects.append(obj)
             self._park(obj)
         return obj
+
+    def in_play(self) -> list[PlacedObject]:
+        """The objects on the table; parked ones (kinematic, out of view) are out of play."""
+        return [o for o in self.objects if not o.body.kinematic]
+
+    def records(self, first: PlacedObject | None = None) -> list[SceneObject]:
+        """Records of the objects in play, ``first`` (the one a grasp aims at, whose pose the
+        trajectory tracks) listed first."""
+        return [o.record() for o in sorted(self.in_play(), key=lambda o: o is not first)]
 
     def remove_object(self, obj: PlacedObject):
         self.sim.remove_entity(obj.entity)

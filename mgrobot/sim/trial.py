@@ -19,35 +19,50 @@ from __future__ import annotations
 
 import math
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from mgdata.errors import DataError
-from mgdata.records import N_ANGLES, Episode, Grasp, Trajectory, angle_of_index, index_of_angle
+from mgdata.records import N_ANGLES, Episode, Grasp, SceneObject, Trajectory, angle_of_index, index_of_angle
 
-from mgrobot.sim.gripper import GraspOutcome, Gripper
-from mgrobot.sim.layouts import MIN_VISIBLE
-from mgrobot.sim.scene import GraspScene, PlacedObject
+from mgrobot.sim.constants import COLLECTORS
+from mgrobot.sim.layouts import MIN_VISIBLE, keep_in_view
 
-COLLECTORS = ("cgs", "random")
+if TYPE_CHECKING:
+    from mgrobot.sim.gripper import GraspOutcome, Gripper
+    from mgrobot.sim.scene import GraspScene, PlacedObject
 
-
-def _visible(scene: GraspScene, obj: PlacedObject, rng: np.random.Generator):
-    """The current observation with ``obj`` in view, re-placing it (a few times) if it is not."""
-    for _ in range(4):
-        if not obj.body.kinematic and scene.on_table(obj):
-            obs = scene.observe()
-            mask = obs.mask(obj)
-            if mask.sum() >= MIN_VISIBLE:
-                return obs, mask
-        scene.place_object(obj, rng)
-    raise DataError(f"{obj.model.id}: not visible after 4 placements (is it larger than the workspace?)")
+__all__ = ["grasp_episode", "run_trial"]
 
 
 def _chain(first: Trajectory, second: Trajectory, offset_ns: int) -> Trajectory:
     return Trajectory(np.concatenate([first.t_ns, second.t_ns + offset_ns]),
                       np.concatenate([first.pose, second.pose]), np.concatenate([first.width, second.width]),
                       np.concatenate([first.object_pose, second.object_pose]))
+
+
+def grasp_episode(scene: GraspScene, outcome: GraspOutcome, u: int, v: int, angle_index: int, angle: float, *,
+                  objects: list[SceneObject], pre_rgb: np.ndarray, pre_mask: np.ndarray, post_rgb: np.ndarray,
+                  post_mask: np.ndarray, episode_id: int, shard: str, seed: int, collector: str,
+                  success: bool | None = None, reason: str | None = None, trajectory: Trajectory | None = None,
+                  depth: np.ndarray | None = None, stamp_ns: int | None = None) -> Episode:
+    """The episode of a grasp at (u, v, angle) executed in ``scene``, for collection and evaluation alike.
+
+    ``objects`` are the records taken before the grasp; ``outcome`` is what the gripper felt, and
+    ``success``, ``reason`` and ``trajectory`` override it (a CGS positive that did not hold again).
+    Camera, workspace, texture and lighting come from the scene.
+    """
+    return Episode(
+        episode_id=episode_id, shard=shard, seed=seed, collector=collector,
+        stamp_ns=time.time_ns() if stamp_ns is None else stamp_ns, objects=objects, camera=scene.camera_record(),
+        grasp=Grasp(u, v, angle_index, angle, outcome.world_point, outcome.approach_height, outcome.width,
+                    outcome.success if success is None else success, outcome.reason if reason is None else reason),
+        pre_rgb=pre_rgb, pre_mask=pre_mask, post_rgb=post_rgb, post_mask=post_mask, depth=depth,
+        trajectory=outcome.trajectory if trajectory is None else trajectory,
+        workspace_size=scene.config.workspace, texture_id=scene.config.texture_id,
+        lighting_id=scene.config.lighting_id,
+    )
 
 
 def run_trial(scene: GraspScene, gripper: Gripper, obj: PlacedObject | None, rng: np.random.Generator,
@@ -67,13 +82,13 @@ def run_trial(scene: GraspScene, gripper: Gripper, obj: PlacedObject | None, rng
         if pre_mask.sum() < MIN_VISIBLE:
             raise DataError("pile trial: no object in view")
     else:
-        obs, pre_mask = _visible(scene, obj, rng)
+        obs, _ = keep_in_view(scene, obj, rng)
+        pre_mask = obs.mask(obj)
     vs, us = np.nonzero(pre_mask)
     k = int(rng.integers(len(us)))
     u, v = int(us[k]), int(vs[k])
     track = obj if obj is not None else next(o for o in scene.objects if o.seg_id == obs.seg[v, u])
-    in_play = [o for o in scene.objects if not o.body.kinematic]  # parked ones are out of play
-    pre_objects = [o.record() for o in sorted(in_play, key=lambda o: o is not track)]
+    pre_objects = scene.records(first=track)
     if continuous_angle:
         angle = float(rng.uniform(0.0, 2 * math.pi)) % (2 * math.pi)
         index = index_of_angle(angle)
@@ -81,7 +96,7 @@ def run_trial(scene: GraspScene, gripper: Gripper, obj: PlacedObject | None, rng
         index = int(rng.integers(N_ANGLES))
         angle = angle_of_index(index)
 
-    first: GraspOutcome = gripper.execute_grasp(u, v, angle, track=track)
+    first = gripper.execute_grasp(u, v, angle, track=track)
     success, reason, trajectory = first.success, first.reason, first.trajectory
     post_rgb, post_mask = obs.rgb, pre_mask
     if collector == "cgs" and first.success:
@@ -94,16 +109,10 @@ def run_trial(scene: GraspScene, gripper: Gripper, obj: PlacedObject | None, rng
             if not again.success:
                 success, reason = False, "unconfirmed"
 
-    episode = Episode(
-        episode_id=episode_id, shard=shard, seed=seed, collector=collector,
-        stamp_ns=time.time_ns() if stamp_ns is None else stamp_ns,
-        objects=pre_objects, camera=scene.camera_record(),
-        grasp=Grasp(u, v, index, angle, first.world_point, first.approach_height, first.width, success, reason),
-        pre_rgb=obs.rgb, pre_mask=pre_mask, post_rgb=post_rgb, post_mask=post_mask,
-        depth=obs.depth if with_depth else None, trajectory=trajectory,
-        workspace_size=scene.config.workspace, texture_id=scene.config.texture_id,
-        lighting_id=scene.config.lighting_id,
-    )
+    episode = grasp_episode(scene, first, u, v, index, angle, objects=pre_objects, pre_rgb=obs.rgb,
+                            pre_mask=pre_mask, post_rgb=post_rgb, post_mask=post_mask, episode_id=episode_id,
+                            shard=shard, seed=seed, collector=collector, success=success, reason=reason,
+                            trajectory=trajectory, depth=obs.depth if with_depth else None, stamp_ns=stamp_ns)
     if replace and obj is not None:
         scene.place_object(obj, rng)
     return episode
