@@ -21,27 +21,25 @@ import pytest
 
 pytestmark = pytest.mark.sim
 
-sapien = pytest.importorskip("sapien")
-
 from metagrasp.cli import main  # noqa: E402
 from mgdata.mcap import McapReader, mcap_summary  # noqa: E402
 from mgdata.records import IMAGE_FIELDS, episodes_equal  # noqa: E402
 from mgdata.zarr import COLUMNS, ZarrShard  # noqa: E402
 from mgrobot.collect.collector import COLLECT_FILE, CollectConfig, collect  # noqa: E402
 
+from helpers import cli as run_cli  # noqa: E402
+
 N, WORKERS, SIZE, BLOCK, SEED = 80, 2, 96, 8, 5
 FLAGS = ["--samples", str(N), "--workers", str(WORKERS), "--image-size", str(SIZE), "--block", str(BLOCK),
          "--seed", str(SEED)]
-REPO = Path(__file__).resolve().parents[1]
 
 
 def config(out: Path) -> CollectConfig:
     return CollectConfig(samples=N, workers=WORKERS, image_size=SIZE, block=BLOCK, seed=SEED, out=str(out))
 
 
-def cli(*args: str, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "metagrasp.cli", "collect", *args], cwd=REPO, capture_output=True,
-                          text=True, timeout=120, **kw)
+def cli(*args: str) -> subprocess.CompletedProcess:
+    return run_cli("collect", *args, timeout=120)
 
 
 def read_logs(path: Path) -> list:
@@ -75,7 +73,7 @@ def check_run(out: Path) -> tuple[list[ZarrShard], list]:
         from_shard = list(shard.iter_episodes())  # each one schema-checked on the way in
         logged = [e for part in sorted(out.glob(f"shard-{w:03d}.part-*.mcap")) for e in read_logs(part)]
         assert [e.episode_id for e in logged] == list(ids)  # the logs hold the same ids, once each
-        for a, b in zip(from_shard, logged):
+        for a, b in zip(from_shard, logged, strict=True):
             assert episodes_equal(a, b), f"episode {a.episode_id}: the shard and the log differ"
             assert a.trainable and a.shard == f"shard-{w:03d}" and a.collector == "cgs"
         episodes += from_shard
@@ -127,33 +125,27 @@ def test_same_seed_gives_the_same_dataset(runs):
         da, db = sa.block(0, len(sa), names), sb.block(0, len(sb), names)
         for name in names:
             assert np.array_equal(da[name], db[name]), f"shard {w}: {name} differs between two runs"
-        for ma, mb in zip(sa.metas(), sb.metas()):
+        for ma, mb in zip(sa.metas(), sb.metas(), strict=True):
             ma.pop("stamp_ns"), mb.pop("stamp_ns")  # wall-clock time of the recording
             assert ma == mb
 
 
-def test_killed_collect_resumes_to_the_exact_dataset(tmp_path, runs):
+@pytest.mark.slow
+def test_killed_collect_resumes_to_the_exact_dataset(tmp_path, runs, python_child):
     out = tmp_path / "killed"
-    log = open(tmp_path / "collect.log", "w")
-    proc = subprocess.Popen([sys.executable, "-m", "metagrasp.cli", "collect", *FLAGS, "--out", str(out)], cwd=REPO,
-                            stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-    try:
+    with open(tmp_path / "collect.log", "w") as log:  # the session's own group: teardown kills what is left of it
+        proc = python_child("-m", "metagrasp.cli", "collect", *FLAGS, "--out", out, stdout=log,
+                            stderr=subprocess.STDOUT, start_new_session=True)
         deadline = time.monotonic() + 90
         while logged_count(out) < 3 * BLOCK and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.05)
         assert proc.poll() is None, "the collection ended before it could be killed"
         os.kill(proc.pid, signal.SIGKILL)  # the parent only: its workers must follow it by themselves
-        proc.wait()
+        proc.wait(timeout=30)
         deadline = time.monotonic() + 15
         while live_group_members(proc.pid) and time.monotonic() < deadline:
             time.sleep(0.1)
         assert not live_group_members(proc.pid), "workers outlived the killed collect command"
-    finally:
-        try:
-            os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        log.close()
     committed = sum(len(ZarrShard(p)) for p in out.glob("*.zarr") if (p / "zarr.json").exists())
     assert committed < N
 
@@ -227,6 +219,7 @@ def test_workers_split_the_ids_into_contiguous_ranges():
     assert CollectConfig.from_dict(cfg.to_dict()) == cfg
 
 
+@pytest.mark.slow
 def test_pile_episodes_are_valid_deterministic_clutter(tmp_path):
     """--pile: every trial drops a fresh pile; the grasp is on one of its objects, listed first and
     tracked; masks cover the whole pile; the same configuration gives the same episodes."""
@@ -248,5 +241,6 @@ def test_pile_episodes_are_valid_deterministic_clutter(tmp_path):
 
     pieces = [cv2.connectedComponents(e.pre_mask.astype(np.uint8))[0] - 1 for e in episodes]
     assert max(pieces) >= 2  # the mask is the pile's, not only the aimed-at object's
-    for a, b in zip(episodes, shards[1].iter_episodes()):
-        assert np.array_equal(a.pre_rgb, b.pre_rgb) and (a.grasp.u, a.grasp.v, a.label) == (b.grasp.u, b.grasp.v, b.label)
+    for a, b in zip(episodes, shards[1].iter_episodes(), strict=True):
+        assert np.array_equal(a.pre_rgb, b.pre_rgb)
+        assert (a.grasp.u, a.grasp.v, a.label) == (b.grasp.u, b.grasp.v, b.label)
