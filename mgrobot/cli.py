@@ -7,6 +7,9 @@ import sys
 
 from mgdata.cliargs import at_least, one_line_errors
 
+from mgrobot.errors import FieldError
+from mgrobot.sim.constants import COLLECTORS, PROFILES, SET_NAMES
+
 #: Flags that shape the dataset; with --resume they default to what the folder was collected with.
 _CONFIG_FLAGS = ("objects", "samples", "workers", "collector", "seed", "confirm", "image_size", "profile",
                  "continuous_angle", "block", "pile")
@@ -21,16 +24,16 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "run the same command with --resume to finish it.")
     p.add_argument("--out", required=True, metavar="DIR", help="folder of the collection (new, or with --resume)")
     p.add_argument("--objects", metavar="SET|DIR",
-                   help="object set (train, household, adversarial, blocks) or a folder of .obj/.stl/.glb meshes "
+                   help=f"object set ({', '.join(SET_NAMES)}) or a folder of .obj/.stl/.glb meshes "
                         "(default train)")
     p.add_argument("--samples", type=at_least(1), metavar="N", help="episodes to collect (default 6370, the paper's)")
     p.add_argument("--workers", type=at_least(1), metavar="N", help="worker processes (default 1)")
-    p.add_argument("--collector", choices=("cgs", "random"),
+    p.add_argument("--collector", choices=COLLECTORS,
                    help="cgs: corrective grasp strategy (default); random: the No-CGS ablation")
     p.add_argument("--seed", type=at_least(0), metavar="S", help="seed of the whole run (default 0)")
     p.add_argument("--no-confirm", dest="confirm", action="store_const", const=False,
                    help="keep a CGS success without re-running it on the corrected pose")
-    p.add_argument("--profile", choices=("default", "fast"),
+    p.add_argument("--profile", choices=PROFILES,
                    help="physics and motion profile; fast ≈ 30 %% less physics per trial (default: default)")
     p.add_argument("--image-size", type=at_least(16), metavar="PX", help="square image side (default 224)")
     p.add_argument("--continuous-angle", action="store_const", const=True,
@@ -81,15 +84,16 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _collect(args) -> int:
     from mgdata.errors import DataError
 
-    from mgrobot.collect.collector import CollectConfig, collect, stored_config
+    from mgrobot.collect import CollectConfig, collect, stored_config
 
     given = {name: getattr(args, name) for name in _CONFIG_FLAGS if getattr(args, name) is not None}
     base = stored_config(args.out) if args.resume else None
     try:
         config = CollectConfig(**{**(base.to_dict() if base else {}), **given, "out": args.out})
-    except DataError as e:  # "workers: ..." → "--workers: ...": name the flag the user typed
-        name, sep, rest = str(e).partition(": ")
-        raise DataError(f"--{name.replace('_', '-')}: {rest}" if sep and name in _CONFIG_FLAGS else str(e)) from None
+    except FieldError as e:  # name the flag the user typed: field image_size → --image-size
+        if e.field not in _CONFIG_FLAGS:
+            raise
+        raise DataError(f"--{e.field.replace('_', '-')}: {e.problem}") from None
     try:
         summary = collect(config, resume=args.resume)
     except KeyboardInterrupt:

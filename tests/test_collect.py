@@ -25,7 +25,7 @@ from metagrasp.cli import main  # noqa: E402
 from mgdata.mcap import McapReader, mcap_summary  # noqa: E402
 from mgdata.records import IMAGE_FIELDS, episodes_equal  # noqa: E402
 from mgdata.zarr import COLUMNS, ZarrShard  # noqa: E402
-from mgrobot.collect.collector import COLLECT_FILE, CollectConfig, collect  # noqa: E402
+from mgrobot.collect import COLLECT_FILE, CollectConfig, collect  # noqa: E402
 
 from helpers import cli as run_cli  # noqa: E402
 

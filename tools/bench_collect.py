@@ -4,7 +4,7 @@ Both run in the same warm worker processes, interleaved round by round (bare, fu
 bare, ...) on the same episode ids, so they run the very same trials and the machine's drift
 (up to 2x over minutes here) hits both alike. "bare" is :meth:`Collector.episode` alone (trials,
 unconfirmed ones re-drawn, nothing written); "full" is the collector's own loop
-(:func:`mgrobot.collect.collector.fill`) into one MCAP log and one Zarr shard per worker, kept open
+(:func:`mgrobot.collect.worker.fill`) into one MCAP log and one Zarr shard per worker, kept open
 across rounds as in a real session. Worker processes that a worker count leaves out sit idle.
 
     .venv/bin/python tools/bench_collect.py                 # 1 and 2 workers, 224 px
@@ -25,7 +25,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mgrobot.collect.collector import CollectConfig, Collector, ShardSink, WorkerStats, fill, shard_name  # noqa: E402
+from mgdata.recording import ShardSink, shard_name  # noqa: E402
+from mgrobot.collect import CollectConfig, Collector, WorkerStats, fill  # noqa: E402
 
 
 def _worker(conn, config: dict, worker: int, out: str) -> None:
@@ -39,7 +40,7 @@ def _worker(conn, config: dict, worker: int, out: str) -> None:
     collector = Collector(cfg, shard_name(worker))
     conn.send({"warm_up_s": collector.warm_up()})
     ids = range(worker * 10**6, (worker + 1) * 10**6)
-    with ShardSink(out, worker, ids, cfg) as sink:
+    with ShardSink(out, worker, ids, image_size=cfg.image_size, block=cfg.block) as sink:
         while (command := conn.recv()) is not None:
             mode, count = command
             stats, before = WorkerStats(), collector.sim_totals()

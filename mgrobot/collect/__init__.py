@@ -1,1 +1,13 @@
-"""Data collection: the corrective grasp strategy (or the random rule) in parallel workers."""
+"""Data collection: the corrective grasp strategy (or the random rule) in parallel workers.
+
+:mod:`~mgrobot.collect.config` says what a collection is, :mod:`~mgrobot.collect.worker` runs one
+worker's id range, :mod:`~mgrobot.collect.pool` runs the workers as local processes. None of them
+imports SAPIEN at module level: a worker does when it builds its scene.
+"""
+
+from mgrobot.collect.config import COLLECT_FILE, CollectConfig, prepare_run, shard_name, stored_config, write_record
+from mgrobot.collect.pool import CollectSummary, collect
+from mgrobot.collect.worker import Collector, WorkerStats, collect_worker, fill
+
+__all__ = ["COLLECT_FILE", "CollectConfig", "CollectSummary", "Collector", "WorkerStats", "collect",
+           "collect_worker", "fill", "prepare_run", "shard_name", "stored_config", "write_record"]

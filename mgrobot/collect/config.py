@@ -1,0 +1,148 @@
+"""What a collection is: :class:`CollectConfig`, and the run record ``collect.json`` in its folder.
+
+A run lives in one folder ``DIR``: ``collect.json`` (the configuration and one line per session)
+beside the shards and MCAP parts of :mod:`mgdata.recording`. Every engine that runs workers
+(the local pool, Ray tasks) prepares the folder with :func:`prepare_run` and records each
+finished session with :func:`write_record`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+from mgdata import __version__
+from mgdata.atomic import write_json
+from mgdata.errors import DataError
+from mgdata.recording import shard_name
+from mgdata.zarr import DEFAULT_BLOCK
+
+from mgrobot.errors import FieldError
+from mgrobot.sim.constants import COLLECTORS, PROFILES
+
+__all__ = ["COLLECT_FILE", "MAX_PILE", "CollectConfig", "prepare_run", "shard_name", "stored_config",
+           "write_record"]
+
+COLLECT_FILE = "collect.json"
+MAX_PILE = 20
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """Everything that decides what a collection contains (``out`` only says where it goes)."""
+
+    objects: str = "train"  # an embedded set name or a folder of meshes
+    samples: int = 6370
+    workers: int = 1
+    collector: str = "cgs"
+    seed: int = 0
+    confirm: bool = True  # re-run a CGS success on the corrected pose; keep it only if it holds
+    image_size: int = 224
+    profile: str = "default"  # "fast": fewer solver iterations and quicker motions (sapien-notes)
+    continuous_angle: bool = False
+    block: int = DEFAULT_BLOCK
+    pile: int = 0  # 0: one object per trial (the paper); N ≥ 2: a fresh pile of 2..N objects per trial
+    out: str = ""
+
+    def __post_init__(self):
+        checks = [
+            (bool(self.objects), "objects", "give a set name or a mesh folder"),
+            (self.samples >= 1, "samples", f"{self.samples} must be at least 1"),
+            (self.workers >= 1, "workers", f"{self.workers} must be at least 1"),
+            (self.workers <= self.samples, "workers", f"{self.workers} is more than samples ({self.samples})"),
+            (self.collector in COLLECTORS, "collector", f"{self.collector!r} is not one of {', '.join(COLLECTORS)}"),
+            (self.seed >= 0, "seed", f"{self.seed} must be non-negative"),
+            (16 <= self.image_size <= 1024, "image_size", f"{self.image_size} is outside 16..1024"),
+            (self.profile in PROFILES, "profile", f"{self.profile!r} is not one of {', '.join(PROFILES)}"),
+            (self.block >= 1, "block", f"{self.block} must be at least 1"),
+            (self.pile == 0 or 2 <= self.pile <= MAX_PILE, "pile",
+             f"{self.pile} must be 0 (one object) or 2..{MAX_PILE}"),
+        ]
+        for ok, name, problem in checks:
+            if not ok:
+                raise FieldError(name, problem)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "CollectConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise DataError(f"collect config: unknown keys {', '.join(unknown)} (written by a newer metagrasp?)")
+        return cls(**data)
+
+    def settings(self) -> dict:
+        """The fields that decide the contents: all but ``out`` (a collection may move)."""
+        return {k: v for k, v in self.to_dict().items() if k != "out"}
+
+    def worker_ids(self, worker: int) -> range:
+        """Worker ``worker``'s contiguous share of the global ids 0..samples-1 (the first ones get the remainder)."""
+        base, extra = divmod(self.samples, self.workers)
+        start = worker * base + min(worker, extra)
+        return range(start, start + base + (worker < extra))
+
+    def differences(self, other: "CollectConfig") -> list[str]:
+        """``name=value`` of this config for every field (but ``out``) where ``other`` differs."""
+        return [f"{f.name}={getattr(self, f.name)!r}" for f in fields(self)
+                if f.name != "out" and getattr(self, f.name) != getattr(other, f.name)]
+
+
+def _read_record(out_dir: str | os.PathLike) -> dict | None:
+    path = Path(out_dir) / COLLECT_FILE
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except ValueError as e:
+        raise DataError(f"{path}: unreadable ({type(e).__name__}: {e})") from None
+
+
+def stored_config(out_dir: str | os.PathLike) -> CollectConfig | None:
+    """The configuration recorded in ``out_dir``/collect.json, or None where there is none."""
+    doc = _read_record(out_dir)
+    if doc is None:
+        return None
+    try:
+        return CollectConfig.from_dict({**doc["config"], "out": str(out_dir)})
+    except (ValueError, KeyError, TypeError) as e:  # a bad value in the file is no flag of this command
+        raise DataError(f"{Path(out_dir) / COLLECT_FILE}: unreadable ({type(e).__name__}: {e})") from None
+
+
+def write_record(config: CollectConfig, sessions: list[dict]) -> None:
+    """``config.out``/collect.json, replaced atomically so a kill never leaves half of it."""
+    doc = {"software_version": __version__, "config": config.settings(), "sessions": sessions}
+    write_json(Path(config.out) / COLLECT_FILE, doc, indent=2)
+
+
+def prepare_run(config: CollectConfig, resume: bool) -> list[dict]:
+    """Check ``config.out`` for this run and record the config; returns the earlier sessions.
+
+    ``resume`` continues a collection in a non-empty folder whose collect.json holds the same
+    configuration; without it such a folder is refused.
+    """
+    if not config.out:
+        raise FieldError("out", "give the folder to collect into")
+    out = Path(config.out)
+    if out.exists() and not out.is_dir():
+        raise DataError(f"{out}: exists and is not a folder; choose another --out")
+    busy = out.is_dir() and any(out.iterdir())
+    if busy and not resume:
+        raise DataError(f"{out}: not empty; pass --resume to continue the collection there, or choose a new --out")
+    sessions: list[dict] = []
+    if busy:
+        stored = stored_config(out)
+        if stored is None:
+            raise DataError(f"{out}: not empty and holds no {COLLECT_FILE}, so it is no collection to resume; "
+                            "choose a new --out")
+        changed = stored.differences(config)
+        if changed:
+            raise DataError(f"{out} was collected with {', '.join(changed)}; --resume cannot change that "
+                            "(drop those flags, or collect into a new --out)")
+        sessions = _read_record(out).get("sessions", [])
+    out.mkdir(parents=True, exist_ok=True)
+    write_record(config, sessions)
+    return sessions

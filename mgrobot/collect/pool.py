@@ -1,0 +1,185 @@
+"""The local engine: one process per worker, progress on one bar, and the run's record.
+
+A killed worker loses only the episode in flight (see :mod:`mgdata.recording`); ``resume``
+continues a collection from what its folder holds. Worker processes ask Linux to die with their
+parent, so a killed collect leaves no writers behind.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import datetime
+import multiprocessing as mp
+import os
+import queue as queue_mod
+import signal
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+from mgdata.errors import DataError
+
+from mgrobot.collect.config import CollectConfig, prepare_run, write_record
+from mgrobot.collect.worker import collect_worker
+
+__all__ = ["CollectSummary", "collect"]
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Ask Linux to SIGKILL this process when its parent dies, so a killed collect leaves no writers behind."""
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL, 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent_pid:  # the parent died before the request took effect
+        os._exit(1)
+
+
+def _process_main(events, config: dict, worker: int, ids: range, out_dir: str, parent_pid: int) -> None:
+    """Entry point of one local worker process: run :func:`collect_worker`, report through ``events``."""
+    _die_with_parent(parent_pid)
+
+    def progress(event: dict) -> None:
+        if os.getppid() != parent_pid:  # where PR_SET_PDEATHSIG does not exist
+            os._exit(1)
+        events.put({**event, "worker": worker})
+
+    try:
+        result = collect_worker(config, worker, ids, out_dir, progress)
+        events.put({"event": "done", "worker": worker, "result": result})
+    except KeyboardInterrupt:  # Ctrl-C reaches every process of the group; the writers closed cleanly
+        events.put({"event": "error", "worker": worker, "error": "interrupted"})
+    except Exception as e:  # the parent reports it as one line and stops the other workers
+        first = (str(e).splitlines() or [""])[0]
+        events.put({"event": "error", "worker": worker,
+                    "error": first if isinstance(e, DataError) else f"{type(e).__name__}: {first}"})
+
+
+@dataclass
+class CollectSummary:
+    config: CollectConfig
+    workers: list[dict]
+    wall_s: float
+
+    def total(self, key: str) -> int:
+        return sum(w[key] for w in self.workers)
+
+    @property
+    def trials_per_s(self) -> float:
+        return self.total("trials") / self.wall_s if self.wall_s > 0 else 0.0
+
+    def session(self, started: str) -> dict:
+        """This session's line in collect.json."""
+        t = self.total
+        return {"started": started, "wall_s": round(self.wall_s, 2), "trials": t("trials"),
+                "collected": t("collected"), "recovered": t("recovered"), "episodes": t("episodes")}
+
+    def report(self) -> str:
+        c, t = self.config, self.total
+        episodes, pos, neg = t("episodes"), t("positives"), t("negatives")
+        sim = t("physics_s") + t("render_s") + t("record_s")
+        per = 1e3 / max(t("trials"), 1)
+        lines = [
+            f"collected {episodes} episodes into {c.out} ({c.collector}, objects {c.objects}, seed {c.seed}, "
+            f"{c.workers} worker{'s' * (c.workers > 1)})",
+            f"  positives {pos}, negatives {neg} ({100 * pos / max(episodes, 1):.1f} % positive)",
+            f"  this session: {t('collected')} new, {t('recovered')} recovered from the logs, {t('trials')} trials, "
+            f"{t('dropped_unconfirmed')} unconfirmed first successes dropped; wall {self.wall_s:.1f} s",
+        ]
+        if t("trials"):
+            lines.append(f"  {self.trials_per_s:.1f} trials/s; per trial: physics {t('physics_s') * per:.1f} ms, "
+                         f"render {t('render_s') * per:.1f} ms, recording {t('record_s') * per:.1f} ms "
+                         f"({100 * t('record_s') / sim:.0f} % of the workers' loop)")
+        for w in self.workers:
+            lines.append(f"  {w['shard']} ({w['episodes']} episodes) + {len(w['logs'])} MCAP part(s)")
+        return "\n".join(lines)
+
+
+def collect(config: CollectConfig, resume: bool = False, show_progress: bool = True) -> CollectSummary:
+    """Run ``config.workers`` local worker processes into ``config.out`` and wait for all of them.
+
+    ``resume`` continues a collection in a non-empty ``config.out`` (whose collect.json must hold
+    the same configuration); without it such a folder is refused.
+    """
+    from tqdm import tqdm
+
+    from mgrobot.sim.objects import resolve_objects
+
+    resolve_objects(config.objects)  # a bad set name or mesh folder fails here, once, not in every worker
+    sessions = prepare_run(config, resume)
+    started_at = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    ctx = mp.get_context("spawn")  # SAPIEN's Vulkan and PhysX state does not survive a fork
+    events = ctx.Queue()
+    procs = {w: ctx.Process(target=_process_main, name=f"metagrasp-collect-{w}", daemon=True,
+                            args=(events, config.to_dict(), w, config.worker_ids(w), config.out, os.getpid()))
+             for w in range(config.workers)}
+    t0 = time.perf_counter()
+    for p in procs.values():
+        p.start()
+    bar = tqdm(total=config.samples, desc="collecting", unit="ep", disable=None if show_progress else True,
+               smoothing=0.05)
+    results: dict[int, dict] = {}
+    counts = Counter()
+    try:
+        while len(results) < len(procs):
+            event = _next_event(events, procs, results)
+            w, kind = event["worker"], event["event"]
+            if kind == "error":
+                raise DataError(f"worker {w}: {event['error']}; fix that, then run again with --resume")
+            if kind == "done":
+                results[w] = event["result"]
+                continue
+            if kind == "start":
+                bar.update(event["done"])
+                counts.update(positives=event["positives"], negatives=event["negatives"])
+            elif kind == "trial":
+                counts["trials"] += 1
+                if event["label"] is None:
+                    counts["dropped"] += 1
+                else:
+                    counts["positives" if event["label"] else "negatives"] += 1
+                    bar.update(1)
+            rate = counts["trials"] / max(time.perf_counter() - t0, 1e-9)
+            bar.set_postfix_str(f"{rate:.1f} trials/s, +{counts['positives']} -{counts['negatives']}, "
+                                f"{counts['dropped']} dropped", refresh=False)
+    except KeyboardInterrupt:
+        _stop(procs, graceful=True)
+        raise
+    except BaseException:
+        _stop(procs, graceful=False)
+        raise
+    finally:
+        bar.close()
+    for p in procs.values():
+        p.join()
+    summary = CollectSummary(config, [results[w] for w in sorted(results)], time.perf_counter() - t0)
+    write_record(config, sessions + [summary.session(started_at)])
+    return summary
+
+
+def _next_event(events, procs: dict, results: dict) -> dict:
+    """The next worker event; a worker that vanished without a word becomes an error event."""
+    while True:
+        try:
+            return events.get(timeout=1.0)
+        except queue_mod.Empty:
+            pass
+        for w, p in procs.items():
+            if w not in results and not p.is_alive():
+                try:  # its last words may have arrived while we looked
+                    return events.get(timeout=1.0)
+                except queue_mod.Empty:
+                    return {"event": "error", "worker": w, "error": f"died with exit code {p.exitcode}"}
+
+
+def _stop(procs: dict, graceful: bool) -> None:
+    """End the workers. On Ctrl-C they are closing their writers already, so give them a moment;
+    otherwise kill them: what they logged survives, and --resume picks it up."""
+    deadline = time.monotonic() + (10.0 if graceful else 0.0)
+    for p in procs.values():
+        p.join(timeout=max(0.0, deadline - time.monotonic()))
+        if p.is_alive():
+            p.kill()
+            p.join()

@@ -1,0 +1,155 @@
+"""One collection worker: its simulated workspace and its loop over a range of episode ids.
+
+Determinism: each trial's randomness (object, placement, pixel, angle) comes from ``(seed,
+episode id, attempt)`` alone, with the object placed afresh for every trial. The same
+configuration gives the same dataset bit for bit; after an interruption (a worker whose scene saw
+other trials before) the same trials and images — measured: 200 ids run in another order kept
+every image and grasp, and one trajectory differed by PhysX float noise (micrometres at the
+fingers). Pile trials (``pile``) are the same bit for bit in an uninterrupted run, but after an
+interruption a pile comes to rest differently: its many contacts amplify that noise (the objects
+drawn for it stay the same).
+
+:func:`collect_worker` is a plain function of plain arguments so any engine (the local process
+pool of :mod:`mgrobot.collect.pool`, Ray tasks) can run it. SAPIEN is imported only when a
+:class:`Collector` is built, so ``LP_NUM_THREADS`` set by the worker applies.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections import Counter
+from dataclasses import dataclass, field, replace
+from typing import Callable
+
+from mgdata.errors import DataError
+from mgdata.recording import ShardSink, shard_name
+
+from mgrobot.collect.config import CollectConfig
+
+__all__ = ["MAX_ATTEMPTS", "Collector", "Progress", "WorkerStats", "collect_worker", "fill"]
+
+MAX_ATTEMPTS = 1000  # per episode id; only a pathological setup drops this many unconfirmed grasps in a row
+
+Progress = Callable[[dict], None]
+
+
+@dataclass
+class WorkerStats:
+    trials: int = 0
+    dropped_unconfirmed: int = 0
+    reasons: Counter = field(default_factory=Counter)
+    record_s: float = 0.0
+
+
+class Collector:
+    """One simulated workspace that turns an episode id into a trial, deterministically."""
+
+    def __init__(self, config: CollectConfig, shard: str = ""):
+        from mgrobot.sim.gripper import build_workspace
+        from mgrobot.sim.objects import resolve_objects
+
+        self.config, self.shard = config, shard
+        _, self.models = resolve_objects(config.objects)
+        self.scene, self.gripper = build_workspace(config.image_size, config.profile)
+        self._base = replace(self.scene.stats)
+
+    def warm_up(self) -> float:
+        """Render once (the first frame compiles shaders: seconds) and start the time totals after it."""
+        t = time.perf_counter()
+        self.scene.observe()
+        self._base = replace(self.scene.stats)
+        return time.perf_counter() - t
+
+    def sim_totals(self) -> dict:
+        """Physics and render time and counts since :meth:`warm_up`."""
+        now, base = self.scene.stats, self._base
+        return {"physics_s": now.step_s - base.step_s, "render_s": now.render_s - base.render_s,
+                "steps": now.steps - base.steps, "renders": now.renders - base.renders}
+
+    def trial(self, episode_id: int, attempt: int = 0):
+        """Attempt ``attempt`` at episode ``episode_id``: pick an object (or a pile), drop it afresh, run one trial."""
+        import numpy as np
+
+        from mgrobot.sim.trial import run_trial
+
+        c = self.config
+        rng = np.random.default_rng([c.seed, episode_id, attempt])
+        if c.pile:
+            from mgrobot.sim.layouts import clear, drop_pile, instances, remove_lost
+
+            for _ in range(4):  # a pile whose every object rolled out of view is dropped again
+                clear(self.scene)
+                drop_pile(self.scene, instances(self.models, int(rng.integers(2, c.pile + 1)), rng), rng)
+                remove_lost(self.scene)
+                if self.scene.objects:
+                    break
+            obj = None
+        else:
+            model = self.models[int(rng.integers(len(self.models)))]
+            obj = self.scene.set_object(model)
+            self.scene.place_object(obj, rng)
+        return run_trial(self.scene, self.gripper, obj, rng, c.collector, c.confirm, episode_id=episode_id,
+                         shard=self.shard, seed=c.seed, continuous_angle=c.continuous_angle, replace=False)
+
+    def episode(self, episode_id: int, stats: WorkerStats, progress: Progress | None = None):
+        """The first trainable trial for ``episode_id``; unconfirmed first successes are dropped and counted."""
+        for attempt in range(MAX_ATTEMPTS):
+            episode = self.trial(episode_id, attempt)
+            stats.trials += 1
+            stats.reasons[episode.grasp.reason] += 1
+            kept = episode.trainable
+            if not kept:
+                stats.dropped_unconfirmed += 1
+            if progress is not None:
+                progress({"event": "trial", "label": episode.label if kept else None})
+            if kept:
+                return episode
+        raise DataError(f"episode {episode_id}: {MAX_ATTEMPTS} unconfirmed grasps in a row; "
+                        "check the objects and the gripper profile")
+
+    def camera_attrs(self) -> dict:
+        cam = self.scene.camera_record()
+        return {"K": cam.K.tolist(), "world_T_camera": cam.world_T_camera.tolist(),
+                "width": cam.width, "height": cam.height}
+
+
+def fill(collector: Collector, sink: ShardSink, stats: WorkerStats, progress: Progress | None = None,
+         stop: int | None = None) -> None:
+    """Collect the sink's remaining ids (up to position ``stop``), one trainable episode each."""
+    for k in range(sink.done, len(sink.ids) if stop is None else min(stop, len(sink.ids))):
+        episode = collector.episode(sink.ids[k], stats, progress)
+        t = time.perf_counter()
+        sink.write(episode)
+        stats.record_s += time.perf_counter() - t
+
+
+def collect_worker(config: dict, worker: int, ids: range, out_dir: str, progress: Progress | None = None) -> dict:
+    """Fill ``out_dir``/shard-``worker`` with one episode per id of ``ids``, resuming what is there.
+
+    ``progress`` (optional) receives small dicts: one ``start`` event, then one ``trial`` event
+    per trial (``label`` 1/0, or None for a dropped unconfirmed grasp). Returns the worker's totals.
+    """
+    os.environ.setdefault("LP_NUM_THREADS", "1")  # lavapipe threads only fight the other workers
+    cfg = CollectConfig.from_dict(config)
+    t0 = time.perf_counter()
+    stats = WorkerStats()
+    collector = Collector(cfg, shard_name(worker))
+    attrs = {"collector": {**cfg.settings(), "worker": worker, "ids": [ids.start, ids.stop]},
+             "object_set": cfg.objects, "camera": collector.camera_attrs()}
+    with ShardSink(out_dir, worker, ids, image_size=cfg.image_size, block=cfg.block, attrs=attrs) as sink:
+        if progress is not None:
+            progress({"event": "start", "done": sink.done, "positives": sink.positives,
+                      "negatives": sink.negatives, "recovered": sink.recovered})
+        if sink.done < len(ids):
+            collector.warm_up()
+        started = time.perf_counter()
+        fill(collector, sink, stats, progress)
+        collect_s = time.perf_counter() - started
+    return {"worker": worker, "shard": str(sink.path), "logs": [str(p) for p in sink.parts()],
+            "episodes": sink.done, "positives": sink.positives, "negatives": sink.negatives,
+            "committed_before": sink.committed, "recovered": sink.recovered,
+            "collected": sink.done - sink.committed - sink.recovered, "truncated_logs": sink.truncated_parts,
+            "trials": stats.trials, "dropped_unconfirmed": stats.dropped_unconfirmed,
+            "reasons": dict(stats.reasons), "startup_s": started - t0, "collect_s": collect_s,
+            **collector.sim_totals(), "record_s": stats.record_s}
