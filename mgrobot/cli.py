@@ -1,18 +1,38 @@
-"""The verbs mgrobot owns: collect, evaluate, view, replay."""
+"""The verbs mgrobot owns: collect, evaluate, view, replay — argument parsing and printing only.
+
+The work is done by :mod:`mgrobot.collect`, :mod:`mgrobot.evaluation` and :mod:`mgrobot.replay`,
+imported by each handler, so defining the verbs starts no simulator.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from mgdata.cliargs import at_least, one_line_errors
+from mgdata.errors import DataError
 
 from mgrobot.errors import FieldError
+from mgrobot.evaluation.policies import NETWORK_POLICIES, POLICIES
+from mgrobot.evaluation.report import PLOT_NAME, RESULTS_NAME
+from mgrobot.evaluation.scenarios import SCENARIOS, UNSEEN_TEXTURES
 from mgrobot.sim.constants import COLLECTORS, PROFILES, SET_NAMES
+
+__all__ = ["register", "register_evaluate"]
 
 #: Flags that shape the dataset; with --resume they default to what the folder was collected with.
 _CONFIG_FLAGS = ("objects", "samples", "workers", "collector", "seed", "confirm", "image_size", "profile",
                  "continuous_angle", "block", "pile")
+#: ScenarioConfig fields that ``metagrasp evaluate`` sets from a flag of the same name.
+_SCENARIO_FLAGS = ("grasps", "rounds", "textures", "image_size", "profile", "seed")
+
+
+def _as_flag(error: FieldError, flags: tuple[str, ...]) -> DataError:
+    """The error in the user's words: field ``image_size`` → flag ``--image-size``."""
+    if error.field not in flags:
+        return error
+    return DataError(f"--{error.field.replace('_', '-')}: {error.problem}")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -24,8 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "run the same command with --resume to finish it.")
     p.add_argument("--out", required=True, metavar="DIR", help="folder of the collection (new, or with --resume)")
     p.add_argument("--objects", metavar="SET|DIR",
-                   help=f"object set ({', '.join(SET_NAMES)}) or a folder of .obj/.stl/.glb meshes "
-                        "(default train)")
+                   help=f"object set ({', '.join(SET_NAMES)}) or a folder of .obj/.stl/.glb meshes (default train)")
     p.add_argument("--samples", type=at_least(1), metavar="N", help="episodes to collect (default 6370, the paper's)")
     p.add_argument("--workers", type=at_least(1), metavar="N", help="worker processes (default 1)")
     p.add_argument("--collector", choices=COLLECTORS,
@@ -49,8 +68,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_collect)
     one_line_errors(p)
 
-    from mgrobot.evaluation.evaluate import register_evaluate
-
     register_evaluate(sub)
 
     p = sub.add_parser("view", help="show episodes in the Rerun viewer (or save an .rrd)",
@@ -66,7 +83,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Rebuild each recorded trial in 3D — table, camera, the object's mesh following "
                                    "its recorded pose, the gripper following its trajectory and opening — beside its "
                                    "images and, for network policies, the 16 affordance maps. RUN is an MCAP file "
-                                   "(`metagrasp evaluate --record FILE.mcap`, or a collection log) or a folder of them.")
+                                   "(`metagrasp evaluate --record FILE.mcap`, or a collection log) "
+                                   "or a folder of them.")
     p.add_argument("run", metavar="RUN", help="MCAP file or folder with *.mcap")
     p.add_argument("--save", metavar="OUT.rrd", help="write a recording file instead of opening the viewer")
     p.add_argument("--trials", type=at_least(1), default=20, metavar="N", help="replay the first N trials (default 20)")
@@ -77,29 +95,125 @@ def register(sub: argparse._SubParsersAction) -> None:
     one_line_errors(p)
 
 
-
-
+def register_evaluate(sub: argparse._SubParsersAction) -> None:
+    """Define ``metagrasp evaluate`` on the CLI's subparsers."""
+    p = sub.add_parser(
+        "evaluate", help="evaluate grasp policies in simulation (success rates with 95 %% intervals)",
+        description="Run grasp policies through the paper's evaluation scenarios and print a table shaped like its "
+                    "Table I (rows object sets, columns policies, cells 'rate [95 % Wilson interval]'). With --out, "
+                    f"write DIR/{RESULTS_NAME} (summaries, per-object rows, every attempt) and DIR/{PLOT_NAME}. "
+                    "The same --seed gives the same scenes for every policy.")
+    p.add_argument("--policy", nargs="+", required=True, choices=POLICIES, metavar="POLICY",
+                   help=f"one or more of {', '.join(POLICIES)}")
+    p.add_argument("--checkpoint", action="append", default=[], metavar="[POLICY=]PATH",
+                   help="checkpoint for network/mag; a plain PATH serves every network policy listed, "
+                        "POLICY=PATH only that one (repeat the flag)")
+    p.add_argument("--scenario", nargs="+", default=["singular"], choices=SCENARIOS, metavar="SCENARIO",
+                   help=f"one or more of {', '.join(SCENARIOS)} (default singular)")
+    p.add_argument("--objects", nargs="+", default=["household"], metavar="SET|DIR",
+                   help=f"embedded object sets ({', '.join(SET_NAMES)}) or folders of .obj/.stl/.glb meshes "
+                        "(default household)")
+    p.add_argument("--grasps", type=at_least(1), default=20, metavar="N",
+                   help="singular/texture: attempts per object (default 20, the paper's)")
+    p.add_argument("--rounds", type=at_least(1), default=10, metavar="N",
+                   help="isolated/clutter: rounds (default 10, the paper's)")
+    p.add_argument("--textures", nargs="+", default=list(UNSEEN_TEXTURES), metavar="TEXTURE",
+                   help=f"texture scenario: workspace textures (default {' '.join(UNSEEN_TEXTURES)})")
+    p.add_argument("--image-size", type=at_least(32), metavar="PX",
+                   help="square image side (default: the network checkpoint's input size, else 224)")
+    p.add_argument("--profile", choices=PROFILES, default="default",
+                   help="physics and motion profile (default: default)")
+    p.add_argument("--seed", type=at_least(0), default=0, metavar="S", help="seed of scenes and policies (default 0)")
+    p.add_argument("--out", metavar="DIR", help=f"write {RESULTS_NAME} and the plot here")
+    p.add_argument("--record", metavar="FILE.mcap",
+                   help="also log every attempt as an episode (collector 'eval') to this MCAP file, and the "
+                        "network policies' 16 affordance maps of the first --record-maps attempts to FILE.maps.npz; "
+                        "play them back with `metagrasp replay FILE.mcap`")
+    p.add_argument("--record-maps", type=at_least(0), default=8, metavar="N",
+                   help="attempts per network policy whose maps are kept (default 8; float16, ~5 MB each at 224²)")
+    p.set_defaults(func=_evaluate)
+    one_line_errors(p)
 
 
 def _collect(args) -> int:
-    from mgdata.errors import DataError
-
     from mgrobot.collect import CollectConfig, collect, stored_config
 
     given = {name: getattr(args, name) for name in _CONFIG_FLAGS if getattr(args, name) is not None}
     base = stored_config(args.out) if args.resume else None
     try:
         config = CollectConfig(**{**(base.to_dict() if base else {}), **given, "out": args.out})
-    except FieldError as e:  # name the flag the user typed: field image_size → --image-size
-        if e.field not in _CONFIG_FLAGS:
-            raise
-        raise DataError(f"--{e.field.replace('_', '-')}: {e.problem}") from None
+    except FieldError as e:
+        raise _as_flag(e, _CONFIG_FLAGS) from None
     try:
         summary = collect(config, resume=args.resume)
     except KeyboardInterrupt:
         print(f"metagrasp collect: stopped; run it again with --resume to finish {args.out}", file=sys.stderr)
         raise
     print(summary.report())
+    return 0
+
+
+def _checkpoints(policies: list[str], given: list[str]) -> dict[str, str]:
+    """Map each network policy to its checkpoint path from ``--checkpoint [POLICY=]PATH`` flags."""
+    wanted = [p for p in dict.fromkeys(policies) if p in NETWORK_POLICIES]
+    plain, named = [], {}
+    for item in given:
+        name, sep, path = item.partition("=")
+        if sep and name in NETWORK_POLICIES:
+            named[name] = path
+        else:
+            plain.append(item)
+    if len(plain) > 1:
+        raise DataError(f"--checkpoint: {len(plain)} plain paths given; name them as POLICY=PATH")
+    stray = [n for n in named if n not in wanted] + (["(plain)"] if plain and not wanted else [])
+    if stray:
+        raise DataError(f"--checkpoint given for {', '.join(stray)} but no such --policy is listed")
+    out = {}
+    for name in wanted:
+        path = named.get(name) or (plain[0] if plain else None)
+        if not path:
+            raise DataError(f"--policy {name} needs a checkpoint: pass --checkpoint PATH")
+        if not Path(path).is_file():
+            raise DataError(f"--checkpoint {path}: no such file")
+        out[name] = path
+    return out
+
+
+def _evaluate(args) -> int:
+    from mgrobot.evaluation import ScenarioConfig, TrialRecorder, evaluate_all, format_table, write_results
+    from mgrobot.evaluation.policies import load_model
+    from mgrobot.sim.objects import resolve_objects
+
+    paths = _checkpoints(args.policy, args.checkpoint)
+    models = {name: load_model(path) for name, path in paths.items()}
+    sets = [resolve_objects(spec, skip_bad=True) for spec in dict.fromkeys(args.objects)]
+    if args.record and not Path(args.record).resolve().parent.is_dir():
+        raise DataError(f"--record {args.record}: its folder does not exist")
+    trained_at = {name: m.config.input_size for name, m in models.items() if hasattr(m, "config")}
+    image_size = args.image_size or next(iter(trained_at.values()), 224)
+    for name, size in trained_at.items():
+        if size != image_size:
+            print(f"metagrasp evaluate: note: {name} was trained on {size}² images, evaluated on {image_size}²",
+                  file=sys.stderr)
+    try:
+        config = ScenarioConfig(grasps=args.grasps, rounds=args.rounds, textures=tuple(args.textures),
+                                image_size=image_size, profile=args.profile, seed=args.seed)
+    except FieldError as e:
+        raise _as_flag(e, _SCENARIO_FLAGS) from None
+    recorder = TrialRecorder(args.record, args.record_maps) if args.record else None
+    try:
+        results = evaluate_all(args.policy, args.scenario, sets, config, models=models, checkpoints=paths,
+                               recorder=recorder)
+    finally:
+        if recorder is not None:
+            recorder.close()
+    print(format_table(results))
+    if args.out:
+        json_path, plot_path = write_results(results, args.out, {k: v for k, v in vars(args).items() if k != "func"})
+        print(f"wrote {json_path} and {plot_path}")
+    for r in results:
+        print(f"{r.policy} {r.scenario} {r.set}: {r.attempts_per_s:.1f} attempts/s "
+              f"({r.run_s:.1f} s, set-up {r.setup_s:.1f} s)", file=sys.stderr)
     return 0
 
 
@@ -122,7 +236,7 @@ def _replay(args) -> int:
     from mgdata.errors import DataError
     from mgdata.formats import iter_episodes
 
-    from mgrobot.evaluation.evaluate import maps_path
+    from mgrobot.replay.maps import maps_path
     from mgrobot.replay.rerun_log import replay
 
     run = Path(args.run)

@@ -23,13 +23,15 @@ torch = pytest.importorskip("torch")
 import metagrasp.cli as metagrasp_cli  # noqa: E402
 from mgdata.mcap import McapReader, McapWriter  # noqa: E402
 from mgmodel.nets import build_model  # noqa: E402
-from mgrobot.evaluation.evaluate import (EvalResult, Rate, _wilson_closed_form, evaluate, format_table,  # noqa: E402
-                              register_evaluate, wilson_interval, write_results)
+from mgrobot.cli import register_evaluate  # noqa: E402
+from mgrobot.evaluation.evaluate import evaluate  # noqa: E402
+from mgrobot.evaluation.report import format_table, write_results  # noqa: E402
+from mgrobot.evaluation.stats import EvalResult, Rate, wilson_closed_form, wilson_interval  # noqa: E402
 from mgrobot.sim.layouts import place_apart  # noqa: E402
 from mgrobot.sim.objects import make_box, object_set  # noqa: E402
 from mgrobot.evaluation.policies import (AntipodalPolicy, GraspPlan, NetworkPolicy, Policy, PolicyObservation,  # noqa: E402
                               RandomPolicy, make_policy)
-from mgrobot.evaluation.scenarios import (Attempt, Round, ScenarioConfig, _Workspace,  # noqa: E402
+from mgrobot.evaluation.scenarios import (Attempt, Round, ScenarioConfig, Workspace,  # noqa: E402
                                counted_failures)
 
 KIT = Path(__file__).resolve().parents[2] / "shared" / "objects" / "kit"
@@ -55,7 +57,7 @@ def small_net():
     (81, 263, 0.2553, 0.3662), (15, 148, 0.0624, 0.1605), (0, 20, 0.0, 0.1611), (1, 29, 0.0061, 0.1718)])
 def test_wilson_interval_matches_published_values(k, n, low, high):
     assert wilson_interval(k, n) == pytest.approx((low, high), abs=5e-5)
-    assert _wilson_closed_form(k, n, 0.95) == pytest.approx((low, high), abs=5e-5)
+    assert wilson_closed_form(k, n, 0.95) == pytest.approx((low, high), abs=5e-5)
 
 
 def test_wilson_edge_cases_and_cells():
@@ -107,7 +109,7 @@ def test_texture_columns_and_declutter():
 @pytest.fixture(scope="module")
 def two_object_view(blocks):
     """A scene with a 9 × 2.5 cm beam (long side along x) and a cube, and its observation."""
-    ws = _Workspace(FAST, "grey")
+    ws = Workspace(FAST, "grey")
     beam = ws.scene.add_object(make_box((0.09, 0.025, 0.03), "beam"))
     cube = ws.scene.add_object(blocks[1])
     rng = np.random.default_rng(0)
@@ -249,7 +251,7 @@ def test_round_budgets_count_all_failures_or_failures_in_a_row():
 
 
 def test_isolated_objects_are_placed_apart(blocks):
-    ws = _Workspace(FAST, "grey")
+    ws = Workspace(FAST, "grey")
     place_apart(ws.scene, blocks[:6], np.random.default_rng(5))
     obs = PolicyObservation.from_scene(ws.scene)
     assert len(obs.masks) == 6 and all(m.sum() > 5 for m in obs.masks.values())
@@ -321,7 +323,7 @@ def _main(argv, monkeypatch):
 
 
 def test_registering_the_verb_does_not_start_the_simulator():
-    code = ("import argparse, sys; from mgrobot.evaluation.evaluate import register_evaluate; "
+    code = ("import argparse, sys; from mgrobot.cli import register_evaluate; "
             "register_evaluate(argparse.ArgumentParser().add_subparsers()); "
             "print(sorted(m for m in ('sapien', 'torch', 'trimesh') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout

@@ -29,8 +29,11 @@ from mgdata.errors import DataError
 from mgdata.records import N_ANGLES, Camera, angle_of_index
 
 from mgrobot.sim.antipodal import antipodal_check
+from mgrobot.sim.constants import MAX_OPENING
 
-POLICIES = ("random", "antipodal", "network", "mag")
+__all__ = ["NETWORK_POLICIES", "POLICIES", "AntipodalConfig", "AntipodalPolicy", "GraspPlan", "NetworkPolicy", "Policy",
+           "PolicyFactory", "PolicyObservation", "RandomPolicy", "load_model", "make_policy"]
+
 NETWORK_POLICIES = {"network": ("metagrasp",), "mag": ("mag", "mag-bg")}  # policy → checkpoint archs it accepts
 
 
@@ -54,7 +57,7 @@ class PolicyObservation:
     def from_scene(cls, scene) -> "PolicyObservation":
         """The current view of a :class:`mgrobot.sim.scene.GraspScene`, objects parked out of view excluded."""
         obs = scene.observe()
-        masks = {o.model.id: obs.mask(o) for o in scene.objects if not o.body.kinematic}
+        masks = {o.model.id: obs.mask(o) for o in scene.in_play()}
         union = np.zeros(obs.seg.shape, bool)
         for m in masks.values():
             union |= m
@@ -109,6 +112,12 @@ class Policy:
     def feedback(self, obs: PolicyObservation, plan: GraspPlan, success: bool) -> None:
         """How ``plan``, made on ``obs``, went. Stateless policies ignore it."""
 
+    def random_grasp(self, us: np.ndarray, vs: np.ndarray, score: float = 0.0, extras: dict | None = None) -> GraspPlan:
+        """One of the pixels (us, vs) at one of the 16 angles, uniformly at random (the collector's rule)."""
+        k = int(self.rng.integers(len(us)))
+        index = int(self.rng.integers(N_ANGLES))
+        return GraspPlan(int(us[k]), int(vs[k]), angle_of_index(index), score, extras or {})
+
 
 class RandomPolicy(Policy):
     """A uniformly random object pixel and one of the 16 angles: the floor any policy must beat."""
@@ -119,9 +128,7 @@ class RandomPolicy(Policy):
         vs, us = np.nonzero(obs.mask)
         if not len(us):
             return None
-        k = int(self.rng.integers(len(us)))
-        index = int(self.rng.integers(N_ANGLES))
-        return GraspPlan(int(us[k]), int(vs[k]), angle_of_index(index), 0.0)
+        return self.random_grasp(us, vs)
 
 
 @dataclass(frozen=True)
@@ -131,7 +138,7 @@ class AntipodalConfig:
     candidates: int = 48  # pixels sampled on the mask; each is tried at 8 orientations
     refine: int = 8  # best candidates re-checked on the two pad edges
     tol_deg: float = 15.0
-    max_opening: float = 0.085
+    max_opening: float = MAX_OPENING
     finger_thickness: float = 0.008
     pad_width: float = 0.02
     centre_weight: float = 0.5  # prefer grasps near the object's visible centroid (less torque on lift)
@@ -198,9 +205,7 @@ class AntipodalPolicy(Policy):
 
     def _fallback(self, us, vs) -> GraspPlan:
         """Nothing fits the opening anywhere: try a random pixel rather than give up."""
-        k = int(self.rng.integers(len(us)))
-        return GraspPlan(int(us[k]), int(vs[k]), angle_of_index(int(self.rng.integers(N_ANGLES))), -1.0,
-                         {"fallback": True})
+        return self.random_grasp(us, vs, -1.0, {"fallback": True})
 
 
 class _MaskView:
@@ -349,14 +354,22 @@ def load_model(path: str | Path):
     return model
 
 
+PolicyFactory = Callable[[int | list[int], object], Policy]  # (seed, trained model or None) → policy
+
+#: Every policy by name: the CLI's choices and what :func:`make_policy` builds.
+POLICIES: dict[str, PolicyFactory] = {
+    "random": lambda seed, model: RandomPolicy(seed),
+    "antipodal": lambda seed, model: AntipodalPolicy(seed),
+    **{name: (lambda seed, model, name=name: NetworkPolicy(model, name, seed)) for name in NETWORK_POLICIES},
+}
+
+
 def make_policy(name: str, seed: int | list[int] = 0, checkpoint: str | Path | None = None, model=None) -> Policy:
     """A policy by name; ``network``/``mag`` need a ``checkpoint`` path or an already built ``model``."""
-    if name == "random":
-        return RandomPolicy(seed)
-    if name == "antipodal":
-        return AntipodalPolicy(seed)
-    if name in NETWORK_POLICIES:
-        if model is None and checkpoint is None:
+    if name not in POLICIES:
+        raise DataError(f"unknown policy {name!r}; choose one of {', '.join(POLICIES)}")
+    if name in NETWORK_POLICIES and model is None:
+        if checkpoint is None:
             raise DataError(f"policy {name!r} needs a checkpoint: pass --checkpoint PATH")
-        return NetworkPolicy(model if model is not None else load_model(checkpoint), name, seed)
-    raise DataError(f"unknown policy {name!r}; choose one of {', '.join(POLICIES)}")
+        model = load_model(checkpoint)
+    return POLICIES[name](seed, model)

@@ -21,8 +21,8 @@ yields an :class:`Attempt` record and, when asked for, an :class:`mgdata.records
 the policy or the texture — so every policy and texture meets the same first scene of each
 object and round.
 
-SAPIEN (and the mesh loader) are imported where a scene is built or a set is loaded, so the CLI
-can define ``metagrasp evaluate`` from this module's names without starting the simulator.
+SAPIEN is imported where a scene is built, so the CLI can define ``metagrasp evaluate`` from this
+module's names without starting the simulator.
 """
 
 from __future__ import annotations
@@ -32,26 +32,28 @@ import math
 import time
 import zlib
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Callable
-
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from mgdata.errors import DataError
-from mgdata.records import Episode, Grasp
+from mgdata.records import Episode
 
-from mgrobot.sim.layouts import MIN_VISIBLE, base_id, clear, drop_pile, instances, place_apart, remove_lost
+from mgrobot.errors import FieldError
 from mgrobot.evaluation.policies import GraspPlan, Policy, PolicyObservation
+from mgrobot.sim.constants import PROFILES, TEXTURES
+from mgrobot.sim.layouts import base_id, clear, drop_pile, instances, keep_in_view, place_apart, remove_lost
+from mgrobot.sim.trial import grasp_episode
 
 if TYPE_CHECKING:
     from mgrobot.sim.gripper import GraspOutcome
     from mgrobot.sim.objects import ObjectModel
 
+__all__ = ["SCENARIOS", "UNSEEN_TEXTURES", "Attempt", "Round", "ScenarioConfig", "ScenarioRun", "Workspace",
+           "counted_failures"]
+
 SCENARIOS = ("singular", "isolated", "clutter", "texture")
 UNSEEN_TEXTURES = ("checker", "wood", "cloth")
-PROFILES = ("default", "fast")
 
 
 @dataclass(frozen=True)
@@ -73,18 +75,16 @@ class ScenarioConfig:
         for name in ("grasps", "replace_after_failures", "rounds", "isolated_objects", "isolated_failures",
                      "clutter_objects", "clutter_failures"):
             if getattr(self, name) < 1:
-                raise DataError(f"{name}: must be ≥ 1, got {getattr(self, name)}")
+                raise FieldError(name, f"must be ≥ 1, got {getattr(self, name)}")
         if self.image_size < 32:
-            raise DataError(f"image_size: must be ≥ 32, got {self.image_size}")
+            raise FieldError("image_size", f"must be ≥ 32, got {self.image_size}")
         if self.profile not in PROFILES:
-            raise DataError(f"profile: {self.profile!r} is not one of {', '.join(PROFILES)}")
+            raise FieldError("profile", f"{self.profile!r} is not one of {', '.join(PROFILES)}")
         if self.seed < 0:
-            raise DataError(f"seed: must be ≥ 0, got {self.seed}")
-        from mgrobot.sim.scene import TEXTURES
-
+            raise FieldError("seed", f"must be ≥ 0, got {self.seed}")
         bad = [t for t in self.textures if t not in TEXTURES]
         if bad or not self.textures:
-            raise DataError(f"textures: {bad or 'none'} not among {', '.join(TEXTURES)}")
+            raise FieldError("textures", f"{bad or 'none'} not among {', '.join(TEXTURES)}")
 
 
 @dataclass
@@ -143,22 +143,7 @@ def counted_failures(outcomes: list[bool], consecutive: bool) -> int:
     return run
 
 
-def resolve_objects(spec: str) -> tuple[str, list[ObjectModel]]:
-    """(set name, models) for an embedded set name or a folder of meshes (unreadable files skipped)."""
-    from mgrobot.sim.objects import SET_NAMES, load_mesh_folder, object_set
-
-    if spec in SET_NAMES:
-        return spec, object_set(spec)
-    path = Path(spec)
-    if path.is_dir():
-        models = load_mesh_folder(path, skip_bad=True)
-        if not models:
-            raise DataError(f"{path}: no readable meshes")
-        return path.name, models
-    raise DataError(f"objects {spec!r}: not a set ({', '.join(SET_NAMES)}) nor a folder of meshes")
-
-
-class _Workspace:
+class Workspace:
     """A scene and its gripper for one texture."""
 
     def __init__(self, config: ScenarioConfig, texture: str):
@@ -169,7 +154,7 @@ class _Workspace:
         self.scene.observe()  # the first render compiles shaders: keep it out of the timed attempts
 
     def in_play(self) -> list:
-        return [o for o in self.scene.objects if not o.body.kinematic]
+        return self.scene.in_play()
 
     def clear(self):
         clear(self.scene)
@@ -230,10 +215,10 @@ class ScenarioRun:
             self.run_s += time.perf_counter() - start
         return self
 
-    def _workspace(self, texture: str) -> _Workspace:
+    def _workspace(self, texture: str) -> Workspace:
         start = time.perf_counter()
         _keep_renderer_warm()
-        ws = _Workspace(self.config, texture)
+        ws = Workspace(self.config, texture)
         self.setup_s += time.perf_counter() - start
         return ws
 
@@ -242,7 +227,7 @@ class ScenarioRun:
 
     # ------------------------------------------------------------------ singular
 
-    def _singular(self, ws: _Workspace):
+    def _singular(self, ws: Workspace):
         c = self.config
         for i, model in enumerate(self.models):
             rng = np.random.default_rng(self._seed(i))
@@ -263,18 +248,15 @@ class ScenarioRun:
                     failures = 0
             scene.remove_object(obj)
 
-    def _view_alone(self, ws: _Workspace, obj, rng: np.random.Generator) -> PolicyObservation:
+    def _view_alone(self, ws: Workspace, obj, rng: np.random.Generator) -> PolicyObservation:
         """The observation with ``obj`` in view, re-placing it if it has left the workspace."""
-        for _ in range(4):
-            if ws.scene.on_table(obj) and ws.scene.observe().mask(obj).sum() >= MIN_VISIBLE:
-                return PolicyObservation.from_scene(ws.scene)
-            self.replaced_lost += 1
-            ws.scene.place_object(obj, rng)
-        raise DataError(f"{obj.model.id}: not in view after 4 placements (larger than the workspace?)")
+        _, replaced = keep_in_view(ws.scene, obj, rng)
+        self.replaced_lost += replaced
+        return PolicyObservation.from_scene(ws.scene)
 
     # ------------------------------------------------------------------ multi-object rounds
 
-    def _round(self, ws: _Workspace, r: int):
+    def _round(self, ws: Workspace, r: int):
         c = self.config
         rng = np.random.default_rng(self._seed(zlib.crc32(self.scenario.encode()), r))
         self.policy.reset(self._seed(zlib.crc32(self.scenario.encode()), r, 1))
@@ -320,7 +302,7 @@ class ScenarioRun:
         plan = self.policy.plan(obs)
         return plan, time.perf_counter() - start
 
-    def _execute(self, ws: _Workspace, obs: PolicyObservation, plan: GraspPlan, plan_s: float, index: int,
+    def _execute(self, ws: Workspace, obs: PolicyObservation, plan: GraspPlan, plan_s: float, index: int,
                  target: str | None = None) -> GraspOutcome:
         """Execute ``plan``, record the attempt (and its episode), return what the gripper felt."""
         h, w = obs.mask.shape
@@ -330,8 +312,7 @@ class ScenarioRun:
         nearest = _nearest_object(obs, plan.u, plan.v)
         in_play = ws.in_play()
         track = next((o for o in in_play if o.model.id == nearest), None)
-        # the object the grasp aims at goes first: its pose is tracked over the trial for replay
-        before = [o.record() for o in sorted(in_play, key=lambda o: o is not track)]
+        before = ws.scene.records(first=track)  # the aimed-at object first: its pose is tracked for replay
         start = time.perf_counter()
         outcome = ws.gripper.execute_grasp(plan.u, plan.v, plan.angle, track=track)
         grasp_s = time.perf_counter() - start
@@ -347,21 +328,16 @@ class ScenarioRun:
             self.on_attempt(attempt)
         return outcome
 
-    def _episode(self, ws: _Workspace, obs: PolicyObservation, plan: GraspPlan, outcome: GraspOutcome,
+    def _episode(self, ws: Workspace, obs: PolicyObservation, plan: GraspPlan, outcome: GraspOutcome,
                  objects: list) -> Episode:
         after = ws.scene.observe()
-        in_play = [o for o in ws.scene.objects if not o.body.kinematic]
-        post_mask = np.isin(after.seg, [o.seg_id for o in in_play])
+        post_mask = np.isin(after.seg, [o.seg_id for o in ws.in_play()])
         self._episode_id += 1
-        return Episode(
-            episode_id=self._episode_id - 1, shard=f"eval-{self.policy.name}-{self.scenario}-{self.set_name}",
-            seed=self.config.seed, collector="eval", stamp_ns=time.time_ns(), objects=objects,
-            camera=obs.camera,
-            grasp=Grasp(plan.u, plan.v, plan.angle_index, plan.angle, outcome.world_point, outcome.approach_height,
-                        outcome.width, outcome.success, outcome.reason),
-            pre_rgb=obs.rgb, pre_mask=obs.mask, post_rgb=after.rgb, post_mask=post_mask, depth=obs.depth,
-            trajectory=outcome.trajectory, workspace_size=ws.scene.config.workspace, texture_id=ws.texture,
-            lighting_id=ws.scene.config.lighting_id)
+        return grasp_episode(ws.scene, outcome, plan.u, plan.v, plan.angle_index, plan.angle, objects=objects,
+                             pre_rgb=obs.rgb, pre_mask=obs.mask, post_rgb=after.rgb, post_mask=post_mask,
+                             episode_id=self._episode_id - 1,
+                             shard=f"eval-{self.policy.name}-{self.scenario}-{self.set_name}",
+                             seed=self.config.seed, collector="eval", depth=obs.depth)
 
 
 def _nearest_object(obs: PolicyObservation, u: int, v: int) -> str:
