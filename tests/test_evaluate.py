@@ -4,26 +4,20 @@ Real SAPIEN on lavapipe at 96² with the fast motion profile, real (untrained) n
 stays well under a minute on two cores, most of it the one-off shader compile.
 """
 
-import argparse
 import json
 import math
 import shutil
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
-pytestmark = pytest.mark.sim
-
-sapien = pytest.importorskip("sapien")
-torch = pytest.importorskip("torch")
-
-import metagrasp.cli as metagrasp_cli  # noqa: E402
+import metagrasp.cli as metagrasp_cli
+from mgdata.errors import DataError
 from mgdata.mcap import McapReader, McapWriter  # noqa: E402
 from mgmodel.nets import build_model  # noqa: E402
-from mgrobot.cli import register_evaluate  # noqa: E402
 from mgrobot.evaluation.evaluate import evaluate  # noqa: E402
 from mgrobot.evaluation.report import format_table, write_results  # noqa: E402
 from mgrobot.evaluation.stats import EvalResult, Rate, wilson_closed_form, wilson_interval  # noqa: E402
@@ -34,7 +28,8 @@ from mgrobot.evaluation.policies import (AntipodalPolicy, GraspPlan, NetworkPoli
 from mgrobot.evaluation.scenarios import (Attempt, Round, ScenarioConfig, Workspace,  # noqa: E402
                                counted_failures)
 
-KIT = Path(__file__).resolve().parents[2] / "shared" / "objects" / "kit"
+from helpers import KIT
+
 SIZE = 96
 FAST = ScenarioConfig(grasps=2, rounds=1, image_size=SIZE, profile="fast", seed=3)
 
@@ -63,7 +58,7 @@ def test_wilson_interval_matches_published_values(k, n, low, high):
 def test_wilson_edge_cases_and_cells():
     assert all(math.isnan(x) for x in wilson_interval(0, 0))
     assert wilson_interval(20, 20)[1] == pytest.approx(1.0)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="successes 3 not within 0..attempts"):
         wilson_interval(3, 2)
     assert Rate(93, 100).cell() == "93.0 % [86.3, 96.6]"
     assert Rate(0, 0).cell() == "–"
@@ -123,6 +118,7 @@ def _policies(small_net):
             NetworkPolicy(build_model("mag", "small"), "mag", 1)]
 
 
+@pytest.mark.sim
 def test_every_policy_plans_a_valid_grasp(two_object_view, small_net):
     _, obs = two_object_view
     assert set(obs.masks) == {"beam", "blocks-01-cube4"} and obs.mask.sum() > 50
@@ -138,6 +134,7 @@ def test_every_policy_plans_a_valid_grasp(two_object_view, small_net):
             assert len(plan.extras["world_point"]) == 3
 
 
+@pytest.mark.sim
 def test_policies_are_seeded(two_object_view):
     _, obs = two_object_view
     for cls in (RandomPolicy, AntipodalPolicy):
@@ -151,6 +148,7 @@ def test_policies_are_seeded(two_object_view):
     assert len(randoms) > 4
 
 
+@pytest.mark.sim
 def test_antipodal_closes_across_the_narrow_side(two_object_view):
     _, obs = two_object_view
     only_beam = PolicyObservation(obs.rgb, obs.depth, {"beam": obs.masks["beam"]}, obs.masks["beam"], obs.camera,
@@ -162,6 +160,7 @@ def test_antipodal_closes_across_the_narrow_side(two_object_view):
         assert plan.extras["width_m"] < 0.085
 
 
+@pytest.mark.sim
 def test_network_policy_does_not_retry_a_failure_in_an_unchanged_scene(two_object_view, small_net):
     _, obs = two_object_view
     policy = NetworkPolicy(small_net, "network", 1)
@@ -188,9 +187,9 @@ def test_network_policy_does_not_retry_a_failure_in_an_unchanged_scene(two_objec
 
 
 def test_network_policies_refuse_the_wrong_architecture(small_net):
-    with pytest.raises(Exception, match="arch"):
+    with pytest.raises(DataError, match="needs a checkpoint of arch mag"):
         NetworkPolicy(small_net, "mag")
-    with pytest.raises(Exception, match="checkpoint"):
+    with pytest.raises(DataError, match="needs a checkpoint: pass --checkpoint"):
         make_policy("network")
 
 
@@ -213,6 +212,7 @@ class _TableGrasper(Policy):
         return GraspPlan(int(us[far]), int(vs[far]), 0.0, 0.0)
 
 
+@pytest.mark.sim
 def test_singular_counts_and_failure_guard(blocks):
     models, episodes = blocks[:2], []
     cfg = ScenarioConfig(grasps=3, image_size=SIZE, profile="fast")
@@ -233,6 +233,7 @@ def test_singular_counts_and_failure_guard(blocks):
     assert moved == [False, True, False], "a failure leaves the object; the 2nd failure in a row re-places it"
 
 
+@pytest.mark.sim
 def test_texture_runs_singular_on_each_texture_from_the_same_poses(blocks):
     cfg = ScenarioConfig(grasps=2, textures=("checker", "wood"), image_size=SIZE, profile="fast")
     r = evaluate(RandomPolicy(0), "texture", blocks[:1], config=cfg)
@@ -250,6 +251,7 @@ def test_round_budgets_count_all_failures_or_failures_in_a_row():
     assert counted_failures([], consecutive=True) == 0
 
 
+@pytest.mark.sim
 def test_isolated_objects_are_placed_apart(blocks):
     ws = Workspace(FAST, "grey")
     place_apart(ws.scene, blocks[:6], np.random.default_rng(5))
@@ -263,6 +265,7 @@ def test_isolated_objects_are_placed_apart(blocks):
 
 
 @pytest.mark.parametrize("scenario", ["isolated", "clutter"])
+@pytest.mark.sim
 def test_multi_object_rounds_remove_what_was_lifted(blocks, scenario):
     episodes = []
     cfg = ScenarioConfig(rounds=1, isolated_objects=4, clutter_objects=5, image_size=SIZE, profile="fast", seed=1)
@@ -289,6 +292,7 @@ def test_multi_object_rounds_remove_what_was_lifted(blocks, scenario):
 # ---------------------------------------------------------------- end to end
 
 
+@pytest.mark.sim
 def test_untrained_network_end_to_end_with_results_and_mcap(tmp_path, blocks, small_net):
     episodes = []
     cfg = ScenarioConfig(grasps=1, image_size=SIZE, profile="fast")
@@ -309,13 +313,8 @@ def test_untrained_network_end_to_end_with_results_and_mcap(tmp_path, blocks, sm
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
 
 
-def _main(argv, monkeypatch):
-    def build():
-        parser = argparse.ArgumentParser(prog="metagrasp")
-        register_evaluate(parser.add_subparsers(dest="verb"))
-        return parser
-
-    monkeypatch.setattr(metagrasp_cli, "build_parser", build)
+def _main(argv):
+    """The real ``metagrasp`` entry point, in this process; argparse's exits become exit codes."""
     try:
         return metagrasp_cli.main(argv)
     except SystemExit as e:
@@ -326,14 +325,14 @@ def test_registering_the_verb_does_not_start_the_simulator():
     code = ("import argparse, sys; from mgrobot.cli import register_evaluate; "
             "register_evaluate(argparse.ArgumentParser().add_subparsers()); "
             "print(sorted(m for m in ('sapien', 'torch', 'trimesh') if m in sys.modules))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120).stdout
     assert out.strip() == "[]"
 
 
-def test_help_works(monkeypatch, capsys):
-    assert _main(["--help"], monkeypatch) == 0
+def test_help_works(capsys):
+    assert _main(["--help"]) == 0
     assert "evaluate" in capsys.readouterr().out
-    assert _main(["evaluate", "--help"], monkeypatch) == 0
+    assert _main(["evaluate", "--help"]) == 0
     assert "--policy" in capsys.readouterr().out
 
 
@@ -346,13 +345,14 @@ def test_help_works(monkeypatch, capsys):
     (["--policy", "random", "--objects", "/nonexistent"], "not a set"),
     (["--policy", "random", "--scenario", "texture", "--textures", "marble"], "--textures: ['marble'] not among"),
 ])
-def test_bad_flags_are_one_line_errors(argv, needle, monkeypatch, capsys):
-    code = _main(["evaluate", *argv], monkeypatch)
+def test_bad_flags_are_one_line_errors(argv, needle, capsys):
+    code = _main(["evaluate", *argv])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and needle in err[0], err
 
 
-def test_cli_prints_the_table_and_writes_results(tmp_path, monkeypatch, capsys, small_net):
+@pytest.mark.sim
+def test_cli_prints_the_table_and_writes_results(tmp_path, capsys, small_net):
     from mgmodel.checkpoint import make_checkpoint, save_checkpoint
 
     checkpoint = save_checkpoint(tmp_path / "untrained.pt", make_checkpoint(
@@ -370,7 +370,7 @@ def test_cli_prints_the_table_and_writes_results(tmp_path, monkeypatch, capsys, 
         trimesh.creation.cylinder(radius=0.025, height=0.07).export(meshes / "can.obj")
     code = _main(["evaluate", "--policy", "random", "antipodal", "network", "--checkpoint", str(checkpoint),
                   "--objects", "blocks", str(meshes), "--grasps", "1", "--image-size", str(SIZE), "--profile", "fast",
-                  "--out", str(tmp_path / "o"), "--record", str(tmp_path / "eval.mcap")], monkeypatch)
+                  "--out", str(tmp_path / "o"), "--record", str(tmp_path / "eval.mcap")])
     out = capsys.readouterr().out
     assert code == 0, out
     header = [c.strip() for c in out.splitlines()[1].split("|")]
