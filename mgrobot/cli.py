@@ -220,7 +220,7 @@ def _evaluate(args) -> int:
 def _view(args) -> int:
     from mgdata.formats import iter_episodes
 
-    from mgrobot.replay.rerun_log import view
+    from mgrobot.replay.view import view
 
     n = view(iter_episodes(args.paths), save=args.save, limit=args.limit)
     print(f"logged {n} episodes" + (f" to {args.save}" if args.save else " to the Rerun viewer"))
@@ -228,27 +228,9 @@ def _view(args) -> int:
 
 
 def _replay(args) -> int:
-    import itertools
-    from pathlib import Path
+    from mgrobot.replay.trials import load_trials, replay
 
-    import numpy as np
-
-    from mgdata.errors import DataError
-    from mgdata.formats import iter_episodes
-
-    from mgrobot.replay.maps import maps_path
-    from mgrobot.replay.rerun_log import replay
-
-    run = Path(args.run)
-    files = sorted(run.glob("*.mcap")) if run.is_dir() else [run]
-    if not files:
-        raise DataError(f"{run}: no .mcap files to replay")
-    episodes = list(itertools.islice(iter_episodes([str(f) for f in files]), args.trials))
-    maps = {}
-    for f in files:
-        if maps_path(f).is_file():
-            with np.load(maps_path(f)) as z:
-                maps.update({k: z[k].astype(np.float32) for k in z.files})
+    episodes, maps = load_trials(args.run, args.trials)
     if args.frames:
         from mgrobot.replay.frames import write_frames
 

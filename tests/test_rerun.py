@@ -5,7 +5,9 @@ import pytest
 from rerun.chunk import RrdReader
 
 from mgdata.synthetic import synthetic_episode
-from mgrobot.replay.rerun_log import replay, trial_key, view
+from mgrobot.replay.maps import trial_key
+from mgrobot.replay.trials import replay
+from mgrobot.replay.view import view
 
 
 def entity_rows(path):
@@ -65,7 +67,7 @@ def test_replay_of_a_real_trial(tmp_path):
     assert not any(k.startswith(f"/eval-test/trial_{eps[1].episode_id}/affordance") for k in rows)
 
     from mgrobot.replay.frames import TILE, TrialRenderer, write_frames
-    from mgrobot.replay.rerun_log import object_models
+    from mgrobot.replay.trials import object_models
 
     paths = write_frames(eps, tmp_path / "frames", maps, n_frames=7)
     assert [p.name for p in paths] == [f"eval-test_trial_{e.episode_id}.png" for e in eps]

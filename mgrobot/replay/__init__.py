@@ -1,1 +1,9 @@
-"""Looking at recordings: Rerun logging of datasets and trials, replays rendered to PNG."""
+"""Looking at recordings: Rerun logging of datasets and trials, replays rendered to PNG.
+
+:mod:`~mgrobot.replay.view` shows a dataset (no simulator), :mod:`~mgrobot.replay.trials` replays
+recorded trials in 3D, :mod:`~mgrobot.replay.frames` renders them to pictures with SAPIEN;
+:mod:`~mgrobot.replay.rerun_log` and :mod:`~mgrobot.replay.maps` are what they share. Each is
+imported by its path, so showing a dataset never loads the simulator.
+"""
+
+__all__ = ["frames", "maps", "rerun_log", "trials", "view"]

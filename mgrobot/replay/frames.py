@@ -16,8 +16,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mgdata.atomic import atomic_path
 from mgdata.errors import DataError
+from mgdata.inspect import draw_grasp, pixels_per_metre, write_png
 from mgdata.records import Episode
+
+from mgrobot.replay.maps import trial_key
+from mgrobot.sim.constants import MAX_OPENING
+
+__all__ = ["TILE", "TrialRenderer", "policy_view", "trial_picture", "write_frames"]
 
 TILE = 256  # px: side of each tile of the picture
 
@@ -65,7 +72,7 @@ class TrialRenderer:
         return builder.build_kinematic(name)
 
     def _pose_gripper(self, pose7: np.ndarray, width: float) -> None:
-        """Palm and fingers where :func:`mgrobot.replay.rerun_log.log_trial_3d` draws them, in the recorded frame."""
+        """Palm and fingers where :func:`mgrobot.replay.trials.log_trial_3d` draws them, in the recorded frame."""
         import sapien
 
         c = self.cfg
@@ -116,10 +123,8 @@ def _label(tile: np.ndarray, text: str) -> np.ndarray:
 def policy_view(ep: Episode, size: int = TILE) -> np.ndarray:
     """The pre-grasp camera image with the planned grasp drawn as the contact sheet draws it
     (closing line at the open width, to scale), enlarged to ``size``."""
-    from mgdata.inspect import draw_grasp, pixels_per_metre
-
     g = ep.grasp
-    img = draw_grasp(ep.pre_rgb, g.u, g.v, g.angle, int(g.success), half_width=0.085 / 2 * pixels_per_metre(ep))
+    img = draw_grasp(ep.pre_rgb, g.u, g.v, g.angle, int(g.success), half_width=MAX_OPENING / 2 * pixels_per_metre(ep))
     return cv2.resize(img, (size, size), interpolation=cv2.INTER_NEAREST)
 
 
@@ -154,9 +159,7 @@ def trial_picture(ep: Episode, renderer: TrialRenderer, models: dict, maps: np.n
 def write_frames(episodes: list[Episode], out_dir: str | Path, maps: dict[str, np.ndarray] | None = None,
                  n_frames: int = 7) -> list[Path]:
     """One PNG per trial in ``out_dir`` (``<shard>_trial_<id>.png``); returns the paths written."""
-    from mgdata.inspect import write_png
-
-    from mgrobot.replay.rerun_log import object_models, trial_key
+    from mgrobot.replay.trials import object_models
 
     if not episodes:
         raise DataError("no trials to render")
@@ -171,8 +174,7 @@ def write_frames(episodes: list[Episode], out_dir: str | Path, maps: dict[str, n
             renderers[key] = TrialRenderer(*key)
         picture = trial_picture(ep, renderers[key], models, (maps or {}).get(trial_key(ep)), n_frames)
         path = out / f"{ep.shard}_trial_{ep.episode_id}.png"
-        tmp = path.with_name(path.stem + ".tmp.png")
-        write_png(str(tmp), picture)
-        tmp.replace(path)
+        with atomic_path(path) as tmp:
+            write_png(str(tmp), picture)
         written.append(path)
     return written

@@ -1,0 +1,138 @@
+"""``metagrasp replay``: recorded trials rebuilt in 3D in Rerun, each beside its 2D episode view.
+
+A trial's 3D world lives on the ``trial_time`` timeline: table, camera, the objects' meshes (the
+embedded sets, checked against the recorded content hashes), the aimed-at object following its
+recorded pose, and the gripper's palm and fingers following the recorded trajectory and opening.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+import rerun as rr
+
+from mgdata.errors import DataError
+from mgdata.records import Episode
+
+from mgrobot.replay.maps import load_maps, trial_key
+from mgrobot.replay.rerun_log import close_recording, log_episode, open_recording
+
+__all__ = ["load_trials", "log_trial_3d", "object_meshes", "object_models", "replay"]
+
+
+def _quat_xyzw(pose7: np.ndarray) -> list[float]:
+    w, x, y, z = pose7[3:7]
+    return [float(x), float(y), float(z), float(w)]
+
+
+def _transform(pose7: np.ndarray) -> rr.Transform3D:
+    return rr.Transform3D(translation=pose7[:3], quaternion=rr.Quaternion(xyzw=_quat_xyzw(pose7)))
+
+
+def log_trial_3d(rec: rr.RecordingStream, ep: Episode, meshes: dict[str, tuple[np.ndarray, np.ndarray, tuple]],
+                 gripper=None, prefix: str = "world", maps: np.ndarray | None = None) -> None:
+    """The trial in 3D over ``trial_time``: table, camera, object meshes and the moving gripper.
+
+    ``meshes`` maps object id → (vertices, faces, rgba) in the object's frame; objects without a
+    mesh are drawn as their pose axes. ``maps`` (16, 3, H, W) are the policy's affordance maps.
+    """
+    from scipy.spatial.transform import Rotation
+
+    from mgrobot.sim.gripper import GripperConfig
+
+    cfg = gripper or GripperConfig()
+    half = ep.workspace_size / 2
+    rec.log(f"{prefix}", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    rec.log(f"{prefix}/table", rr.Boxes3D(centers=[[0, 0, -0.005]], half_sizes=[[half, half, 0.005]],
+                                          colors=[(128, 128, 128)]), static=True)
+    T = ep.camera.world_T_camera
+    rec.log(f"{prefix}/camera", rr.Transform3D(translation=T[:3, 3], quaternion=rr.Quaternion(
+        xyzw=Rotation.from_matrix(T[:3, :3]).as_quat())), static=True)
+    rec.log(f"{prefix}/camera/image", rr.Pinhole(image_from_camera=ep.camera.K,
+                                                 resolution=[ep.camera.width, ep.camera.height]), static=True)
+    rec.log(f"{prefix}/camera/image", rr.Image(ep.pre_rgb), static=True)
+    for k, obj in enumerate(ep.objects):
+        path = f"{prefix}/objects/{obj.id}"
+        if obj.id in meshes:
+            v, f, rgba = meshes[obj.id]
+            rec.log(f"{path}/mesh", rr.Mesh3D(vertex_positions=v, triangle_indices=f,
+                                             albedo_factor=[int(255 * c) for c in rgba]), static=True)
+        rec.log(path, _transform(obj.pose), static=True if k else False)
+    traj = ep.trajectory
+    target = f"{prefix}/objects/{ep.objects[0].id}"
+    palm = np.array(cfg.palm_size) / 2
+    finger = [cfg.finger_thickness / 2, cfg.pad_width / 2, cfg.finger_length / 2]
+    for i, t in enumerate(traj.t_ns):
+        rec.set_time("trial_time", duration=float(t) * 1e-9)
+        rec.log(f"{prefix}/gripper", _transform(traj.pose[i]))
+        w = float(traj.width[i]) / 2 + cfg.finger_thickness / 2
+        rec.log(f"{prefix}/gripper/fingers", rr.Boxes3D(
+            centers=[[w, 0, cfg.finger_length / 2], [-w, 0, cfg.finger_length / 2],
+                     [0, 0, cfg.finger_length + palm[2]]],
+            half_sizes=[finger, finger, palm], colors=[(220, 220, 230), (220, 220, 230), (80, 80, 85)]))
+        if len(traj.object_pose):
+            rec.log(target, _transform(traj.object_pose[i]))
+    if maps is not None:
+        rec.set_time("trial_time", duration=0.0)
+        for k in range(len(maps)):
+            img = (np.clip(np.moveaxis(maps[k], 0, -1)[..., [1, 0, 2]], 0, 1) * 255).astype(np.uint8)
+            rec.log(f"{prefix}/affordance/angle_{k:02d}", rr.Image(img))
+
+
+def object_models(episodes: Iterable[Episode]) -> dict:
+    """Instance id → :class:`mgrobot.sim.objects.ObjectModel` of the embedded sets the episodes name,
+    checked against their content hashes (a pile's repeated model ``<id>#k`` gets its own entry)."""
+    from mgrobot.sim.layouts import base_id
+    from mgrobot.sim.objects import object_set
+
+    wanted = {(o.set, o.id): o.mesh_hash for ep in episodes for o in ep.objects}
+    out = {}
+    for set_name in {s for s, _ in wanted}:
+        try:
+            models = {m.id: m for m in object_set(set_name)}
+        except (DataError, KeyError, ValueError):
+            continue  # a mesh folder or synthetic set: drawn as axes
+        for (s, oid), digest in wanted.items():
+            m = models.get(base_id(oid)) if s == set_name else None
+            if m is not None and m.mesh_hash == digest:
+                out[oid] = m if m.id == oid else dataclasses.replace(m, id=oid)
+    return out
+
+
+def object_meshes(episodes: Iterable[Episode]) -> dict[str, tuple[np.ndarray, np.ndarray, tuple]]:
+    """Meshes (vertices, faces, rgba) of :func:`object_models`, for the 3D replay."""
+    return {oid: (m.vertices, m.faces, m.color) for oid, m in object_models(episodes).items()}
+
+
+def load_trials(run: str | Path, limit: int) -> tuple[list[Episode], dict[str, np.ndarray]]:
+    """The first ``limit`` trials of an MCAP file or a folder of them, and the maps recorded beside them."""
+    from mgdata.formats import iter_episodes
+
+    run = Path(run)
+    files = sorted(run.glob("*.mcap")) if run.is_dir() else [run]
+    if not files:
+        raise DataError(f"{run}: no .mcap files to replay")
+    episodes = list(itertools.islice(iter_episodes([str(f) for f in files]), limit))
+    return episodes, load_maps(files)
+
+
+def replay(episodes: list[Episode], save: str | None = None, maps: dict[str, np.ndarray] | None = None) -> int:
+    """Each trial in 3D, one after another (entity prefix ``<shard>/trial_<id>``), plus its 2D images.
+
+    ``maps`` maps :func:`~mgrobot.replay.maps.trial_key` → the policy's (16, 3, H, W) affordance
+    maps for that trial.
+    """
+    if not episodes:
+        raise DataError("no trials to replay")
+    rec = open_recording("replay", save)
+    meshes = object_meshes(episodes)
+    for step, ep in enumerate(episodes):
+        log_episode(rec, ep, step)
+        log_trial_3d(rec, ep, meshes, prefix=f"{rr.escape_entity_path_part(ep.shard)}/trial_{ep.episode_id}",
+                     maps=None if maps is None else maps.get(trial_key(ep)))
+    close_recording(rec)
+    return len(episodes)
