@@ -1,25 +1,21 @@
 """`metagrasp demo` end to end at a tiny size: every step runs through the real verbs."""
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import cv2
 import pytest
 from rerun.chunk import RrdReader
 
+from helpers import cli
+
 pytestmark = pytest.mark.sim
-pytest.importorskip("sapien")
-
-REPO = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.timeout(900)
 def test_tiny_demo_writes_the_whole_report(tmp_path):
+    """The one end-to-end run of the default selection: collect, train, evaluate, replay through the real verbs."""
     out = tmp_path / "demo"
-    proc = subprocess.run([sys.executable, "-m", "metagrasp.cli", "demo", "--out", str(out), "--samples", "64",
-                           "--steps", "2", "--grasps", "1", "--workers", "1"],
-                          cwd=REPO, capture_output=True, text=True, timeout=900)
+    proc = cli("demo", "--out", out, "--samples", 64, "--steps", 2, "--grasps", 1, "--workers", 1, timeout=840)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "demo finished in" in proc.stdout and str(out) in proc.stdout
     report = (out / "REPORT.md").read_text()

@@ -7,15 +7,12 @@ one-off shader compile of the first render).
 import math
 import shutil
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 pytestmark = pytest.mark.sim
-
-sapien = pytest.importorskip("sapien")
 
 from mgdata.errors import DataError  # noqa: E402
 from mgdata.records import IMAGE_FIELDS, Episode, episodes_equal, index_of_angle  # noqa: E402
@@ -24,7 +21,7 @@ from mgrobot.sim.objects import load_mesh_folder, make_box, object_set  # noqa: 
 from mgrobot.sim.scene import GraspScene  # noqa: E402
 from mgrobot.sim.trial import run_trial  # noqa: E402
 
-KIT = Path(__file__).resolve().parents[2] / "shared" / "objects" / "kit"
+from helpers import KIT  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -140,7 +137,7 @@ def test_same_seed_same_episodes():
         return [run_trial(scene, gripper, obj, rng, episode_id=i, seed=7, stamp_ns=0) for i in range(3)]
 
     first, second = collect(), collect()
-    assert all(episodes_equal(a, b) for a, b in zip(first, second))
+    assert all(episodes_equal(a, b) for a, b in zip(first, second, strict=True))
     assert [e.grasp.reason for e in first] == [e.grasp.reason for e in second]
 
 
