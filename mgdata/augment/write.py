@@ -37,7 +37,8 @@ from mgdata.records import AUGMENTED_SCHEMA
 from mgdata.schema import CURRENT
 from mgdata.zarr.augmented import AUG_COLUMNS, AUG_IMAGES, AUGMENTED_KIND, AugmentedShard
 from mgdata.zarr.episodes import open_dataset
-from mgdata.zarr.store import CODECS, DATASET_SCHEMA, DEFAULT_BLOCK, check_attrs, default_name, local_root, open_store
+from mgdata.zarr.store import (CODECS, DATASET_SCHEMA, DEFAULT_BLOCK, check_attrs, default_name, image_codecs,
+                               local_root, open_store)
 
 __all__ = ["COLUMN_CHUNK", "TASK_BLOCKS", "materialize"]
 
@@ -236,7 +237,8 @@ def _create(partial: str, dest: str, view: AugmentedView, block: int, codec: str
     group = zarr.open_group(store=open_store(partial, read_only=False), mode="w-", zarr_format=3, attributes=attrs)
     for name, sample in (("image", (h, w, 3)), ("mask", (h, w))):
         group.create_array(name, shape=(n, *sample), dtype="uint8" if name == "image" else "bool",
-                           chunks=(1, *sample), shards=(block, *sample), compressors=CODECS[codec], fill_value=0)
+                           chunks=(1, *sample), shards=(block, *sample), compressors=image_codecs(name, codec),
+                           fill_value=0)
     for name, dtype in AUG_COLUMNS.items():
         group.create_array(name, shape=(n,), dtype=dtype, chunks=(min(n, COLUMN_CHUNK),),
                            compressors=[ZstdCodec(level=3)], fill_value=0)

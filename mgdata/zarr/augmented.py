@@ -12,12 +12,11 @@ import os
 from collections.abc import Sequence
 
 import numpy as np
-import zarr
 
 from mgdata.errors import DataError
 from mgdata.records import TrainingSample, provenance
 from mgdata.zarr.episodes import ShardReader, ZarrShard
-from mgdata.zarr.store import KIND, open_group
+from mgdata.zarr.store import KIND, StoredChunks, get_array, open_group, read_samples
 
 __all__ = ["AUGMENTED_KIND", "AUG_COLUMNS", "AUG_IMAGES", "AugmentedShard", "open_shard", "shard_kind"]
 
@@ -44,15 +43,15 @@ class AugmentedShard(ShardReader):
                   **{name: ((), dtype) for name, dtype in AUG_COLUMNS.items()}}
         self._arrays = {}
         for name, (sample, dtype) in layout.items():
-            try:
-                arr = group[name]
-            except KeyError:
-                raise DataError(f"{self.path}: array {name!r} is missing; not a complete augmented shard") from None
-            if not isinstance(arr, zarr.Array) or arr.shape[1:] != sample or arr.dtype != np.dtype(dtype):
+            arr = get_array(group, name, self.path)
+            if arr is None:
+                raise DataError(f"{self.path}: array {name!r} is missing; not a complete augmented shard")
+            if arr.shape[1:] != sample or arr.dtype != np.dtype(dtype):
                 raise DataError(f"{self.path}: {name!r} is not a {dtype} array of {sample} per sample")
             if arr.shape[0] < self._count:
                 raise DataError(f"{self.path}: array {name!r} holds {arr.shape[0]} samples but count is {self._count}")
             self._arrays[name] = arr
+        self._stored = StoredChunks(self.path)
 
     @property
     def fields(self) -> tuple[str, ...]:
@@ -70,15 +69,18 @@ class AugmentedShard(ShardReader):
         unknown = [n for n in names if n not in self._arrays]
         if unknown:
             raise DataError(f"{self.path}: no array {unknown[0]!r}; the shard has {', '.join(self.fields)}")
-        return {name: self.column(name)[start:stop] if name in AUG_COLUMNS else self._arrays[name][start:stop]
+        return {name: self.column(name)[start:stop] if name in AUG_COLUMNS else self._read(name, start, stop)
                 for name in names}
+
+    def _read(self, name: str, start: int, stop: int) -> np.ndarray:
+        return read_samples(self._arrays[name], name, start, stop, self._stored)
 
     def column(self, name: str) -> np.ndarray:
         """One per-item column over [0, count), read whole once."""
         if name not in AUG_COLUMNS:
             raise DataError(f"{self.path}: {name!r} is not a column; columns are {', '.join(AUG_COLUMNS)}")
         if name not in self._columns:
-            arr = self._arrays[name][:self._count]
+            arr = self._read(name, 0, self._count)
             arr.flags.writeable = False
             self._columns[name] = arr
         return self._columns[name]

@@ -40,12 +40,12 @@ from mgdata import __version__
 from mgdata.errors import DataError
 from mgdata.records import EPISODE_SCHEMA, Episode
 from mgdata.schema import CURRENT
-from mgdata.zarr.store import (CODECS, COLUMNS, DATASET_SCHEMA, DEFAULT_BLOCK, DEPTH_CODEC, KIND, META, array_names,
-                               check_attrs, default_name, image_arrays, local_root, open_arrays, open_group, open_store,
-                               remove_partials)
+from mgdata.zarr.store import (CODECS, COLUMNS, DATASET_SCHEMA, DEFAULT_BLOCK, KIND, META, StoredChunks, array_names,
+                               check_attrs, default_name, image_arrays, image_codecs, local_root, open_arrays,
+                               open_group, open_store, read_samples, remove_partials)
 
 __all__ = ["COLUMNS", "DATASET_SCHEMA", "DEFAULT_BLOCK", "KIND", "WRITER_KEYS", "Dataset", "ShardReader", "ZarrShard",
-           "ZarrWriter", "open_dataset"]
+           "ZarrWriter", "open_dataset", "parse_meta"]
 
 #: Root attributes the writer owns; ``attrs`` passed in may set the shard name and free-form keys only.
 WRITER_KEYS = frozenset({"schema", "schema_version", "software_version", "kind", "count", "next_episode_id",
@@ -67,11 +67,13 @@ class ZarrWriter:
     image buffers) and written when a block's end is reached, then committed by raising
     ``count``. Episode ids must increase; a resumed writer accepts ids from ``next_episode_id``.
     An existing shard keeps its layout (block, codecs); ``image_size`` and ``has_depth`` must
-    match it.
+    match it. ``checksums``: a crc32c per image chunk (the default); False writes the layout of
+    shards made before it, for tests and for measuring its cost.
     """
 
     def __init__(self, path: str | os.PathLike, *, block: int = DEFAULT_BLOCK, attrs: dict | None = None,
-                 image_size: tuple[int, int] = (224, 224), has_depth: bool = False, codec: str = "lz4"):
+                 image_size: tuple[int, int] = (224, 224), has_depth: bool = False, codec: str = "lz4",
+                 checksums: bool = True):
         self.path = os.fspath(path)
         attrs = dict(attrs or {})
         owned = sorted(WRITER_KEYS & attrs.keys())
@@ -93,7 +95,7 @@ class ZarrWriter:
                             f"(depth: {has_depth})")
         self._count = stored["count"]
         self._next_id = stored["next_episode_id"]
-        self._arrays = self._prepare_arrays(stored, codec, block)
+        self._arrays = self._prepare_arrays(stored, codec, block, checksums)
         if attrs.keys() - stored.keys() or any(stored[k] != v for k, v in attrs.items() if k in stored):
             merged = {**stored, **attrs}
             check_attrs(merged, self.path)
@@ -124,22 +126,22 @@ class ZarrWriter:
             raise DataError(f"{self.path}: cannot create a shard here ({type(e).__name__}); choose a new path") \
                 from None
 
-    def _prepare_arrays(self, attrs: dict, codec: str, block: int) -> dict[str, zarr.Array]:
+    def _prepare_arrays(self, attrs: dict, codec: str, block: int, checksums: bool) -> dict[str, zarr.Array]:
         """Open the arrays for appending; an empty shard (count 0) gets them (re)created in the asked layout."""
         if attrs["count"] == 0:
-            arrays = self._create_arrays(attrs, codec, block)
+            arrays = self._create_arrays(attrs, codec, block, checksums)
         else:
             arrays = open_arrays(self._group, attrs, self.path, allow_missing=False)
             remove_partials(self.path)
         return {name: arr.with_config({"write_empty_chunks": True}) for name, arr in arrays.items()}
 
-    def _create_arrays(self, attrs: dict, codec: str, block: int) -> dict[str, zarr.Array]:
+    def _create_arrays(self, attrs: dict, codec: str, block: int, checksums: bool) -> dict[str, zarr.Array]:
         arrays = {}
         images = image_arrays(attrs["image_height"], attrs["image_width"], attrs["has_depth"])
         for name, (sample, dtype) in images.items():
             arrays[name] = self._group.create_array(
                 name, shape=(0, *sample), dtype=dtype, chunks=(1, *sample), shards=(block, *sample),
-                compressors=DEPTH_CODEC if name == "depth" else CODECS[codec], fill_value=0, overwrite=True)
+                compressors=image_codecs(name, codec, checksums), fill_value=0, overwrite=True)
         for name, dtype in COLUMNS.items():
             arrays[name] = self._group.create_array(name, shape=(0,), dtype=dtype, chunks=(block,),
                                                     compressors=[ZstdCodec(level=1)], fill_value=0, overwrite=True)
@@ -261,6 +263,11 @@ class ShardReader:
     def name(self) -> str:
         return self._attrs["shard"]
 
+    @property
+    def arrays(self) -> dict[str, zarr.Array]:
+        """The opened zarr arrays by name, for checks that look below the samples (``metagrasp validate``)."""
+        return dict(self._arrays)
+
 
 class ZarrShard(ShardReader):
     """Read one shard: the committed samples [0, count) as episodes, blocks or columns."""
@@ -270,6 +277,7 @@ class ZarrShard(ShardReader):
         attrs = self._attrs
         self._arrays = open_arrays(self._group, attrs, self.path, allow_missing=self._count == 0)
         self._images = tuple(image_arrays(attrs["image_height"], attrs["image_width"], attrs["has_depth"]))
+        self._stored = StoredChunks(self.path)
 
     @property
     def fields(self) -> tuple[str, ...]:
@@ -293,9 +301,12 @@ class ZarrShard(ShardReader):
     def episode(self, i: int) -> Episode:
         """Sample ``i`` as the exact episode that was written."""
         i = self._index(i)
-        images = {name: self._arrays[name][i] for name in self._images}
-        meta = json.loads(str(self._arrays[META][i]))
-        return Episode.from_meta(meta, images, where=f"{self.path}[{i}]")
+        images = {name: self._read(name, i, i + 1)[0] for name in self._images}
+        return Episode.from_meta(parse_meta(self._read(META, i, i + 1)[0], f"{self.path}[{i}]"), images,
+                                 where=f"{self.path}[{i}]")
+
+    def _read(self, name: str, start: int, stop: int) -> np.ndarray:
+        return read_samples(self._arrays[name], name, start, stop, self._stored)
 
     def block(self, start: int, stop: int, fields: Sequence[str] | None = None) -> dict[str, np.ndarray]:
         """Samples [start, stop) as one contiguous read per array (``fields``: which arrays, default all)."""
@@ -305,7 +316,7 @@ class ZarrShard(ShardReader):
         unknown = [n for n in names if n not in self.fields]
         if unknown:
             raise DataError(f"{self.path}: no array {unknown[0]!r}; the shard has {', '.join(self.fields)}")
-        return {name: self._arrays[name][start:stop] if name in self._arrays else self._empty(name) for name in names}
+        return {name: self._read(name, start, stop) if name in self._arrays else self._empty(name) for name in names}
 
     def _empty(self, name: str) -> np.ndarray:
         """A zero-length array for a shard whose writer died before creating its arrays (count 0)."""
@@ -321,7 +332,8 @@ class ZarrShard(ShardReader):
             data = self.block(start, min(start + step, self._count), (*self._images, META))
             for k, text in enumerate(data[META]):
                 images = {name: data[name][k] for name in self._images}
-                yield Episode.from_meta(json.loads(str(text)), images, where=f"{self.path}[{start + k}]")
+                where = f"{self.path}[{start + k}]"
+                yield Episode.from_meta(parse_meta(text, where), images, where=where)
 
     def column(self, name: str) -> np.ndarray:
         """One per-sample column over [0, count): episode_id, label, u, v, angle_index or angle."""
@@ -342,11 +354,23 @@ class ZarrShard(ShardReader):
     def metas(self, start: int = 0, stop: int | None = None) -> list[dict]:
         """The episodes' metadata (no images) for samples [start, stop)."""
         stop = self._count if stop is None else stop
-        return [json.loads(str(t)) for t in self.block(start, stop, (META,))[META]]
+        texts = self.block(start, stop, (META,))[META]
+        return [parse_meta(t, f"{self.path}[{start + k}]") for k, t in enumerate(texts)]
 
     def object_ids(self) -> list[tuple[str, ...]]:
         """Per sample, the ids of the scene's objects (for object-level train/test splits)."""
         return [tuple(o["id"] for o in m["scene"]["objects"]) for m in self.metas()]
+
+
+def parse_meta(text, where: str) -> dict:
+    """One ``meta`` string as the episode's JSON object; DataError where it is not one."""
+    try:
+        doc = json.loads(str(text))
+    except ValueError as e:
+        raise DataError(f"{where}: meta is not valid JSON ({e})") from None
+    if not isinstance(doc, dict):
+        raise DataError(f"{where}: meta is JSON {type(doc).__name__}, expected an object")
+    return doc
 
 
 class Dataset:

@@ -8,21 +8,24 @@ the arrays they promise, and holds the codecs both writers pick from.
 
 from __future__ import annotations
 
+import itertools
 import os
 import re
 
 import numpy as np
 import zarr
-from zarr.codecs import BloscCodec, ZstdCodec
+from zarr.codecs import BloscCodec, Crc32cCodec, ZstdCodec
+from zarr.core.sync import sync
 from zarr.storage import FsspecStore, LocalStore
 
 from mgdata.errors import DataError
 from mgdata.records import IMAGE_FIELDS
 from mgdata.schema import validate
 
-__all__ = ["CODECS", "COLUMNS", "DATASET_SCHEMA", "DEFAULT_BLOCK", "DEPTH_CODEC", "KIND", "META", "array_names",
-           "check_attrs", "default_name", "image_arrays", "local_root", "open_arrays", "open_group", "open_store",
-           "remove_partials"]
+__all__ = ["CODECS", "COLUMNS", "DATASET_SCHEMA", "DEFAULT_BLOCK", "DEPTH_CODEC", "KIND", "META", "StoredChunks",
+           "array_names", "check_attrs", "default_name", "error_line", "get_array", "has_checksums", "image_arrays",
+           "image_codecs", "local_root", "missing_ranges", "open_arrays", "open_group", "open_store", "read_samples",
+           "remove_partials", "stored_keys"]
 
 DATASET_SCHEMA = "metagrasp.dataset"
 #: The ``kind`` of an episode shard.
@@ -44,6 +47,10 @@ CODECS = {
 }
 #: Byte-shuffle + zstd suits smooth float32 depth (~14 KiB per 224² sample against 196 KiB raw).
 DEPTH_CODEC = (BloscCodec(cname="zstd", clevel=3, shuffle="shuffle"),)
+#: Appended to every image chunk inside the shard file: a flipped byte then fails to decode instead of
+#: changing a pixel silently (lz4 and zstd carry no checksum of their own as zarr configures them).
+#: Shards written before it have none; they read as before and ``metagrasp validate`` says so.
+CHECKSUM = Crc32cCodec()
 _PARTIAL = re.compile(r"\.[0-9a-f]{32}\.partial$")  # LocalStore's temporary files, left by a kill
 
 
@@ -55,6 +62,20 @@ def image_arrays(height: int, width: int, has_depth: bool) -> dict[str, tuple[tu
     if has_depth:
         out["depth"] = ((height, width), "float32")
     return out
+
+
+def image_codecs(name: str, codec: str, checksums: bool = True) -> tuple:
+    """The compressors of image array ``name`` inside the sharding codec, crc32c last when ``checksums``."""
+    base = DEPTH_CODEC if name == "depth" else CODECS[codec]
+    return (*base, CHECKSUM) if checksums else base
+
+
+def has_checksums(arr: zarr.Array) -> bool:
+    """Whether every chunk of ``arr`` carries a crc32c (the sharding codec's own index checksum does not count)."""
+    for codec in arr.metadata.codecs:
+        if isinstance(codec, Crc32cCodec) or any(isinstance(c, Crc32cCodec) for c in getattr(codec, "codecs", ())):
+            return True
+    return False
 
 
 def array_names(has_depth: bool) -> list[str]:
@@ -94,8 +115,17 @@ def open_group(location, read_only: bool) -> zarr.Group | None:
         return zarr.open_group(store=open_store(location, read_only), mode="r" if read_only else "r+", zarr_format=3)
     except FileNotFoundError:
         return None
-    except (OSError, ValueError, TypeError, KeyError) as e:
-        raise DataError(f"{location}: not a Zarr v3 group ({type(e).__name__}); expected a metagrasp shard") from None
+    except DataError:
+        raise
+    except Exception as e:  # zarr raises many types for broken metadata (zarr.json = null: TypeError, …)
+        raise DataError(f"{location}: not a Zarr v3 group ({type(e).__name__}: {error_line(e)}); "
+                        f"expected a metagrasp shard") from None
+
+
+def error_line(e: BaseException) -> str:
+    """The first line of an exception's message (a library's error may span many), cut to 160 characters."""
+    text = str(e).strip()
+    return text.splitlines()[0][:160] if text else type(e).__name__
 
 
 def check_attrs(attrs: dict, where: str, kind: str = KIND) -> None:
@@ -107,6 +137,20 @@ def check_attrs(attrs: dict, where: str, kind: str = KIND) -> None:
         raise DataError(f"{where}: kind is {attrs['kind']!r}, expected {kind!r} ({what}){hint}")
 
 
+def get_array(group: zarr.Group, name: str, where: str) -> zarr.Array | None:
+    """The array ``name`` of ``group``; None where there is none, DataError where its metadata is broken."""
+    try:
+        arr = group[name]
+    except KeyError:
+        return None
+    except Exception as e:  # a zarr.json that is null, cut or not JSON
+        raise DataError(f"{where}: array {name!r} has unreadable metadata ({type(e).__name__}: {error_line(e)})") \
+            from None
+    if not isinstance(arr, zarr.Array):
+        raise DataError(f"{where}: {name!r} is a group, expected an array")
+    return arr
+
+
 def open_arrays(group: zarr.Group, attrs: dict, where: str, allow_missing: bool) -> dict[str, zarr.Array]:
     """An episode shard's arrays, checked against the layout its root attributes promise."""
     h, w, depth = attrs["image_height"], attrs["image_width"], attrs["has_depth"]
@@ -116,14 +160,11 @@ def open_arrays(group: zarr.Group, attrs: dict, where: str, allow_missing: bool)
     for name in array_names(depth):
         if name not in listed:
             raise DataError(f"{where}: root attribute 'arrays' does not list {name!r}")
-        try:
-            arr = group[name]
-        except KeyError:
+        arr = get_array(group, name, where)
+        if arr is None:
             if allow_missing:
                 continue
-            raise DataError(f"{where}: array {name!r} is missing; the shard is incomplete") from None
-        if not isinstance(arr, zarr.Array):
-            raise DataError(f"{where}: {name!r} is a group, expected an array")
+            raise DataError(f"{where}: array {name!r} is missing; the shard is incomplete")
         if name in images:
             sample, dtype = images[name]
             if arr.shape[1:] != sample or arr.dtype != np.dtype(dtype):
@@ -134,6 +175,63 @@ def open_arrays(group: zarr.Group, attrs: dict, where: str, allow_missing: bool)
             raise DataError(f"{where}: array {name!r} holds {arr.shape[0]} samples but count is {attrs['count']}")
         arrays[name] = arr
     return arrays
+
+
+def stored_keys(arr: zarr.Array) -> set[str]:
+    """The keys of the chunk (or shard) files the store holds for ``arr``, relative to the array."""
+    prefix = f"{arr.path}/" if arr.path else ""
+
+    async def collect() -> list[str]:
+        return [key async for key in arr.store.list_prefix(prefix)]
+
+    return {key[len(prefix):] for key in sync(collect())}
+
+
+def missing_ranges(arr: zarr.Array, keys: set[str], start: int, stop: int) -> list[tuple[int, int]]:
+    """Sample ranges inside [start, stop) whose chunk file is absent from ``keys``, merged where adjacent.
+
+    zarr reads an absent chunk as the fill value (an all-black image, label 0), so a reader that
+    trusts [0, count) has to look at the store's keys itself.
+    """
+    step = (arr.shards or arr.chunks)[0]
+    rest = [range(-(-n // c)) for n, c in zip(arr.shape[1:], (arr.shards or arr.chunks)[1:])]
+    gaps: list[tuple[int, int]] = []
+    for i in range(start // step, -(-stop // step)) if stop > start else ():
+        if any(arr.metadata.encode_chunk_key((i, *r)) not in keys for r in itertools.product(*rest)):
+            lo, hi = max(start, i * step), min(stop, (i + 1) * step)
+            if gaps and gaps[-1][1] == lo:
+                lo = gaps.pop()[0]
+            gaps.append((lo, hi))
+    return gaps
+
+
+class StoredChunks:
+    """A reader's view of which chunk files exist, listed once per array on first use."""
+
+    def __init__(self, where: str):
+        self.where = where
+        self._keys: dict[str, set[str]] = {}
+
+    def gaps(self, name: str, arr: zarr.Array, start: int, stop: int) -> list[tuple[int, int]]:
+        if name not in self._keys:
+            self._keys[name] = stored_keys(arr)
+        return missing_ranges(arr, self._keys[name], start, stop)
+
+
+def read_samples(arr: zarr.Array, name: str, start: int, stop: int, stored: StoredChunks) -> np.ndarray:
+    """``arr[start:stop]``, refusing absent chunk files and turning a decode failure into one DataError."""
+    gaps = stored.gaps(name, arr, start, stop)
+    if gaps:
+        a, b = gaps[0]
+        raise DataError(f"{stored.where}: {name} samples [{a}, {b}) are missing from the store (a deleted chunk "
+                        f"file); the shard is damaged, `metagrasp validate` lists every damaged range")
+    try:
+        return arr[start:stop]
+    except OSError:
+        raise
+    except Exception as e:  # a checksum mismatch, a cut shard file, bytes the compressor cannot decode
+        raise DataError(f"{stored.where}: {name} samples [{start}, {stop}) cannot be decoded "
+                        f"({type(e).__name__}: {error_line(e)}); the shard is damaged") from None
 
 
 def remove_partials(location: str | os.PathLike) -> None:
