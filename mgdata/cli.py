@@ -1,9 +1,18 @@
-"""The verbs mgdata owns: validate, inspect, convert, migrate, augment."""
+"""The verbs mgdata owns: validate, inspect, convert, migrate, augment.
+
+One output policy (:func:`mgdata.outputs.claim_output`), checked from the arguments before any
+work starts: an output that is one of the inputs is always refused, an existing one only
+replaced with ``--force``, and every output written through :mod:`mgdata.atomic`. Each handler
+flushes what it printed itself, so a reader that went away (``… | head``) is noticed inside
+the CLI's error boundary and not as a message at interpreter exit.
+"""
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
+import os
 import sys
 
 from mgdata.cliargs import at_least, one_line_errors
@@ -11,12 +20,25 @@ from mgdata.cliargs import at_least, one_line_errors
 __all__ = ["register"]
 
 
+def _flushed(handler):
+    @functools.wraps(handler)
+    def run(args) -> int:
+        code = handler(args)
+        sys.stdout.flush()
+        return code
+    return run
+
+
+def _force(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--force", action="store_true", help=f"replace {what} if it exists (an input is never replaced)")
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("validate", help="check MCAP files / Zarr shards against the schemas",
                        description="Check every episode of MCAP files or Zarr shards: schema name and version, "
                                    "array shapes, counts, bad rows. Exit code 0 only when all is valid.")
     p.add_argument("paths", nargs="+", metavar="PATH", help="MCAP file or Zarr shard (path or fsspec URL)")
-    p.set_defaults(func=_validate)
+    p.set_defaults(func=_flushed(_validate))
     one_line_errors(p)
 
     p = sub.add_parser("inspect", help="dataset statistics and a contact sheet",
@@ -27,7 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-n", "--samples", type=at_least(1), default=64, help="samples on the contact sheet (default 64)")
     p.add_argument("--seed", type=int, default=0, help="which random samples go on the sheet")
     p.add_argument("--json", action="store_true", help="print the statistics as JSON")
-    p.set_defaults(func=_inspect)
+    _force(p, "the --grid file")
+    p.set_defaults(func=_flushed(_inspect))
     one_line_errors(p)
 
     p = sub.add_parser("convert", help="MCAP ↔ Zarr, or several inputs into one",
@@ -35,16 +58,23 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "from --to or its name (.mcap → MCAP, anything else → Zarr shard).")
     p.add_argument("paths", nargs="+", metavar="SRC... DST", help="inputs then the new output")
     p.add_argument("--to", choices=("mcap", "zarr"), help="output format (default: from DST's name)")
-    p.set_defaults(func=_convert)
+    p.add_argument("--renumber", action="store_true",
+                   help="inputs whose episode ids repeat an earlier input's get their ids shifted past them (the "
+                        "offsets are recorded in DST); without it such a merge is refused")
+    _force(p, "DST")
+    p.set_defaults(func=_flushed(_convert))
     one_line_errors(p)
 
     p = sub.add_parser("migrate", help="bring an older file to the current schema version",
                        description="Upgrade an MCAP file or Zarr shard written with an older schema version, "
-                                   "hop by hop. In place unless --out is given; a newer major version is refused.")
+                                   "hop by hop. In place unless --out is given; a newer major version is refused. "
+                                   "A truncated MCAP file (a killed collector) is recovered with --out: every "
+                                   "complete episode is kept and migrated, PATH is left as it is.")
     p.add_argument("path", metavar="PATH")
     p.add_argument("--out", metavar="NEW", help="write the migrated copy here and leave PATH as it is")
     p.add_argument("--dry-run", action="store_true", help="only print the hops that would run")
-    p.set_defaults(func=_migrate)
+    _force(p, "--out")
+    p.set_defaults(func=_flushed(_migrate))
     one_line_errors(p)
 
     p = sub.add_parser("augment", help="write the 22 augmented variants of every sample into a new Zarr shard",
@@ -58,7 +88,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=at_least(1), help="worker processes (default: one per core)")
     p.add_argument("--codec", choices=("lz4", "zstd"), default="lz4",
                    help="image compressor (default lz4: fastest to read; zstd: smaller, slower)")
-    p.set_defaults(func=_augment)
+    p.set_defaults(func=_flushed(_augment))
 
 
 def _validate(args) -> int:
@@ -72,13 +102,39 @@ def _validate(args) -> int:
     return 1 if bad else 0
 
 
+def _claim(dest: str, inputs, force: bool | None, folder: bool) -> None:
+    """The output policy for ``dest``, with the refusal of an existing output worded as it always was
+    (``force`` None: the verb has no ``--force``)."""
+    from mgdata.errors import DataError
+    from mgdata.outputs import claim_output, is_url
+
+    local = dest[len("file://"):] if dest.startswith("file://") else dest
+    if is_url(local):
+        return  # an object store: no folder to make, nothing to rename
+    claim_output(local, [s[len("file://"):] if s.startswith("file://") else s for s in inputs], force=True,
+                 folder=folder)
+    if os.path.lexists(local) and not force:
+        fix = "choose a new output path" if force is None else "pass --force to replace it, or choose a new output path"
+        raise DataError(f"{dest}: already exists; {fix}")
+
+
 def _inspect(args) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from mgdata.formats import iter_episodes
+    from mgdata.atomic import atomic_path
+    from mgdata.errors import DataError
+    from mgdata.formats import iter_episodes, kind
     from mgdata.inspect import Stats, contact_sheet, write_png
 
+    for path in args.paths:
+        kind(path)
+    if args.grid:
+        import cv2
+
+        _claim(args.grid, args.paths, args.force, folder=False)
+        if not cv2.haveImageWriter(args.grid):
+            raise DataError(f"{args.grid}: no image format for this name; end it in .png (or .jpg, .bmp)")
     stats, keep = Stats(), []
     rng = np.random.default_rng(args.seed)
     for ep in tqdm(iter_episodes(args.paths), desc="reading", unit="ep", disable=None, leave=False):
@@ -93,7 +149,8 @@ def _inspect(args) -> int:
     print(json.dumps(stats.as_dict(), indent=2) if args.json else stats.report())
     if args.grid:
         keep.sort(key=lambda e: e.episode_id)
-        write_png(args.grid, contact_sheet(keep))
+        with atomic_path(args.grid) as tmp:
+            write_png(str(tmp), contact_sheet(keep))
         print(f"contact sheet of {len(keep)} samples: {args.grid}", file=sys.stderr)
     return 0
 
@@ -102,23 +159,41 @@ def _convert(args) -> int:
     from tqdm import tqdm
 
     from mgdata.errors import DataError
-    from mgdata.formats import iter_episodes, kind, write_episodes
+    from mgdata.formats import Merge, kind, write_episodes
+    from mgdata.migrate import mcap_version
+    from mgdata.schema import CURRENT, parse_version
 
     if len(args.paths) < 2:
         raise DataError("convert needs at least one SRC and one DST")
     *sources, dest = args.paths
+    out_kind = args.to or ("mcap" if dest.endswith(".mcap") else "zarr")
     for s in sources:
-        kind(s)
-    episodes = tqdm(iter_episodes(sources), desc="converting", unit="ep", disable=None)
-    n = write_episodes(dest, episodes, out_kind=args.to)
-    print(f"wrote {n} episodes to {dest}")
+        if kind(s) == "mcap":
+            try:
+                version, current = mcap_version(s), CURRENT["metagrasp.grasp_episode"]
+            except DataError:
+                continue  # no episode to tell the version by: reading it says what is wrong
+            if parse_version(version) < parse_version(current):
+                raise DataError(f"{s}: episodes are v{version}, older than v{current}; run `metagrasp migrate {s} "
+                                f"--out NEW.mcap` first (it also recovers a truncated file), then convert NEW.mcap")
+    _claim(dest, sources, args.force, folder=out_kind == "zarr")
+    merge = Merge(sources, renumber=args.renumber)
+    episodes = tqdm(merge, desc="converting", unit="ep", disable=None)
+    n = write_episodes(dest, episodes, out_kind=out_kind, overwrite=args.force, late_attrs=merge.attrs)
+    shifted = "".join(f"; {r['source']}: ids +{r['offset']}" for r in merge.renumbered)
+    print(f"wrote {n} episodes to {dest}{shifted}")
     return 0
 
 
 def _migrate(args) -> int:
     from mgdata.migrate import migrate_path
 
-    for line in migrate_path(args.path, out=args.out, dry_run=args.dry_run):
+    if args.out:
+        from mgdata.formats import kind
+
+        kind(args.path)
+        _claim(args.out, [args.path], args.force, folder=os.path.isdir(args.path))
+    for line in migrate_path(args.path, out=args.out, dry_run=args.dry_run, overwrite=args.force):
         print(line)
     return 0
 
@@ -132,6 +207,7 @@ def _augment(args) -> int:
     if len(args.paths) < 2:
         raise DataError("augment needs at least one SRC and one DST")
     *sources, dest = args.paths
+    _claim(dest, sources, None, folder=True)
     t0 = time.perf_counter()
     shard = materialize(sources, dest, block=args.block, workers=args.workers, codec=args.codec)
     seconds = time.perf_counter() - t0

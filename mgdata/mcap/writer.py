@@ -178,6 +178,12 @@ class McapWriter:
         out.append((EPISODE_TOPIC, end, ep.meta()))  # last: the commit marker
         return out
 
+    def add_metadata(self, name: str, values: dict[str, str]) -> None:
+        """A named MCAP metadata record of string values (what a converter learned only at the end)."""
+        if self._closed:
+            raise DataError(f"{self.path}: writer is closed")
+        self._writer.add_metadata(name, {str(k): str(v) for k, v in values.items()})
+
     def close(self) -> None:
         """Write the summary (indexes, statistics) and the footer; a second call does nothing."""
         if self._closed:

@@ -2,6 +2,10 @@
 
 The upgraded copy is written beside the original through :func:`mgdata.atomic.atomic_path` and
 renamed over it only when complete, so an interrupted migration leaves the old file as it was.
+
+A truncated MCAP file (a collector killed mid-write) is recovered by the same command with
+``--out``: every complete episode is kept, the one in flight is dropped, and the new file gets
+its footer. In place it is refused, because the cut tail would be dropped from the only copy.
 """
 
 from __future__ import annotations
@@ -19,52 +23,65 @@ from mgdata.migrate.hops import chain, upgrade
 from mgdata.records import EPISODE_SCHEMA
 from mgdata.schema import CURRENT, load, parse_version
 
-__all__ = ["VersionError", "migrate_path", "rewrite_mcap"]
+__all__ = ["VersionError", "mcap_is_cut", "mcap_version", "migrate_path", "rewrite_mcap"]
 
 DATASET_SCHEMA = "metagrasp.dataset"
 
 
-def migrate_path(path: str, out: str | None = None, dry_run: bool = False) -> Iterator[str]:
-    """Upgrade ``path`` (in place, or into ``out``), yielding one line per step for the user."""
+def migrate_path(path: str, out: str | None = None, dry_run: bool = False, overwrite: bool = False) -> Iterator[str]:
+    """Upgrade ``path`` (in place, or into ``out``; an existing ``out`` only with ``overwrite``), yielding one
+    line per step for the user. A truncated MCAP file is recovered into ``out``."""
     fmt = kind(path)
+    cut = fmt == "mcap" and mcap_is_cut(path)
     if fmt == "mcap":
-        hops = chain(EPISODE_SCHEMA, _mcap_version(path))
+        hops = chain(EPISODE_SCHEMA, mcap_version(path))
         name = EPISODE_SCHEMA
     else:  # a shard's root and its episode records carry versions of their own
         attrs = _zarr_attrs(path)
         hops = (chain(DATASET_SCHEMA, str(attrs.get("schema_version", "?")))
                 + chain(EPISODE_SCHEMA, _zarr_episode_version(path)))
         name = DATASET_SCHEMA
-    if not hops:
+    if out and os.path.exists(out) and not overwrite:
+        raise DataError(f"{out}: already exists; pass --force to replace it, or choose a new --out")
+    if cut and not out and hops and not dry_run:
+        raise DataError(f"{path}: truncated MCAP (no footer); recover and migrate it in one step with "
+                        f"`metagrasp migrate {path} --out NEW.mcap` (keeps every complete episode, leaves {path} "
+                        f"as it is)")
+    if not hops and not (cut and out):
         yield f"{path}: already at {name} v{CURRENT[name]}, nothing to do"
-        if out:
-            _copy(path, out)
+        if out and not dry_run:
+            _copy(path, out, overwrite)
             yield f"copied to {out}"
         return
     for h in hops:
         yield f"{h.schema} v{h.source} → v{h.target}: {h.why}"
+    if cut:
+        yield f"{path}: truncated MCAP; every complete episode is kept, the one in flight is dropped"
     if dry_run:
         return
     target = out or path
-    if out and os.path.exists(out):
-        raise DataError(f"{out}: already exists; choose a new --out")
     with atomic_path(target) as tmp:
         if fmt == "mcap":
-            rewrite_mcap(path, str(tmp), upgrade)
+            n = rewrite_mcap(path, str(tmp), upgrade, recover=cut)
         else:
             shutil.copytree(path, tmp)
             _migrate_zarr(str(tmp))
-    yield f"migrated {path} → {target} (v{CURRENT[name]})"
+    if cut:
+        yield f"recovered {n} complete episodes of {path} into {target} (v{CURRENT[name]})"
+    else:
+        yield f"migrated {path} → {target} (v{CURRENT[name]})"
 
 
-def rewrite_mcap(src: str, dst: str, transform: Callable[[dict], dict]) -> int:
-    """Copy every record of ``src`` into ``dst``, passing each episode JSON through ``transform``.
+def rewrite_mcap(src: str, dst: str, transform: Callable[[dict], dict], recover: bool = False) -> int:
+    """Copy every record of ``src`` into ``dst``, passing each episode JSON through ``transform``; returns
+    the number of episodes.
 
     Images and transforms are copied byte for byte; the episode channel gets the current schema
-    file; a chunk ends after every episode as in :class:`mgdata.mcap.McapWriter`.
+    file; a chunk ends after every episode as in :class:`mgdata.mcap.McapWriter`. The messages of
+    an episode are held until its ``/episode`` record arrives, so a truncated ``src`` ends ``dst``
+    after its last complete episode: with ``recover`` that is the result, without it a DataError.
     """
     from mcap.records import Message, Metadata
-    from mcap.well_known import MessageEncoding, SchemaEncoding
     from mcap.writer import CompressionType, Writer
 
     from mgdata.mcap import EPISODE_TOPIC, Scan
@@ -72,6 +89,7 @@ def rewrite_mcap(src: str, dst: str, transform: Callable[[dict], dict]) -> int:
 
     scan = Scan(Path(src))
     channels = {}
+    held: list = []  # (message, data) of the episode being read, written when its /episode arrives
     n = 0
     with open(dst, "wb") as f:
         w = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD, enable_crcs=True, enable_data_crcs=True)
@@ -84,31 +102,56 @@ def rewrite_mcap(src: str, dst: str, transform: Callable[[dict], dict]) -> int:
                 w.add_metadata(rec.name, meta)
             elif isinstance(rec, Message):
                 ch = scan.channels[rec.channel_id]
-                data = rec.data
-                if ch.topic == EPISODE_TOPIC:
-                    data = json.dumps(transform(json.loads(data)), separators=(",", ":")).encode()
-                if rec.channel_id not in channels:
-                    if ch.topic == EPISODE_TOPIC:
-                        doc = load(EPISODE_SCHEMA, parse_version(CURRENT[EPISODE_SCHEMA])[0])
-                        sid = w.register_schema(EPISODE_SCHEMA, SchemaEncoding.JSONSchema, json.dumps(doc).encode())
-                        enc = MessageEncoding.JSON
-                    else:
-                        s = scan.schemas[ch.schema_id]
-                        sid = w.register_schema(s.name, s.encoding, s.data)
-                        enc = ch.message_encoding
-                    channels[rec.channel_id] = w.register_channel(ch.topic, enc, sid, dict(ch.metadata))
-                w.add_message(channels[rec.channel_id], log_time=rec.log_time, publish_time=rec.publish_time,
-                              data=data, sequence=rec.sequence)
-                if ch.topic == EPISODE_TOPIC:
-                    w.flush()
-                    n += 1
+                if ch.topic != EPISODE_TOPIC:
+                    held.append((rec, rec.data))
+                    continue
+                held.append((rec, json.dumps(transform(json.loads(rec.data)), separators=(",", ":")).encode()))
+                for msg, data in held:
+                    _copy_message(w, scan, channels, msg, data)
+                held.clear()
+                w.flush()
+                n += 1
         w.finish()
-    if scan.truncated:
-        raise DataError(f"{src}: truncated MCAP; recover it first with `metagrasp convert {src} NEW.mcap`")
+    if scan.truncated and not recover:
+        raise DataError(f"{src}: truncated MCAP; recover it with `metagrasp migrate {src} --out NEW.mcap` "
+                        f"(keeps every complete episode)")
     return n
 
 
-def _mcap_version(path: str) -> str:
+def _copy_message(w, scan, channels: dict, rec, data: bytes) -> None:
+    """Write one message of ``scan`` into writer ``w``, registering its schema and channel on first use."""
+    from mcap.well_known import MessageEncoding, SchemaEncoding
+
+    from mgdata.mcap import EPISODE_TOPIC
+
+    ch = scan.channels[rec.channel_id]
+    if rec.channel_id not in channels:
+        if ch.topic == EPISODE_TOPIC:
+            doc = load(EPISODE_SCHEMA, parse_version(CURRENT[EPISODE_SCHEMA])[0])
+            sid = w.register_schema(EPISODE_SCHEMA, SchemaEncoding.JSONSchema, json.dumps(doc).encode())
+            enc = MessageEncoding.JSON
+        else:
+            s = scan.schemas[ch.schema_id]
+            sid = w.register_schema(s.name, s.encoding, s.data)
+            enc = ch.message_encoding
+        channels[rec.channel_id] = w.register_channel(ch.topic, enc, sid, dict(ch.metadata))
+    w.add_message(channels[rec.channel_id], log_time=rec.log_time, publish_time=rec.publish_time, data=data,
+                  sequence=rec.sequence)
+
+
+def mcap_is_cut(path: str) -> bool:
+    """Whether an MCAP file lacks its closing magic: cut by a crash or a partial copy (read no further)."""
+    from mgdata.mcap.topics import MAGIC
+
+    with open(path, "rb") as f:
+        f.seek(0, os.SEEK_END)
+        if f.tell() < 2 * len(MAGIC):
+            return True
+        f.seek(-len(MAGIC), os.SEEK_END)
+        return f.read() != MAGIC
+
+
+def mcap_version(path: str) -> str:
     """The episode schema version of an MCAP file, from its first episode message."""
     from mcap.records import Message
 
@@ -165,8 +208,8 @@ def _migrate_zarr(path: str) -> None:
     group.attrs.update(new)
 
 
-def _copy(src: str, dst: str) -> None:
-    if os.path.exists(dst):
+def _copy(src: str, dst: str, overwrite: bool = False) -> None:
+    if os.path.exists(dst) and not overwrite:
         raise DataError(f"{dst}: already exists; choose a new --out")
     with atomic_path(dst) as tmp:
         (shutil.copytree if os.path.isdir(src) else shutil.copyfile)(src, tmp)
