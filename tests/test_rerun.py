@@ -9,6 +9,8 @@ from mgrobot.replay.maps import trial_key
 from mgrobot.replay.trials import replay
 from mgrobot.replay.view import view
 
+from helpers import cli
+
 
 def entity_rows(path):
     rows = {}
@@ -83,15 +85,12 @@ def test_replay_of_a_real_trial(tmp_path):
     assert np.array_equal(renderer.frames(eps[0], models, [n // 2])[0], grasping)  # a pure function of the recording
 
 
+@pytest.mark.slow
 @pytest.mark.sim
 def test_evaluate_record_then_replay_cli(tmp_path):
-    import subprocess
-    import sys
-
+    """The evaluate → replay path by itself (the demo test runs it too, inside the whole pipeline)."""
     def run(*args):
-        proc = subprocess.run([sys.executable, "-m", "metagrasp.cli", *map(str, args)], capture_output=True, text=True)
-        assert proc.returncode == 0, proc.stderr
-        return proc
+        return cli(*args, check=0)
 
     trials = tmp_path / "trials.mcap"
     run("evaluate", "--policy", "random", "--scenario", "singular", "--objects", "blocks", "--grasps", "1",
