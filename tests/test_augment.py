@@ -32,7 +32,7 @@ def test_variant_order_and_item_index():
     assert item(0) == (0, False, -5) and item(5) == (0, False, 0) and item(21) == (0, True, 5)
     n = 6370
     assert item(22 * n - 1) == (n - 1, True, 5) and item(22 * 7 + 16) == (7, True, 0)
-    with pytest.raises(DataError):
+    with pytest.raises(DataError, match="indices start at 0"):
         item(-1)
 
 

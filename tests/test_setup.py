@@ -10,7 +10,7 @@ SETUP = Path(__file__).parents[1] / "tools" / "setup.sh"
 
 def archive(apt_dir: Path, codename: str):
     return subprocess.run(["bash", str(SETUP), "--archive", codename], capture_output=True, text=True,
-                          env={"METAGRASP_APT_DIR": str(apt_dir), "PATH": "/usr/bin:/bin"})
+                          env={"METAGRASP_APT_DIR": str(apt_dir), "PATH": "/usr/bin:/bin"}, timeout=60)
 
 
 def test_deb822_sources(tmp_path):

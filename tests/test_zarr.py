@@ -70,7 +70,7 @@ def test_round_trip_is_bit_exact(tmp_path, depth):
     assert (attrs["object_set"], attrs["collector"]) == ("synthetic", {"rule": "cgs"})
     assert set(attrs["arrays"]) == set(shard.fields)
     assert zarr.open_array(str(tmp_path / "s.zarr" / "pre_rgb"), mode="r").shape == (21, SIZE, SIZE, 3)
-    with pytest.raises(IndexError):
+    with pytest.raises(IndexError, match=r"sample 21 is outside \[0, 21\)"):
         shard.episode(21)
 
 
@@ -91,7 +91,7 @@ def test_block_and_columns_match_the_episodes(tmp_path):
     assert shard.metas(18) == [e.meta() for e in eps[18:]]
     assert set(shard.block(0, 3, ["label"])) == {"label"}
     assert shard.block_size == 8
-    with pytest.raises(IndexError):
+    with pytest.raises(IndexError, match=r"block \[15, 21\) is outside \[0, 20\)"):
         shard.block(15, 21)
     with pytest.raises(DataError, match="no array 'nope'"):
         shard.block(0, 2, ["nope"])
@@ -223,7 +223,7 @@ def test_a_block_killed_before_its_commit_is_ignored_then_overwritten(tmp_path, 
     path = tmp_path / "s.zarr"
     _die_at(monkeypatch, where, after=2)
     w = ZarrWriter(path, block=4, image_size=(SIZE, SIZE))
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(KeyboardInterrupt, match="killed"):
         for i in range(100):
             w.append(episode(i, seed=1))
     monkeypatch.undo()
@@ -400,7 +400,7 @@ def test_dataset_over_local_and_url_shards(tmp_path):
         np.testing.assert_array_equal(np.concatenate([x["post_rgb"] for x in blocks]),
                                       np.stack([e.post_rgb for e in want]))
         for i in (25, -26):
-            with pytest.raises(IndexError):
+            with pytest.raises(IndexError, match=r"is outside \[0, 25\)"):
                 ds[i]
     finally:
         fsspec.filesystem("memory").rm(url.split("://")[1].split("/")[0], recursive=True)
