@@ -1,5 +1,6 @@
 """Embedded object sets and the mesh-folder loader; no simulator."""
 
+import hashlib
 import warnings
 
 import numpy as np
@@ -27,6 +28,29 @@ def test_sets_have_their_sizes_and_sane_objects(name, count):
 
     graspable = [m for m in models if min(narrowest(p) for p in m.parts) < 0.085]
     assert len(graspable) >= 0.8 * count  # most fit the 85 mm gripper one way or another
+
+
+# sha256 over the "id mesh_hash mass colour" lines of each embedded set (made with numpy 2.4.6, trimesh 5.2.5,
+# scipy 1.17.1). The sets are generated, not stored: a library change that moves one vertex, mass or colour
+# silently changes every dataset collected from them. Change these only on purpose (set_digest prints them).
+GOLDEN = {
+    "train": "9944a8e9a9f4555d820810257d9ab5996640b04d009ea2fa4b8bdff39929d9d1",
+    "household": "e4520b28ec172e491a4e50e4f0cb345e046cf2ffcf85e1d106235e47c5b46adf",
+    "adversarial": "efb62c67617b814b6ed35da8242997af767bd671d22962ab9488c6b22c0e1e2c",
+    "blocks": "cbea86eafa9ffbb8105e95a087ca1ad2d3d3af104751c961cac5a8a3d8da8f8d",
+}
+
+
+def set_digest(name: str) -> str:
+    lines = "".join(f"{m.id} {m.mesh_hash} {m.mass:.6f} {' '.join(f'{c:.6f}' for c in m.color)}\n"
+                    for m in object_set(name))
+    return hashlib.sha256(lines.encode()).hexdigest()
+
+
+@pytest.mark.parametrize("name", SET_NAMES)
+def test_embedded_sets_keep_their_content(name):
+    assert set(GOLDEN) == set(SET_NAMES), "a set without a pinned digest"
+    assert set_digest(name) == GOLDEN[name], f"object set {name!r} differs from the pinned one"
 
 
 def test_sets_are_reproducible_and_disjoint():
