@@ -6,7 +6,7 @@ shape (B, 3, H, W) over the channels 0 graspable, 1 ungraspable, 2 background, f
 inside the module, so every caller (training, inference, benchmarks) feeds the same thing:
 ``uint8 / 255``.
 
-Layout (official release, ``reference/official-release.md``):
+Layout (official release, docs/DESIGN.md §6):
 
 - Encoder: a ResNet built here (no torchvision, no pretrained weights; nothing can be downloaded)
   to output stride 16, the last stage dilated instead of strided, as TF-slim's atrous ResNet.

@@ -40,7 +40,7 @@ class CollectConfig:
     seed: int = 0
     confirm: bool = True  # re-run a CGS success on the corrected pose; keep it only if it holds
     image_size: int = 224
-    profile: str = "default"  # "fast": fewer solver iterations and quicker motions (sapien-notes)
+    profile: str = "default"  # "fast": fewer solver iterations and quicker motions (docs/DESIGN.md §5)
     continuous_angle: bool = False
     block: int = DEFAULT_BLOCK
     pile: int = 0  # 0: one object per trial (the paper); N ≥ 2: a fresh pile of 2..N objects per trial

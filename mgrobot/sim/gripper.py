@@ -58,14 +58,14 @@ class GripperConfig:
 
     @classmethod
     def fast(cls, **overrides) -> "GripperConfig":
-        """The quicker motion profile of sapien-notes (≈ 30 % less physics per trial)."""
+        """The quicker motion profile of docs/DESIGN.md §5 (≈ 30 % less physics per trial)."""
         return replace(cls(descend_speed=0.5, lift_height=0.10, lift_speed=0.5, hold_s=0.15), **overrides)
 
 
 def build_workspace(image_size: int, profile: str = "default",
                     texture_id: str = "grey") -> tuple[GraspScene, "Gripper"]:
     """A scene and its gripper for a physics and motion profile: "default", or "fast" (fewer
-    solver iterations and :meth:`GripperConfig.fast` motions, sapien-notes)."""
+    solver iterations and :meth:`GripperConfig.fast` motions, docs/DESIGN.md §5)."""
     from mgrobot.sim.scene import PhysicsConfig, SceneConfig
 
     if profile == "fast":

@@ -24,7 +24,7 @@ from mgdata.errors import DataError
 from mgrobot.sim.constants import SET_NAMES
 
 MESH_SUFFIXES = (".obj", ".stl", ".glb")
-MIN_MASS = 0.02  # kg; lighter objects get kicked away by the fingers (sapien-notes)
+MIN_MASS = 0.02  # kg; lighter objects get kicked away by the fingers (docs/DESIGN.md §5)
 MAX_MASS = 0.4
 _SET_SEEDS = {"train": 35, "household": 16, "adversarial": 8, "blocks": 4}
 

@@ -1,4 +1,4 @@
-"""The SAPIEN grasp scene: a 40 cm workspace, one top-down RGB camera, a fixed light (DESIGN §5).
+"""The SAPIEN grasp scene: a 40 cm workspace, one top-down RGB camera, a fixed light (docs/DESIGN.md §5).
 
 :class:`GraspScene` owns the simulator. Everything that moves the world goes through
 :meth:`GraspScene.step` or :meth:`GraspScene.touch`, so :meth:`GraspScene.observe` can reuse the
@@ -35,7 +35,7 @@ TABLE_HALF = 0.6  # the table is larger than the view so nothing is ever seen fa
 
 @dataclass(frozen=True)
 class PhysicsConfig:
-    """PhysX settings measured to hold grasps (sapien-notes); 12/1 iterations is the fast profile."""
+    """PhysX settings measured to hold grasps (docs/DESIGN.md §5); 12/1 iterations is the fast profile."""
 
     timestep: float = 1 / 240
     position_iterations: int = 20
