@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from mgdata.cliargs import at_least
@@ -21,18 +22,26 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "RUN/best.pt, RUN/metrics.jsonl and RUN/curves.png. Under torchrun it trains with DDP "
                     "(--batch is the global batch). With --resume the run continues exactly where RUN/last.pt "
                     "left it: options left out come from the checkpoint, and options that define the run (data, "
-                    "network, optimizer, batch, split, seed) cannot change.")
-    p.add_argument("--data", nargs="+", metavar="SHARD", help="Zarr shard(s): episode or augmented (path or URL)")
+                    "network, optimizer, batch, split, seed) cannot change. Ctrl-C writes RUN/last.pt at the "
+                    "step boundary and names the --resume command; one process trains in RUN at a time.")
+    p.add_argument("--data", nargs="+", metavar="SHARD",
+                   help="Zarr shard(s): episode or augmented (path or URL), or a collection folder "
+                        "(collect.json beside shard-*.zarr), which stands for its shards")
     p.add_argument("--out", required=True, metavar="RUN",
-                   help="run folder (created; must not hold a run unless --resume)")
+                   help="run folder (created; must not hold a run unless --resume, never a file or a shard "
+                        "being read)")
     p.add_argument("--preset", choices=PRESETS, help="network size (default small; full = ResNet-50)")
     p.add_argument("--arch", choices=ARCHS, help="network (default metagrasp)")
     p.add_argument("--input-noise", type=float, metavar="SIGMA",
                    help="multiply the normalised input by N(1, SIGMA) in training (default 0; official 0.01)")
     length = p.add_mutually_exclusive_group()
-    length.add_argument("--epochs", type=_positive, help="passes over the training items (default 1)")
-    length.add_argument("--steps", type=_positive, help="optimizer steps in total (counting resumed ones)")
-    p.add_argument("--batch", type=_positive, help="global batch size (default 8)")
+    length.add_argument("--epochs", type=_positive, help="passes over the training items (default 1; at most 10^6)")
+    length.add_argument("--steps", type=_positive,
+                        help="optimizer steps in total (counting resumed ones; at most 10^9)")
+    p.add_argument("--batch", type=_positive,
+                   help="global batch size (default 8). Checked against the memory of the device before the run: "
+                        "refused when what the backward pass must keep exceeds it, warned when twice that exceeds "
+                        "what is free now")
     p.add_argument("--balanced", action="store_true", default=None,
                    help="each batch half positives, half negatives (official: --batch 16 --balanced)")
     p.add_argument("--augment", nargs="?", const="random", choices=AUGMENT_CHOICES,
@@ -55,13 +64,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--image-size", type=_positive,
                    help="pad the images (table grey, background) to this square, as the official release pads 200² "
                         "to 288² (default: the shards' size; smaller is refused)")
-    p.add_argument("--threads", type=_positive, help="torch CPU threads (default: torch's)")
-    p.add_argument("--workers", type=_nonneg, help="data loader processes (default 0: in the main process)")
+    p.add_argument("--threads", type=_positive,
+                   help="torch CPU threads (default: torch's; more than 4 per CPU is refused)")
+    p.add_argument("--workers", type=_nonneg,
+                   help="data loader processes (default 0: in the main process; more than 4 per CPU is refused)")
     p.add_argument("--device", choices=DEVICES, help="default auto: CUDA if present")
     p.add_argument("--amp", choices=AMP_MODES,
                    help="mixed precision on CUDA (auto: bf16 where supported, else fp16 with loss scaling)")
     p.add_argument("--eval-every", type=_positive, metavar="STEPS", help="evaluate every STEPS (default: each epoch)")
     p.add_argument("--save-every", type=_positive, metavar="STEPS", help="write last.pt every STEPS (default 500)")
+    p.add_argument("--checkpoint-minutes", type=_minutes, metavar="MIN",
+                   help="also write last.pt when MIN minutes have passed since the last one (default 10; "
+                        "fractions allowed; 0: off), so a killed slow run loses at most that much")
     p.add_argument("--predict-episodes", type=_nonneg, metavar="N",
                    help="held-out positives checked with full 16-rotation inference at each evaluation (default 16)")
     p.add_argument("--radius", type=_nonneg, help="pixel tolerance of the grasp-point checks (default 3)")
@@ -94,15 +108,33 @@ def register(sub: argparse._SubParsersAction) -> None:
 _positive, _nonneg = at_least(1), at_least(0)
 
 
+def _minutes(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of minutes") from None
+    if not 0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"{text} must be 0 (off) or a positive number of minutes")
+    return value
+
+
 def _train(args) -> int:
     from dataclasses import fields
 
-    from mgmodel.trainer import TrainConfig, train
+    from mgmodel.trainer import TrainConfig, TrainingInterrupted, resume_command, train
 
     same = {f.name for f in fields(TrainConfig)} - {"out", "data", "progress"}  # argparse dest = field name
     cfg = TrainConfig(out=args.out, data=tuple(args.data) if args.data else None,
                       progress=False if args.no_progress else None, **{name: getattr(args, name) for name in same})
-    result = train(cfg)
+    try:
+        result = train(cfg)
+    except TrainingInterrupted as e:  # main() prints "interrupted" and this
+        args.interrupted_hint = f" at step {e.step}; {e.checkpoint} saved, continue with `{resume_command(args.out)}`"
+        raise
+    except KeyboardInterrupt:
+        if os.path.exists(os.path.join(args.out, "last.pt")):
+            args.interrupted_hint = f"; continue from the run's last checkpoint with `{resume_command(args.out)}`"
+        raise
     m = result["metrics"] or {}
     if m:
         rot = next((k for k in m if k.startswith("rot_precision_r")), None)

@@ -70,6 +70,7 @@ import os
 import warnings
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -81,13 +82,15 @@ from mgdata.augment import (AUGMENTED_KIND, VARIANTS, AugmentedShard, AugmentedV
                             read_training, shard_kind)
 from mgdata.errors import DataError
 from mgdata.labels import BACKGROUND, TABLE_GREY, LabelConfig, LabeledSample, label_map
+from mgdata.mcap.topics import MAGIC as MCAP_MAGIC
+from mgdata.outputs import is_url
 from mgdata.records import TrainingSample
 from mgdata.sampler import AUGMENT_MODES
 from mgdata.splits import object_mask, split_by_object
 from mgdata.zarr import ZarrShard
 
-__all__ = ["AUGMENT_MODES", "BUFFER_BLOCKS", "GraspDataset", "Packed", "TrainingData", "expand", "labeled_batch",
-           "labeled_item", "open_training_data", "pad_image", "pad_sample"]
+__all__ = ["AUGMENT_MODES", "BUFFER_BLOCKS", "COLLECTION_FILE", "GraspDataset", "Packed", "TrainingData", "expand",
+           "labeled_batch", "labeled_item", "open_training_data", "pad_image", "pad_sample", "resolve_shards"]
 
 #: Default window, in blocks: episode blocks are worth 22 items each under "all"; augmented ones are not.
 BUFFER_BLOCKS = {"episodes": 4, AUGMENTED_KIND: 16}
@@ -488,15 +491,59 @@ def pad_sample(s, size: int, pad: tuple[int, int]):
     return TrainingSample(rgb, mask, s.u + left, s.v + top, s.angle, s.label)
 
 
+#: The run record ``metagrasp collect`` writes beside its ``shard-*.zarr`` (mgrobot.collect; named here, as
+#: mgmodel never imports mgrobot).
+COLLECTION_FILE = "collect.json"
+
+
+def _is_mcap(path: Path) -> bool:
+    if path.suffix.lower() == ".mcap":
+        return True
+    try:
+        with path.open("rb") as f:
+            return f.read(len(MCAP_MAGIC)) == MCAP_MAGIC
+    except OSError:
+        return False
+
+
+def resolve_shards(paths) -> list[str]:
+    """``--data`` as shard paths: a collection folder (``collect.json`` beside ``shard-*.zarr``) stands for
+    its shards, in order; whatever else is not a shard is refused with its fix (an MCAP log, a missing
+    path, a folder of shards). Other paths and URLs pass unchanged, for the shard reader to judge."""
+    out = []
+    for p in map(os.fspath, paths):
+        path = Path(p)
+        if is_url(p) or (path / "zarr.json").is_file():
+            out.append(p)
+        elif not path.exists():
+            raise DataError(f"{p}: no such file or folder; --data takes the Zarr shards that metagrasp collect "
+                            f"or convert write (or a collection folder)")
+        elif path.is_file() and _is_mcap(path):
+            raise DataError(f"{p}: an MCAP log; training reads Zarr shards: run `metagrasp convert {p} "
+                            f"{path.with_suffix('.zarr')}` and train on that shard")
+        elif path.is_dir() and (path / COLLECTION_FILE).is_file():
+            shards = sorted(q for q in path.glob("shard-*.zarr") if q.is_dir())
+            if not shards:
+                raise DataError(f"{p}: a collection folder without shards (no shard-*.zarr); collect into it first")
+            out.extend(str(q) for q in shards)
+        elif path.is_dir() and (stores := sorted(q.name for q in path.glob("*.zarr") if q.is_dir())):
+            raise DataError(f"{p}: a folder of {len(stores)} Zarr store(s) ({', '.join(stores[:3])}"
+                            f"{', …' if len(stores) > 3 else ''}), not a shard; pass them: --data {p}/*.zarr")
+        else:
+            out.append(p)
+    return out
+
+
 def open_training_data(paths, val_fraction: float = 0.15, seed: int = 0, augment=False, batch: int = 8,
                        balanced: bool = False, image_size: int | None = None, split: str = "scene") -> TrainingData:
     """The train/val datasets of ``paths`` (episode or augmented shards, one kind), split by object.
 
     Validation reads episode shards: ``paths`` themselves, or the source shards an augmented
     shard names in its attributes. Where those are gone, all 22 variants of the held-out objects
-    are validated instead (22x slower, same objects), with a warning.
+    are validated instead (22x slower, same objects), with a warning. A collection folder stands
+    for its shards (:func:`resolve_shards`).
     """
-    paths = [os.fspath(p) for p in paths]
+    paths = resolve_shards(paths)
     if augment not in AUGMENT_MODES:
         raise DataError(f"augment: {augment!r} is not one of none, random, all")
     kinds = {shard_kind(p) for p in paths}

@@ -16,18 +16,25 @@ from mgdata.splits import SPLITS
 
 from mgmodel.choices import AMP_MODES, ARCHS, AUGMENT_CHOICES, DEVICES, PRESETS, REDUCTIONS
 
-__all__ = ["DEFAULTS", "RUN_FIELDS", "SESSION_FIELDS", "TrainConfig"]
+__all__ = ["DEFAULTS", "MAX_EPOCHS", "MAX_STEPS", "PER_CPU", "RUN_FIELDS", "SESSION_FIELDS", "TrainConfig",
+           "cpu_count"]
 
 #: What decides a run's results; on ``resume`` these come from the checkpoint, and a different
 #: explicit value is refused.
 RUN_FIELDS = ("data", "arch", "preset", "input_noise", "batch", "balanced", "augment", "lr", "momentum", "decay",
               "decay_steps", "reduction", "clip", "val_fraction", "split", "seed", "image_size")
 #: How this session runs and reports; on ``resume`` left-out ones come from the checkpoint, given ones win.
-SESSION_FIELDS = ("threads", "workers", "device", "amp", "eval_every", "save_every", "predict_episodes", "radius")
+SESSION_FIELDS = ("threads", "workers", "device", "amp", "eval_every", "save_every", "checkpoint_minutes",
+                  "predict_episodes", "radius")
 DEFAULTS = dict(arch="metagrasp", preset="small", input_noise=0.0, batch=8, balanced=False, augment="none", lr=1e-3,
                 momentum=0.0, decay=0.77, decay_steps=200_000, reduction="official", clip=True, val_fraction=0.15,
                 split="scene", seed=0, workers=0, device="auto", amp="auto", eval_every=0, save_every=500,
-                predict_episodes=16, radius=3)
+                checkpoint_minutes=10.0, predict_episodes=16, radius=3)
+#: Per CPU, the most ``workers`` or ``threads`` a run may ask for: past it, processes or threads only
+#: contend (and thousands of workers exhaust the machine), so a larger count is taken for a typo.
+PER_CPU = 4
+#: ``steps`` and ``epochs`` past these are typos rather than runs (a billion steps is years here).
+MAX_STEPS, MAX_EPOCHS = 10**9, 10**6
 
 
 @dataclass(frozen=True)
@@ -62,6 +69,7 @@ class TrainConfig:
     amp: str | None = None
     eval_every: int | None = None
     save_every: int | None = None
+    checkpoint_minutes: float | None = None  # also write last.pt when this long has passed since the last one (0: off)
     predict_episodes: int | None = None
     radius: int | None = None
     resume: bool = False
@@ -96,14 +104,16 @@ class TrainConfig:
         return cfg
 
     def check(self) -> None:
+        cpus = cpu_count()
         checks = [
             (bool(self.data), "data: give at least one shard (--data SHARD...)"),
             (self.arch in ARCHS, f"arch: {self.arch!r} is not one of {', '.join(ARCHS)}"),
             (self.preset in PRESETS, f"preset: {self.preset!r} is not one of {', '.join(PRESETS)}"),
             (0 <= self.input_noise < 1, f"input_noise: {self.input_noise} must be in [0, 1)"),
             (self.epochs is None or self.steps is None, "give --epochs or --steps, not both"),
-            (self.epochs is None or self.epochs >= 1, f"epochs: {self.epochs} must be at least 1"),
-            (self.steps is None or self.steps >= 1, f"steps: {self.steps} must be at least 1"),
+            (self.epochs is None or 1 <= self.epochs <= MAX_EPOCHS,
+             f"epochs: {self.epochs} is outside 1..{MAX_EPOCHS}"),
+            (self.steps is None or 1 <= self.steps <= MAX_STEPS, f"steps: {self.steps} is outside 1..{MAX_STEPS}"),
             (self.batch >= 1, f"batch: {self.batch} must be at least 1"),
             (self.augment in AUGMENT_CHOICES, f"augment: {self.augment!r} is not one of {', '.join(AUGMENT_CHOICES)}"),
             (not self.balanced or self.batch % 2 == 0,
@@ -119,11 +129,19 @@ class TrainConfig:
             (self.image_size is None or 16 <= self.image_size <= 2048,
              f"image_size: {self.image_size} is outside 16..2048"),
             (self.threads is None or self.threads >= 1, f"threads: {self.threads} must be at least 1"),
+            (self.threads is None or self.threads <= PER_CPU * cpus,
+             f"threads: {self.threads} is more than {PER_CPU}x this machine's {cpus} CPUs; use at most "
+             f"{PER_CPU * cpus} ({cpus} is usual)"),
             (self.workers >= 0, f"workers: {self.workers} must be 0 or more"),
+            (self.workers <= PER_CPU * cpus,
+             f"workers: {self.workers} is more than {PER_CPU}x this machine's {cpus} CPUs; use at most "
+             f"{PER_CPU * cpus} (1 to {cpus} is usual)"),
             (self.device in DEVICES, f"device: {self.device!r} is not one of {', '.join(DEVICES)}"),
             (self.amp in AMP_MODES, f"amp: {self.amp!r} is not one of {', '.join(AMP_MODES)}"),
             (self.eval_every >= 0, f"eval_every: {self.eval_every} must be 0 (each epoch) or more"),
             (self.save_every >= 1, f"save_every: {self.save_every} must be at least 1"),
+            (0 <= self.checkpoint_minutes < math.inf,
+             f"checkpoint_minutes: {self.checkpoint_minutes} must be 0 (off) or a positive number"),
             (self.predict_episodes >= 0, f"predict_episodes: {self.predict_episodes} must be 0 or more"),
             (self.radius >= 0, f"radius: {self.radius} must be 0 or more"),
         ]
@@ -135,6 +153,14 @@ class TrainConfig:
         d = asdict(self)
         d["data"] = list(d["data"]) if d["data"] is not None else None
         return d
+
+
+def cpu_count() -> int:
+    """The CPUs this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
 
 
 def _show(value) -> str:

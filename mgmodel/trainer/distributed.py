@@ -18,7 +18,7 @@ import torch.distributed as dist
 
 from mgdata.errors import DataError
 
-__all__ = ["DistEnv", "amp_dtype", "average", "gather", "pick_device", "process_group", "seeded_generator"]
+__all__ = ["DistEnv", "agree", "amp_dtype", "average", "gather", "pick_device", "process_group", "seeded_generator"]
 
 
 @dataclass(frozen=True)
@@ -67,6 +67,15 @@ def average(value: torch.Tensor, env: DistEnv) -> torch.Tensor:
         dist.all_reduce(value)
         value /= env.world
     return value
+
+
+def agree(flag: bool, env: DistEnv, device: torch.device) -> bool:
+    """Whether any rank's ``flag`` is set, the same answer on every rank (a collective step: all call it)."""
+    if env.world == 1:
+        return flag
+    value = torch.tensor([int(flag)], device=device)
+    dist.all_reduce(value, op=dist.ReduceOp.MAX)
+    return bool(value.item())
 
 
 def gather(obj, env: DistEnv) -> list:

@@ -1,11 +1,12 @@
 """The training loop (docs/DESIGN.md §6): SGD with exponential decay, checkpoints, exact resume,
 held-out-object metrics, CPU or CUDA (mixed precision), one process or torch DDP (torchrun).
 
-A run is one folder ``RUN``: ``last.pt`` (after every evaluation, every ``save_every`` steps and
-at the end), ``best.pt`` (the evaluation with the highest aligned grasp-point precision within ``radius``
-px, ties broken by the lower validation loss), ``metrics.jsonl`` (one line per step, ``"kind": "train"``,
-and one per evaluation, ``"kind": "val"``, whose metrics :mod:`mgmodel.trainer.evaluation` describes)
-and ``curves.png``.
+A run is one folder ``RUN``: ``last.pt`` (after every evaluation, every ``save_every`` steps, when
+``checkpoint_minutes`` have passed since the last one, on Ctrl-C and at the end), ``best.pt`` (the
+evaluation with the highest aligned grasp-point precision within ``radius`` px, ties broken by the
+lower validation loss), ``metrics.jsonl`` (one line per step, ``"kind": "train"``, and one per
+evaluation, ``"kind": "val"``, whose metrics :mod:`mgmodel.trainer.evaluation` describes) and
+``curves.png``.
 
 Exact resume. The batches of epoch e are a function of (seed, e, workers) alone
 (:class:`mgmodel.loader.GraspDataset` with ``set_epoch``), so a resumed run reads past the
@@ -16,7 +17,9 @@ neither loading nor evaluation draws from the global RNG. On the CPU, with the s
 count, S steps straight and S/2 + S/2 resumed give the same losses bit for bit
 (``tests/test_train.py``). Lines that a killed run logged after its last checkpoint are dropped
 from ``metrics.jsonl`` when it resumes. Resuming with another ``--workers`` is allowed but changes
-the order of the remaining batches (a warning says so).
+the order of the remaining batches (a warning says so). Ctrl-C is held back while a step trains
+and logs, so the ``last.pt`` it writes (:class:`TrainingInterrupted`) is a step boundary and
+resumes exactly too. One process trains in ``RUN`` at a time (:class:`mgdata.lock.FolderLock`).
 
 DDP: under ``torchrun`` (WORLD_SIZE > 1) every rank iterates the same global batch stream and
 keeps the slice ``batch[rank::world]`` of each global batch, so ``batch`` is the global batch,
@@ -31,25 +34,69 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import shlex
+import signal
 import sys
+import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager, nullcontext
+from dataclasses import replace
 from pathlib import Path
 
 import torch
 from torch.utils.data import DataLoader
 
+from mgdata.atomic import write_text
 from mgdata.errors import DataError
+from mgdata.lock import LOCK_FILE, FolderLock
+from mgdata.outputs import claim_output
 
 from mgmodel.checkpoint import load_checkpoint, make_checkpoint, rng_state, save_checkpoint, set_rng_state
-from mgmodel.loader import TrainingData, open_training_data
+from mgmodel.loader import TrainingData, open_training_data, resolve_shards
 from mgmodel.nets import ModelConfig
 from mgmodel.trainer.config import TrainConfig
 from mgmodel.trainer.curves import write_curves
-from mgmodel.trainer.distributed import (DistEnv, amp_dtype, average, gather, pick_device, process_group,
+from mgmodel.trainer.distributed import (DistEnv, agree, amp_dtype, average, gather, pick_device, process_group,
                                          seeded_generator)
 from mgmodel.trainer.evaluation import better, evaluate, run_loss
+from mgmodel.trainer.resources import check_memory
 
-__all__ = ["Trainer", "train"]
+__all__ = ["Trainer", "TrainingInterrupted", "resume_command", "train"]
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C ended the run after ``checkpoint`` was written at ``step``: ``--resume`` continues it exactly."""
+
+    def __init__(self, checkpoint: Path, step: int):
+        super().__init__(f"{checkpoint} saved at step {step}")
+        self.checkpoint, self.step = checkpoint, step
+
+
+def resume_command(out: str | Path) -> str:
+    """The command that continues the run in ``out``."""
+    return f"metagrasp train --resume --out {shlex.quote(str(out))}"
+
+
+@contextmanager
+def held_interrupt() -> Iterator[None]:
+    """Hold Ctrl-C (SIGINT) back until the block ends, then raise it: a step is trained and logged whole.
+
+    Only where Python's own handler is in place and in the main thread (signals go nowhere else).
+    """
+    if threading.current_thread() is not threading.main_thread() or \
+            signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        yield
+        return
+    pending = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: pending.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if pending:
+        raise KeyboardInterrupt
 
 
 class Trainer:
@@ -63,8 +110,9 @@ class Trainer:
         self.out = Path(cfg.out)
         if cfg.batch % self.env.world:
             raise DataError(f"batch: {cfg.batch} is not divisible by the {self.env.world} processes")
-        torch.manual_seed(cfg.seed)
         mcfg = ModelConfig.from_preset(cfg.preset, cfg.arch, input_size=data.image_size, input_noise=cfg.input_noise)
+        check_memory(mcfg, data.image_size, cfg.batch, self.device, self.amp, self.env.world)
+        torch.manual_seed(cfg.seed)
         model = mcfg.build().to(self.device)
         if self.env.world > 1 and self.device.type == "cuda":
             model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
@@ -86,6 +134,7 @@ class Trainer:
             self.model = model
         self.epochs = None if cfg.steps is not None else (cfg.epochs or 1)
         self._log = None
+        self._saved_at = time.monotonic()
 
     def finished(self) -> bool:
         return self.step >= self.cfg.steps if self.epochs is None else self.epoch >= self.epochs
@@ -130,6 +179,14 @@ class Trainer:
             save_checkpoint(self.out / "last.pt", ckpt)
             if best:
                 save_checkpoint(self.out / "best.pt", ckpt)
+        self._saved_at = time.monotonic()
+
+    def save_due(self) -> bool:
+        """Whether ``checkpoint_minutes`` have passed since the last save (all ranks get one answer)."""
+        minutes = self.cfg.checkpoint_minutes
+        if not minutes:
+            return False
+        return agree(time.monotonic() - self._saved_at >= 60 * minutes, self.env, self.device)
 
     # -- logging
 
@@ -147,7 +204,7 @@ class Trainer:
                     continue  # a line torn by a kill
                 if rec.get("step", 0) <= self.step:
                     kept.append(line)
-        path.write_text("".join(k + "\n" for k in kept))
+        write_text(path, "".join(k + "\n" for k in kept))
         self._log = path.open("a", buffering=1)
 
     def log(self, record: dict) -> None:
@@ -199,16 +256,17 @@ class Trainer:
             while not self.finished():
                 trained = 0
                 for items in self._batches():
-                    loss = self.train_step(items)
-                    if not math.isfinite(loss):
-                        raise DataError(f"step {self.step + 1}: the loss is {loss}; lower --lr or check the data")
-                    self.step += 1
-                    self.batch_in_epoch += 1
-                    trained += 1
-                    done_since += 1
-                    rate = done_since * cfg.batch / max(time.perf_counter() - tick, 1e-9)
-                    self.log({"kind": "train", "step": self.step, "epoch": self.epoch, "loss": loss,
-                              "lr": self.scheduler.get_last_lr()[0], "samples_per_s": round(rate, 2)})
+                    with held_interrupt():
+                        loss = self.train_step(items)
+                        if not math.isfinite(loss):
+                            raise DataError(f"step {self.step + 1}: the loss is {loss}; lower --lr or check the data")
+                        self.step += 1
+                        self.batch_in_epoch += 1
+                        trained += 1
+                        done_since += 1
+                        rate = done_since * cfg.batch / max(time.perf_counter() - tick, 1e-9)
+                        self.log({"kind": "train", "step": self.step, "epoch": self.epoch, "loss": loss,
+                                  "lr": self.scheduler.get_last_lr()[0], "samples_per_s": round(rate, 2)})
                     bar.update(1)
                     bar.set_postfix(loss=f"{loss:.4f}", epoch=self.epoch, refresh=False)
                     if self.epochs is None and self.finished():
@@ -216,22 +274,24 @@ class Trainer:
                     if cfg.eval_every and self.step % cfg.eval_every == 0:
                         self.evaluate_and_save()
                         last_eval, tick, done_since = self.step, time.perf_counter(), 0
-                    elif self.step % cfg.save_every == 0:
+                    elif self.step % cfg.save_every == 0 or self.save_due():
                         self.save()
                 else:  # the epoch's batches are used up
                     if trained == 0 and self.batch_in_epoch == 0:
                         raise DataError("the training data yields no batch; lower --batch or add data")
-                    self.epoch += 1
-                    self.batch_in_epoch = 0
+                    with held_interrupt():
+                        self.epoch += 1
+                        self.batch_in_epoch = 0
                     if not cfg.eval_every and not self.finished():
                         self.evaluate_and_save()
                         last_eval, tick, done_since = self.step, time.perf_counter(), 0
             if last_eval != self.step:
                 self.evaluate_and_save()
         except KeyboardInterrupt:
-            if self.env.world == 1:
-                self.save()
-            raise
+            if self.env.world > 1:  # the other ranks may be gone: no collective save
+                raise
+            self.save()
+            raise TrainingInterrupted(self.out / "last.pt", self.step) from None
         finally:
             bar.close()
             if self._log is not None:
@@ -240,17 +300,21 @@ class Trainer:
         return {"step": self.step, "epoch": self.epoch, "metrics": self.last_metrics, "best": self.best}
 
     def evaluate_and_save(self) -> None:
+        """Evaluate (Ctrl-C may end it: the run's state is untouched), then record and save it whole."""
         metrics = None
         if self.env.main:
             metrics = evaluate(self.module, self.data, self.cfg, self.device, self.amp)
             metrics.update(step=self.step, epoch=self.epoch)
-            self.last_metrics = metrics
-            self.log({"kind": "val", **metrics})
-        key = f"grasp_point_precision_r{self.cfg.radius}"
-        is_better = self.env.main and better(metrics, self.best, key)
-        if is_better:
-            self.best = {"step": metrics["step"], "metric": key, "value": metrics[key], "val_loss": metrics["val_loss"]}
-        self.save(best=is_better)
+        with held_interrupt():
+            key = f"grasp_point_precision_r{self.cfg.radius}"
+            is_better = self.env.main and better(metrics, self.best, key)
+            if self.env.main:
+                self.last_metrics = metrics
+                self.log({"kind": "val", **metrics})
+            if is_better:
+                self.best = {"step": metrics["step"], "metric": key, "value": metrics[key],
+                             "val_loss": metrics["val_loss"]}
+            self.save(best=is_better)
         if self.env.main:
             write_curves(self.out / "metrics.jsonl", self.out / "curves.png")
 
@@ -260,9 +324,31 @@ def train(cfg: TrainConfig, data: TrainingData | None = None) -> dict:
 
     Under torchrun this joins the process group (gloo on the CPU, NCCL on CUDA) and leaves it at
     the end. ``data`` is for tests and notebooks; by default it is opened from ``cfg.data``.
+    The options and ``out`` are checked before any work (a file, a shard being read, a folder
+    that cannot be written are refused); ``out`` is held by one process at a time (rank 0 locks
+    it), and a folder this call made is removed again if it fails before writing anything.
     """
     env = DistEnv.from_env()
     out = Path(cfg.out)
+    if cfg.data:
+        cfg = replace(cfg, data=tuple(resolve_shards(cfg.data)))
+    if not cfg.resume:  # a resumed run's options are checked once the checkpoint has filled them in
+        cfg = cfg.resolved()
+    claim_output(out, _stores(cfg.data), force=True, folder=True)
+    if out.is_dir() and not os.access(out, os.W_OK | os.X_OK):
+        raise DataError(f"{out}: not writable (read-only file system or no permission); choose another --out")
+    made = not out.exists()
+    try:
+        with FolderLock(out) if env.main else nullcontext():
+            return _train(cfg, data, env, out)
+    except BaseException:
+        if made and env.main and out.is_dir() and {p.name for p in out.iterdir()} <= {LOCK_FILE}:
+            (out / LOCK_FILE).unlink(missing_ok=True)
+            out.rmdir()
+        raise
+
+
+def _train(cfg: TrainConfig, data: TrainingData | None, env: DistEnv, out: Path) -> dict:
     checkpoint = None
     if cfg.resume:
         last = out / "last.pt"
@@ -274,12 +360,10 @@ def train(cfg: TrainConfig, data: TrainingData | None = None) -> dict:
             print(f"metagrasp train: warning: --workers {cfg.workers} differs from the run's {before}: the rest of "
                   f"this epoch comes in another order than an uninterrupted run would give", file=sys.stderr)
         cfg = cfg.resolved(checkpoint["train_config"])
+        claim_output(out, _stores(cfg.data), force=True, folder=True)  # the checkpoint's shards are inputs too
     else:
         if (out / "last.pt").exists():
             raise DataError(f"{out}: already holds a run (last.pt); pass --resume to continue it or choose a new --out")
-        if out.exists() and not out.is_dir():
-            raise DataError(f"{out}: exists and is not a folder; choose a new --out")
-        cfg = cfg.resolved()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     with process_group(env, cfg.device):
@@ -290,6 +374,12 @@ def train(cfg: TrainConfig, data: TrainingData | None = None) -> dict:
         if checkpoint is not None:
             _check_same_data(checkpoint["data"], data.info)
         return Trainer(cfg, data, env, checkpoint).fit()
+
+
+def _stores(paths) -> list[str]:
+    """The shards among ``paths`` that a run folder must not be or lie in (a folder that is no Zarr store
+    is refused by the reader, with its own message)."""
+    return [p for p in paths or () if not Path(p).is_dir() or (Path(p) / "zarr.json").is_file()]
 
 
 def _check_same_data(old: dict, new: dict) -> None:
