@@ -21,16 +21,26 @@ KIT = REPO.parent / "shared" / "objects" / "kit"  # real KIT scans where shared/
 CLI_TIMEOUT = 300  # s: a verb at test size takes seconds; a hung one fails the test instead of stalling the suite
 
 
-def cli(*args, check: int | None = None, timeout: float = CLI_TIMEOUT, **run_kw) -> subprocess.CompletedProcess:
-    """``python -m metagrasp.cli ARGS`` in a fresh process from the repository root, output captured as text.
+def python_env() -> dict:
+    """The environment with this checkout first on ``PYTHONPATH``, for children run from anywhere."""
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+
+
+def run_python(*argv, check: int | None = None, timeout: float = CLI_TIMEOUT, **run_kw) -> subprocess.CompletedProcess:
+    """``python ARGV`` in a fresh process from the repository root, this checkout importable, output captured as text.
 
     ``check``: the exit code it must end with (the assertion shows its output).
     """
-    proc = subprocess.run([sys.executable, "-m", "metagrasp.cli", *map(str, args)], cwd=REPO, capture_output=True,
+    proc = subprocess.run([sys.executable, *map(str, argv)], cwd=REPO, env=python_env(), capture_output=True,
                           text=True, timeout=timeout, **run_kw)
     if check is not None:
         assert proc.returncode == check, proc.stdout + proc.stderr
     return proc
+
+
+def cli(*args, **kw) -> subprocess.CompletedProcess:
+    """``python -m metagrasp.cli ARGS``, the console entry point, through :func:`run_python`."""
+    return run_python("-m", "metagrasp.cli", *args, **kw)
 
 
 def write_shard(path, episodes: Iterable, size: int = 64, block: int = 8, **writer_kw) -> list:
@@ -50,11 +60,9 @@ def write_log(path, episodes: Iterable, **writer_kw):
     return path
 
 
-def start_python(*argv, env: dict | None = None, **popen_kw) -> subprocess.Popen:
-    """``python ARGV`` (``-c CODE …`` or ``-m MODULE …``) from the repository root with this checkout importable."""
-    path = os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])
-    return subprocess.Popen([sys.executable, *map(str, argv)], cwd=REPO,
-                            env={**os.environ, "PYTHONPATH": path, **(env or {})}, **popen_kw)
+def start_python(*argv, **popen_kw) -> subprocess.Popen:
+    """``python ARGV`` (``-c CODE …`` or ``-m MODULE …``) started from the repository root, this checkout importable."""
+    return subprocess.Popen([sys.executable, *map(str, argv)], cwd=REPO, env=python_env(), **popen_kw)
 
 
 def wait_for(proc: subprocess.Popen, condition: Callable[[], bool], timeout: float, what: str = "the child") -> None:

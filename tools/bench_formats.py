@@ -120,11 +120,14 @@ def main() -> None:
     n = args.episodes
     base_w = statistics.median(times["numpy save/load"][0])
     base_r = statistics.median(times["numpy save/load"][1])
-    print(f"{n} episodes of {args.size}², 4 images each ({mb:.1f} MB raw), median of {args.repeats} interleaved runs, one core")
-    print(f"{'format':<16} {'write ep/s':>10} {'write MB/s':>10} {'vs numpy':>8} {'read ep/s':>10} {'read MB/s':>10} {'vs numpy':>8} {'disk MB':>8}")
+    print(f"{n} episodes of {args.size}², 4 images each ({mb:.1f} MB raw), median of {args.repeats} interleaved runs, "
+          "one core")
+    print(f"{'format':<16} {'write ep/s':>10} {'write MB/s':>10} {'vs numpy':>8} {'read ep/s':>10} {'read MB/s':>10} "
+          f"{'vs numpy':>8} {'disk MB':>8}")
     for name, (ws, rs, size) in times.items():
         w, r = statistics.median(ws), statistics.median(rs)
-        print(f"{name:<16} {n / w:>10.0f} {mb / w:>10.0f} {base_w / w:>7.2f}× {n / r:>10.0f} {mb / r:>10.0f} {base_r / r:>7.2f}× {size / 1e6:>8.1f}")
+        print(f"{name:<16} {n / w:>10.0f} {mb / w:>10.0f} {base_w / w:>7.2f}× {n / r:>10.0f} {mb / r:>10.0f} "
+              f"{base_r / r:>7.2f}× {size / 1e6:>8.1f}")
     both = statistics.median([a + b for a, b in zip(times["mcap"][0], times["zarr (blocks)"][0])])
     print(f"mcap + zarr write together: {n / both:.0f} episodes/s ({1e3 * both / n:.2f} ms per episode)")
 

@@ -106,11 +106,12 @@ def rotation_times(size: int, reps: int, device: torch.device) -> dict[str, list
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--presets", nargs="+", default=["small", "full"], choices=["small", "full"])
     p.add_argument("--arch", nargs="+", default=["metagrasp"], choices=["metagrasp", "mag", "mag-bg"])
     p.add_argument("--device", default="cpu", help="cpu or cuda[:N] (default cpu)")
+    p.add_argument("--size", type=int, default=None, help="input side in pixels (default: each preset's own)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's own)")
     p.add_argument("--small-batch", type=int, default=8, help="training batch of the small preset (default 8)")
     p.add_argument("--full-batch", type=int, default=None,
@@ -133,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for preset in args.presets:
         for arch in args.arch:
-            cfg = ModelConfig.from_preset(preset, arch)
+            cfg = ModelConfig.from_preset(preset, arch, **({"input_size": args.size} if args.size else {}))
             size = cfg.input_size
             reps = args.reps or (5 if preset == "small" else 3)
             batch = args.small_batch if preset == "small" else (args.full_batch or (8 if device.type == "cuda" else 2))

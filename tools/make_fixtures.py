@@ -1,17 +1,17 @@
 #!/usr/bin/env python3
 """Write the frozen schema-1.0 fixtures in tests/fixtures/v1_0/ (an MCAP file and a Zarr shard).
 
-Version 1.0 episodes had no scene.texture_id / scene.lighting_id (nor 1.2's trajectory.object_pose), and 1.0 shards had no
-next_episode_id / episode_schema_version. The files are committed; this script documents how
-they were made and is not run by the tests.
+Version 1.0 episodes had no scene.texture_id / scene.lighting_id (nor 1.2's trajectory.object_pose), and 1.0
+shards had no next_episode_id / episode_schema_version. The files are committed; this script documents how they
+were made, and a smoke test checks that it still makes the same content.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import shutil
-import sys
 import tempfile
 
 import numpy as np
@@ -44,7 +44,8 @@ def main(out: str = "tests/fixtures/v1_0") -> None:
         for ep in eps:
             w.append(ep)
     group = zarr.open_group(shard, mode="r+", zarr_format=3)
-    group["meta"][:3] = np.array([json.dumps(downgrade_episode(json.loads(s))) for s in group["meta"][:3]], dtype=object)
+    group["meta"][:3] = np.array([json.dumps(downgrade_episode(json.loads(s))) for s in group["meta"][:3]],
+                                 dtype=object)
     attrs = {k: v for k, v in group.attrs.items() if k not in ("next_episode_id", "episode_schema_version")}
     attrs["schema_version"] = "1.0"
     group.attrs.clear()
@@ -53,4 +54,6 @@ def main(out: str = "tests/fixtures/v1_0") -> None:
 
 
 if __name__ == "__main__":
-    main(*sys.argv[1:])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("out", nargs="?", default="tests/fixtures/v1_0", help="folder to (re)write (default %(default)s)")
+    main(ap.parse_args().out)

@@ -1,0 +1,98 @@
+"""Smoke tests of tools/: every benchmark at a tiny size prints the figures it promises; make_fixtures still makes
+the committed fixtures. The figures themselves are not checked (they are the machine's), only that they are there."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+
+import numpy as np
+import pytest
+import zarr
+from mcap.reader import make_reader
+
+from helpers import REPO, run_python
+
+FIXTURES = REPO / "tests" / "fixtures" / "v1_0"
+
+
+def tool(name: str, *args, timeout: float = 240) -> str:
+    """Run ``tools/NAME ARGS``; it must succeed. Returns its standard output."""
+    return run_python(REPO / "tools" / name, *args, check=0, timeout=timeout).stdout
+
+
+def row(out: str, start: str) -> list[str]:
+    """The cells after ``start`` of the one table row (figures follow) that begins with it."""
+    lines = [line for line in out.splitlines() if re.match(rf"\s*{re.escape(start)}\s+[-\d]", line)]
+    assert len(lines) == 1, (start, out)
+    return lines[0].strip()[len(start):].split()
+
+
+def positive(cell: str) -> bool:
+    value = float(cell.rstrip("×%").replace(",", ""))
+    return math.isfinite(value) and value > 0
+
+
+def test_bench_formats_times_every_format():
+    out = tool("bench_formats.py", "-n", 4, "-r", 1, "--size", 32, "--no-pin")
+    assert out.startswith("4 episodes of 32², 4 images each")
+    for name in ("numpy save/load", "mcap", "zarr (blocks)", "zarr (episodes)"):
+        write_eps, _, write_vs, read_eps, _, read_vs, _ = row(out, name)
+        assert positive(write_eps) and positive(read_eps), name
+        assert write_vs.endswith("×") and read_vs.endswith("×"), name  # ratios to numpy: tiny ones round to 0.00×
+    assert row(out, "numpy save/load")[2] == row(out, "numpy save/load")[5] == "1.00×"
+    assert re.search(r"^mcap \+ zarr write together: \d+ episodes/s \([\d.]+ ms per episode\)$", out, re.M)
+
+
+def test_bench_loader_times_each_loader_layout_and_stage(tmp_path):
+    result = tmp_path / "loader.json"
+    out = tool("bench_loader.py", "--n", 4, "--items", 320, "--reps", 1, "--baseline", 16, "--workers", 0,
+               "--write-workers", 1, "--json", result)
+    r = json.loads(result.read_text())
+    assert (r["episodes"], r["items"], r["materialize"]["samples"]) == (4, 88, 88)
+    assert "materialize 4 → 88: " in out and "4 episodes → 88 augmented items" in out
+    want = {f"{kind}/{layout}/w0" for kind in ("lazy", "zarr", "numpy") for layout in ("full", "compact")}
+    assert set(r["loader"]) == want
+    for key, v in r["loader"].items():
+        kind, layout, _ = key.split("/")
+        assert v["samples_per_s"] > 0 and v["cpu_ms_per_sample"] > 0, key
+        assert row(out, f"{kind:<8} {layout}")[0] == "0"
+    assert len(r["stages_ms"]) == 7 and all(k in out for k in r["stages_ms"])
+    assert set(r["handover"]) == {"full", "compact"} and all(v > 0 for v in r["handover"].values())
+
+
+def test_bench_model_times_training_prediction_and_rotation():
+    out = tool("bench_model.py", "--presets", "small", "--threads", 1, "--reps", 1, "--small-batch", 2, "--size", 64)
+    assert "# done small/metagrasp" in out
+    cells = row(out, "small  metagrasp")
+    assert len(cells) == 12 and cells[1:3] == ["64", "2"]  # params, size, batch, then 9 timings and ratios
+    assert all(positive(c) for c in cells)
+
+
+@pytest.mark.sim
+def test_bench_collect_times_the_bare_loop_and_the_full_collector():
+    out = tool("bench_collect.py", "--workers", 1, "--trials", 2, "--rounds", 1, "--image-size", 64,
+               "--profile", "fast", "--objects", "blocks")
+    assert "image 64 px, profile fast, collector cgs" in out and "first render (shader compile)" in out
+    bare, full = row(out, "1  bare"), row(out, "1  full")
+    assert bare[0] == full[0] == "2"  # trials each
+    assert len(bare) == 8 and len(full) == 10 and positive(bare[2]) and positive(full[2])  # trials/s
+    assert re.search(r"^load average [\d.]+ at the end", out, re.M)
+
+
+def _messages(path) -> list:
+    with open(path, "rb") as f:
+        return [(c.topic, m.log_time, m.data) for _, c, m in make_reader(f).iter_messages(log_time_order=False)]
+
+
+def test_make_fixtures_makes_the_committed_fixtures(tmp_path):
+    """The same content as the committed files (not the same bytes: codecs and the writer's header moved on)."""
+    out = tmp_path / "v1_0"
+    assert tool("make_fixtures.py", out, timeout=120).strip() == f"wrote {out}"
+    assert _messages(out / "episodes.mcap") == _messages(FIXTURES / "episodes.mcap")
+    made, kept = (zarr.open_group(str(p / "episodes.zarr"), mode="r") for p in (out, FIXTURES))
+    assert dict(made.attrs) == dict(kept.attrs) and made.attrs["schema_version"] == "1.0"
+    assert sorted(made.array_keys()) == sorted(kept.array_keys())
+    for name in made.array_keys():
+        np.testing.assert_array_equal(made[name][:], kept[name][:], err_msg=name)
