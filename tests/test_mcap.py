@@ -235,13 +235,13 @@ def _rerun_binary() -> str | None:
     return str(beside) if beside.exists() else shutil.which("rerun")
 
 
-@pytest.mark.skipif(_rerun_binary() is None, reason="the `rerun` CLI from rerun-sdk is not installed")
 @pytest.mark.parametrize("encoding,component", [("raw", "Image:buffer"), ("png", "EncodedImage:blob")])
 def test_rerun_converts_the_file_headless(tmp_path, encoding, component):
     src = write_log(tmp_path / "run.mcap", [synthetic_episode(i, size=32, depth=True) for i in range(2)],
-                 image_encoding=encoding)
+                    image_encoding=encoding)
     rrd = tmp_path / "run.rrd"
     rerun = _rerun_binary()
+    assert rerun, "no `rerun` CLI: it comes with rerun-sdk, a hard dependency"
     subprocess.run([rerun, "mcap", "convert", str(src), "-o", str(rrd)], check=True, capture_output=True, timeout=120)
     assert rrd.stat().st_size > 0
     listing = subprocess.run([rerun, "rrd", "print", "-v", str(rrd)], check=True, capture_output=True, text=True,
