@@ -5,7 +5,9 @@ from pathlib import Path
 
 import pytest
 
-SETUP = Path(__file__).parents[1] / "tools" / "setup.sh"
+from helpers import REPO
+
+SETUP = REPO / "tools" / "setup.sh"
 
 
 def archive(apt_dir: Path, codename: str):
