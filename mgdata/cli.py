@@ -167,16 +167,16 @@ def _convert(args) -> int:
         raise DataError("convert needs at least one SRC and one DST")
     *sources, dest = args.paths
     out_kind = args.to or ("mcap" if dest.endswith(".mcap") else "zarr")
-    for s in sources:
-        if kind(s) == "mcap":
-            try:
-                version, current = mcap_version(s), CURRENT["metagrasp.grasp_episode"]
-            except DataError:
-                continue  # no episode to tell the version by: reading it says what is wrong
-            if parse_version(version) < parse_version(current):
-                raise DataError(f"{s}: episodes are v{version}, older than v{current}; run `metagrasp migrate {s} "
-                                f"--out NEW.mcap` first (it also recovers a truncated file), then convert NEW.mcap")
+    logs = [s for s in sources if kind(s) == "mcap"]
     _claim(dest, sources, args.force, folder=out_kind == "zarr")
+    for s in logs:  # an old log is refused before any is converted, naming the one command that recovers it
+        try:
+            version, current = mcap_version(s), CURRENT["metagrasp.grasp_episode"]
+        except DataError:
+            continue  # no episode to tell the version by: reading it says what is wrong
+        if parse_version(version) < parse_version(current):
+            raise DataError(f"{s}: episodes are v{version}, older than v{current}; run `metagrasp migrate {s} "
+                            f"--out NEW.mcap` first (it also recovers a truncated file), then convert NEW.mcap")
     merge = Merge(sources, renumber=args.renumber)
     episodes = tqdm(merge, desc="converting", unit="ep", disable=None)
     n = write_episodes(dest, episodes, out_kind=out_kind, overwrite=args.force, late_attrs=merge.attrs)

@@ -47,7 +47,8 @@ class Report:
 
     def line(self) -> str:
         if self.fatal:
-            return f"INVALID {self.path}: {self.fatal}"
+            fatal = self.fatal.removeprefix(f"{self.path}: ")  # the line names the path once
+            return f"INVALID {self.path}: {fatal}"
         head = f"{'ok' if self.ok else 'INVALID'} {self.path}: {self.kind}, {self.episodes} {self.unit} " \
                f"({self.positives} positive, {self.episodes - self.positives} negative)"
         extra = [*self.notes]
@@ -89,6 +90,7 @@ def _validate_mcap(path: str, report: Report) -> None:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", TruncatedMcapWarning)
         for n, ep in enumerate(reader.episodes()):
+            report.episodes += 1
             _count(report, ep.episode_id, ep.label, ids)
             _check_angle(report, f"#{n}", ep)
     for w in caught:
@@ -113,13 +115,13 @@ class _Arrays:
     """Reads a shard's arrays chunk by chunk, recording each absent or undecodable range as damage
     and marking its samples as unknown instead of trusting zarr's fill values."""
 
-    def __init__(self, arrays: dict, count: int, report: Report):
+    def __init__(self, arrays: dict, count: int, report: Report, sparse: frozenset[str]):
         from mgdata.zarr.store import has_checksums, missing_ranges, stored_keys
 
         self.arrays, self.count, self.report = arrays, count, report
         self.lost = {name: np.zeros(count, bool) for name in arrays}
         for name, arr in arrays.items():
-            for a, b in missing_ranges(arr, stored_keys(arr), 0, count):
+            for a, b in [] if name in sparse else missing_ranges(arr, stored_keys(arr), 0, count):
                 self._damage(name, a, b, "missing (chunk file absent)")
         self.unchecked = [name for name, arr in arrays.items() if arr.ndim > 1 and not has_checksums(arr)]
 
@@ -174,7 +176,7 @@ def _validate_episodes(path: str, report: Report) -> None:
     attrs, n = shard.attrs, len(shard)
     h, w = attrs["image_height"], attrs["image_width"]
     report.kind = "zarr"
-    arrays = _Arrays(shard.arrays, n, report)
+    arrays = _Arrays(shard.arrays, n, report, shard.sparse)
     columns = {name: arrays.column(name, dtype) for name, dtype in COLUMNS.items() if name in shard.arrays}
     metas = arrays.column(META, object) if n else []
     images = [name for name in shard.fields if name in shard.arrays and shard.arrays[name].ndim > 1]
@@ -193,8 +195,8 @@ def _validate_episodes(path: str, report: Report) -> None:
 
 def _episode_row(report: Report, i: int, text, images: dict | None, columns: dict, lost: dict,
                  size: tuple[int, int], ids: set) -> None:
-    """One sample of an episode shard: its JSON rebuilt as the reader does (where no image of it is
-    lost: ``images`` None), then each column against it."""
+    """One sample of an episode shard: its episode rebuilt as a reader does (skipped where one of its
+    images is lost: ``images`` None, already reported as damage), then each column against its JSON."""
     from mgdata.zarr.episodes import parse_meta
 
     where = f"#{i}"
@@ -270,7 +272,7 @@ def _validate_augmented(path: str, report: Report) -> None:
     attrs, n = shard.attrs, len(shard)
     h, w = attrs["image_height"], attrs["image_width"]
     report.kind, report.unit, report.episodes = "augmented zarr", "samples", n
-    arrays = _Arrays(shard.arrays, n, report)
+    arrays = _Arrays(shard.arrays, n, report, shard.sparse)
     col = {name: arrays.column(name, dtype) for name, dtype in AUG_COLUMNS.items()}
     for _ in arrays.images(AUG_IMAGES, shard.block_size):
         pass  # decoding is the check: absent, cut or flipped chunks are recorded as damage

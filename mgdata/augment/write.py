@@ -184,8 +184,8 @@ def materialize(sources, dest: str | os.PathLike, *, block: int = DEFAULT_BLOCK,
                    "source_index": src - table.starts[shard_of], "variant": var,
                    "flip": np.array([f for f, _ in view.variants], bool)[var],
                    "degrees": np.array([float(d) for _, d in view.variants])[var], "object": object_of[src]}
-        for name, values in columns.items():
-            group[name][:] = values.astype(AUG_COLUMNS[name])
+        for name, values in columns.items():  # every chunk stored, zeros too: an absent one is then damage
+            group[name].with_config({"write_empty_chunks": True})[:] = values.astype(AUG_COLUMNS[name])
         group.update_attributes({"count": n})  # the commit marker, written last
         os.replace(partial, local)
     except BaseException:

@@ -16,7 +16,7 @@ import numpy as np
 from mgdata.errors import DataError
 from mgdata.records import TrainingSample, provenance
 from mgdata.zarr.episodes import ShardReader, ZarrShard
-from mgdata.zarr.store import KIND, StoredChunks, get_array, open_group, read_samples
+from mgdata.zarr.store import KIND, StoredChunks, get_array, has_checksums, open_group, read_samples
 
 __all__ = ["AUGMENTED_KIND", "AUG_COLUMNS", "AUG_IMAGES", "AugmentedShard", "open_shard", "shard_kind"]
 
@@ -51,7 +51,10 @@ class AugmentedShard(ShardReader):
             if arr.shape[0] < self._count:
                 raise DataError(f"{self.path}: array {name!r} holds {arr.shape[0]} samples but count is {self._count}")
             self._arrays[name] = arr
-        self._stored = StoredChunks(self.path)
+        # Columns have every chunk stored since the images carry checksums (both came in together);
+        # before, zarr skipped all-zero column chunks (a one-source shard's source_shard, say).
+        self.sparse = frozenset() if has_checksums(self._arrays["image"]) else frozenset(AUG_COLUMNS)
+        self._stored = StoredChunks(self.path, self.sparse)
 
     @property
     def fields(self) -> tuple[str, ...]:

@@ -263,6 +263,10 @@ class ShardReader:
     def name(self) -> str:
         return self._attrs["shard"]
 
+    #: Arrays whose absent chunks are zeros by design (see :class:`~mgdata.zarr.store.StoredChunks`);
+    #: the episode writer has always stored every chunk.
+    sparse: frozenset[str] = frozenset()
+
     @property
     def arrays(self) -> dict[str, zarr.Array]:
         """The opened zarr arrays by name, for checks that look below the samples (``metagrasp validate``)."""

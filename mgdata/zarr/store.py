@@ -206,13 +206,19 @@ def missing_ranges(arr: zarr.Array, keys: set[str], start: int, stop: int) -> li
 
 
 class StoredChunks:
-    """A reader's view of which chunk files exist, listed once per array on first use."""
+    """A reader's view of which chunk files exist, listed once per array on first use.
 
-    def __init__(self, where: str):
-        self.where = where
+    ``sparse``: arrays whose writer let zarr skip chunks equal to the fill value, so that an absent
+    chunk there is data (zeros), not damage.
+    """
+
+    def __init__(self, where: str, sparse: frozenset[str] = frozenset()):
+        self.where, self.sparse = where, sparse
         self._keys: dict[str, set[str]] = {}
 
     def gaps(self, name: str, arr: zarr.Array, start: int, stop: int) -> list[tuple[int, int]]:
+        if name in self.sparse:
+            return []
         if name not in self._keys:
             self._keys[name] = stored_keys(arr)
         return missing_ranges(arr, self._keys[name], start, stop)
