@@ -108,8 +108,7 @@ def run_demo(args) -> int:
 
 def _held_out_image(data: Path, checkpoint: Path, dest: Path) -> Path | None:
     """The pre-grasp image of an episode whose object the training run held out."""
-    import cv2
-
+    from mgdata.inspect import write_png
     from mgdata.zarr import open_dataset
     from mgmodel.checkpoint import load_checkpoint
 
@@ -118,6 +117,6 @@ def _held_out_image(data: Path, checkpoint: Path, dest: Path) -> Path | None:
     for i in range(len(dataset)):
         ep = dataset.episode(i)
         if not held or ep.objects[0].id in held:
-            cv2.imwrite(str(dest), cv2.cvtColor(ep.pre_rgb, cv2.COLOR_RGB2BGR))
+            write_png(dest, ep.pre_rgb)
             return dest
     return None

@@ -6,6 +6,8 @@ import collections
 import math
 from dataclasses import dataclass, field
 
+import os
+
 import cv2
 import numpy as np
 
@@ -132,7 +134,17 @@ def contact_sheet(episodes: list[Episode], columns: int = 8, cell: int = 160) ->
     return sheet
 
 
-def write_png(path: str, rgb: np.ndarray) -> None:
-    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+def write_png(path: str | os.PathLike, rgb: np.ndarray) -> None:
+    """Write an RGB picture (its format from the name's extension), encoded in memory and renamed into place,
+    so a full disk is an OSError naming the file, never a half-written picture or a libpng message."""
+    from mgdata.atomic import write_bytes
+
+    ext = os.path.splitext(str(path))[1] or ".png"
+    try:
+        ok, data = cv2.imencode(ext, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    except cv2.error:
+        ok = False
+    if not ok:
         from mgdata.errors import DataError
-        raise DataError(f"cannot write image {path}: unknown extension or folder missing")
+        raise DataError(f"{path}: cannot write an image with the extension {ext!r}; use .png")
+    write_bytes(path, data.tobytes())

@@ -27,8 +27,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from mgdata.atomic import atomic_path
 from mgdata.errors import DataError
+from mgdata.inspect import write_png
 from mgdata.labels import TABLE_GREY
 from mgdata.records import N_ANGLES
 
@@ -213,18 +213,11 @@ def prediction_grid(image: np.ndarray, pred: Prediction, cols: int = 4, length_p
 
 
 def write_image(path: str | Path, rgb: np.ndarray) -> Path:
-    """Write an RGB picture atomically (:mod:`mgdata.atomic`: a failed write leaves the old file or none);
-    cv2 picks the format by the extension, which the temporary keeps."""
+    """Write an RGB picture atomically (:func:`mgdata.inspect.write_png`: the format from the extension)."""
     path = Path(path)
     if not cv2.haveImageWriter(str(path)):
         raise DataError(f"{path}: no image format for this name; use a .png or .jpg file name")
-    with atomic_path(path) as tmp:
-        try:
-            ok = cv2.imwrite(str(tmp), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-        except cv2.error:
-            ok = False
-        if not ok:
-            raise DataError(f"{path}: cannot write an image here (use a .png or .jpg name in a writable folder)")
+    write_png(path, rgb)
     return path
 
 

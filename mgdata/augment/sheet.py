@@ -10,6 +10,7 @@ import numpy as np
 
 from mgdata.augment.transform import VARIANTS, augment
 from mgdata.errors import DataError
+from mgdata.inspect import write_png
 from mgdata.labels import BACKGROUND, GRASPABLE, UNGRASPABLE, LabelConfig, LabeledSample, label_map
 from mgdata.records import TrainingSample
 
@@ -67,6 +68,5 @@ def variants_sheet(sample: TrainingSample, cfg: LabelConfig, path: str | os.Path
     gap = np.full((tiles[0].shape[0], 4, 3), 255, np.uint8)
     rows = [np.hstack([x for t in tiles[r * 11:(r + 1) * 11] for x in (t, gap)][:-1]) for r in range(2)]
     sheet = np.vstack([rows[0], np.full((8, rows[0].shape[1], 3), 255, np.uint8), rows[1]])
-    if not cv2.imwrite(str(path), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR)):
-        raise DataError(f"variants_sheet: could not write {path}")
+    write_png(path, sheet)
     return sheet
