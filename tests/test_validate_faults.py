@@ -201,6 +201,21 @@ def test_augmented_shard_validates_ok(augmented):
     one_line(cli("validate", augmented), 0, rf"^ok {augmented}: augmented zarr, {n} samples \(\d+ positive", "stdout")
 
 
+def test_an_older_augmented_shard_reads_and_validates(shard, tmp_path, monkeypatch):
+    """Before checksums, augment let zarr skip all-zero column chunks: there an absent chunk is zeros, not damage."""
+    from mgdata.augment import materialize
+    from mgdata.zarr import AugmentedShard
+    from mgdata.zarr.store import CODECS
+
+    monkeypatch.setattr("mgdata.augment.write.image_codecs", lambda name, codec: CODECS[codec])
+    old = materialize([str(shard)], tmp_path / "old.zarr", block=16, workers=1, progress=False)
+    for f in (old.path / Path("source_shard") / "c").iterdir():  # one source: the column is all zeros
+        f.unlink()
+    assert (AugmentedShard(old.path).column("source_shard") == 0).all()
+    one_line(cli("validate", old.path), 0, r"^ok .*: augmented zarr, \d+ samples .*; no per-chunk checksums on "
+                                           r"image, mask \(an older shard\)", "stdout")
+
+
 def test_augmented_shard_damage_is_found(augmented):
     f = augmented / "image" / "c" / "1" / "0" / "0" / "0"
     data = bytearray(f.read_bytes())
