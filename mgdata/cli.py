@@ -122,7 +122,6 @@ def _inspect(args) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from mgdata.atomic import atomic_path
     from mgdata.errors import DataError
     from mgdata.formats import iter_episodes, kind
     from mgdata.inspect import Stats, contact_sheet, write_png
@@ -149,8 +148,7 @@ def _inspect(args) -> int:
     print(json.dumps(stats.as_dict(), indent=2) if args.json else stats.report())
     if args.grid:
         keep.sort(key=lambda e: e.episode_id)
-        with atomic_path(args.grid) as tmp:
-            write_png(str(tmp), contact_sheet(keep))
+        write_png(args.grid, contact_sheet(keep))  # encoded in memory, renamed into place
         print(f"contact sheet of {len(keep)} samples: {args.grid}", file=sys.stderr)
     return 0
 
