@@ -46,3 +46,13 @@ def test_the_layout_picture_is_drawn(tmp_path):
                          text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+
+
+def test_pyproject_lists_every_package():
+    """setuptools is given the packages by name: a new room left out would be missing from a wheel."""
+    import tomllib
+
+    listed = set(tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {".".join(p.parent.relative_to(REPO).parts) for pkg in layout.PACKAGES
+             for p in (REPO / pkg).rglob("__init__.py")}
+    assert found <= listed, sorted(found - listed)

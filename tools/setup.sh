@@ -8,6 +8,7 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="${METAGRASP_VENV:-$ROOT/.venv}"
 PY="${PYTHON:-python3}"
 TORCH_PIN="${METAGRASP_TORCH:-torch==2.13.0}"
+LOCK="${METAGRASP_CONSTRAINTS:-$ROOT/tools/constraints.txt}"  # the versions the tests ran with
 MIN_MESA="24.3"
 
 say() { printf '[setup] %s\n' "$*" >&2; }
@@ -103,16 +104,16 @@ ensure_venv() {
         "$PY" -m venv "$VENV" || die "'$PY -m venv' failed: install python3-venv"
     fi
     local stamp="$VENV/.metagrasp-installed" want
-    want="$(cat "$ROOT/pyproject.toml" | sha256sum | cut -c1-16)-$TORCH_PIN"
+    want="$(cat "$ROOT/pyproject.toml" "$LOCK" | sha256sum | cut -c1-16)-$TORCH_PIN"
     if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
         return
     fi
     say "installing the Python dependencies (CPU torch: $TORCH_PIN)"
     local log="$VENV/pip-install.log"
-    # torch first and pinned, so that no dependency pulls a CUDA build.
+    # torch first and pinned, so that no dependency pulls a CUDA build; everything at the locked versions.
     if ! { "$VENV/bin/python" -m pip install --upgrade pip &&
-           "$VENV/bin/python" -m pip install "$TORCH_PIN" &&
-           "$VENV/bin/python" -m pip install -e "$ROOT[test]"; } > "$log" 2>&1; then
+           "$VENV/bin/python" -m pip install "$TORCH_PIN" -c "$LOCK" &&
+           "$VENV/bin/python" -m pip install -e "$ROOT[test]" -c "$LOCK"; } > "$log" 2>&1; then
         tail -n 20 "$log" >&2
         die "pip install failed (full log: $log)"
     fi
