@@ -4,6 +4,8 @@ Only :mod:`~mgrobot.sim.constants` is re-exported here: it needs no SAPIEN, so t
 its names as choices. The other modules are imported by their paths.
 """
 
-from mgrobot.sim.constants import COLLECTORS, MAX_OPENING, PROFILES, SET_NAMES, TEXTURES
+from mgrobot.sim.constants import (AUTO_METRES_MAX, AUTO_MM_MIN, COLLECTORS, MAX_OPENING, PROFILES, SET_NAMES, TEXTURES,
+                                   UNITS, WORKERS_PER_CPU)
 
-__all__ = ["COLLECTORS", "MAX_OPENING", "PROFILES", "SET_NAMES", "TEXTURES"]
+__all__ = ["AUTO_METRES_MAX", "AUTO_MM_MIN", "COLLECTORS", "MAX_OPENING", "PROFILES", "SET_NAMES", "TEXTURES", "UNITS",
+           "WORKERS_PER_CPU"]

@@ -3,7 +3,8 @@ before any simulator starts, and every module that checks a setting checks it ag
 
 from __future__ import annotations
 
-__all__ = ["COLLECTORS", "MAX_OPENING", "PROFILES", "SET_NAMES", "TEXTURES"]
+__all__ = ["AUTO_METRES_MAX", "AUTO_MM_MIN", "COLLECTORS", "MAX_OPENING", "PROFILES", "SET_NAMES", "TEXTURES",
+           "UNITS", "WORKERS_PER_CPU"]
 
 #: Collection rules: the corrective grasp strategy, and the random rule (the No-CGS ablation).
 COLLECTORS = ("cgs", "random")
@@ -15,3 +16,12 @@ SET_NAMES = ("train", "household", "adversarial", "blocks")
 TEXTURES = ("grey", "checker", "wood", "speckle", "cloth")
 #: m: the RG2-like gripper's widest opening (85 mm in the authors' release).
 MAX_OPENING = 0.085
+#: Length units of mesh files (``--units``): auto decides from the largest extent, see the two bounds.
+UNITS = ("auto", "m", "mm")
+#: ``--units auto``: a mesh at most this many units across is read as metres (1 m: already too big to grasp).
+AUTO_METRES_MAX = 1.0
+#: ``--units auto``: a mesh more than this many units across is read as millimetres (a 2 cm object or larger);
+#: between the two bounds (a 10 cm object in centimetres, a 5 mm one in millimetres) auto refuses to guess.
+AUTO_MM_MIN = 20.0
+#: ``collect --workers``: at most this many worker processes per CPU (more only queue for the same cores).
+WORKERS_PER_CPU = 4

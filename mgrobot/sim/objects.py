@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import math
 import warnings
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,7 +22,7 @@ from scipy.spatial.transform import Rotation
 
 from mgdata.errors import DataError
 
-from mgrobot.sim.constants import SET_NAMES
+from mgrobot.sim.constants import AUTO_METRES_MAX, AUTO_MM_MIN, SET_NAMES, UNITS
 
 MESH_SUFFIXES = (".obj", ".stl", ".glb")
 MIN_MASS = 0.02  # kg; lighter objects get kicked away by the fingers (docs/DESIGN.md §5)
@@ -384,38 +385,61 @@ def _collision_parts(mesh: trimesh.Trimesh, collision: str) -> tuple[np.ndarray,
     return (mesh.convex_hull.vertices,)
 
 
+def _scale_for(path: Path, size: float, units: str) -> float:
+    """The factor to metres of a mesh ``size`` units across: ``--units`` m or mm, or the auto rule.
+
+    auto: at most :data:`AUTO_METRES_MAX` across is metres, more than :data:`AUTO_MM_MIN` is
+    millimetres (with a warning); between the two no reading gives a graspable object for sure (a
+    10 cm object in centimetres, a 5 mm one in millimetres), so it refuses and names ``--units``.
+    """
+    if units != "auto":
+        return {"m": 1.0, "mm": 0.001}[units]
+    if size <= AUTO_METRES_MAX:
+        return 1.0
+    if size > AUTO_MM_MIN:
+        warnings.warn(f"{path.name}: {size:.0f} units across, read as millimetres (--units auto); "
+                      "pass --units mm to say so, or --units m to refuse", stacklevel=3)
+        return 0.001
+    raise DataError(f"{path}: {size:.3g} units across, which --units auto does not guess (metres up to "
+                    f"{AUTO_METRES_MAX:g}, millimetres above {AUTO_MM_MIN:g}): pass --units m or --units mm, "
+                    "or rescale the file (centimetres are neither)")
+
+
 def load_mesh(path: str | Path, set_name: str | None = None, units: str = "auto", collision: str = "hull",
               density: float = 500.0, skip_bad: bool = False) -> ObjectModel | None:
     """Read one .obj/.stl/.glb file into an :class:`ObjectModel` (metres).
 
-    ``units``: ``"m"`` trusts the file, ``"mm"`` scales by 0.001, ``"auto"`` treats a mesh larger
-    than 1 m as millimetres (with a warning). A broken, empty or degenerate mesh raises a one-line
-    :class:`DataError` naming the file, or is skipped with a warning when ``skip_bad``.
+    ``units`` (the CLI's ``--units``): ``"m"`` trusts the file, ``"mm"`` scales by 0.001, ``"auto"``
+    follows :func:`_scale_for`'s rule and refuses the sizes it cannot tell apart, even with
+    ``skip_bad`` (that is a question for the user, not a broken file). A broken, empty or
+    degenerate mesh, or one with a NaN/inf vertex (checked on the file's own vertex array, before
+    trimesh's cleaning would drop it with its faces), raises a one-line :class:`DataError` naming
+    the file, or is skipped with a warning when ``skip_bad``.
     """
     path = Path(path)
+    if units not in UNITS:
+        raise DataError(f"--units {units!r}: expected one of {', '.join(UNITS)}")
     try:
-        mesh = trimesh.load(path, force="mesh")
+        mesh = trimesh.load(path, force="mesh", process=False)
     except Exception as e:  # trimesh raises anything from IndexError to UnicodeDecodeError on junk
         return _fail(path, f"cannot be read as a mesh ({type(e).__name__}: {e})", skip_bad)
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0 or len(mesh.vertices) < 4:
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         return _fail(path, "empty mesh (no triangles)", skip_bad)
-    if not np.all(np.isfinite(mesh.vertices)):
-        return _fail(path, "vertices contain NaN or inf", skip_bad)
+    finite = np.isfinite(np.asarray(mesh.vertices)).all(axis=1)
+    if not finite.all():
+        return _fail(path, f"{int((~finite).sum())} of {len(finite)} vertices are NaN or inf (the first is vertex "
+                           f"{int(np.flatnonzero(~finite)[0]) + 1}); fix the file", skip_bad)
+    mesh.process()  # what trimesh.load does by default: merge duplicate vertices (the same result, tested)
+    if len(mesh.faces) == 0 or len(mesh.vertices) < 4:
+        return _fail(path, "empty mesh (no triangles)", skip_bad)
     size = float(mesh.extents.max())
-    scale = {"m": 1.0, "mm": 0.001}.get(units)
-    if units == "auto":
-        scale = 1.0
-        if size > 1.0:
-            scale = 0.001
-            warnings.warn(f"{path.name}: {size:.0f} units across, read as millimetres (pass units='m' to refuse)",
-                          stacklevel=2)
-    elif scale is None:
-        raise DataError(f"units={units!r}: expected 'auto', 'm' or 'mm'")
+    scale = _scale_for(path, size, units)
     if size * scale > 1.0:
-        return _fail(path, f"{size * scale:.2f} m across: too large for a 0.4 m workspace "
-                           "(units in mm? pass units='mm')", skip_bad)
+        hint = " (units in mm? pass --units mm)" if units != "mm" else ""
+        return _fail(path, f"{size * scale:.2f} m across: too large for a 0.4 m workspace{hint}", skip_bad)
     if mesh.extents.min() * scale < 5e-4:
-        return _fail(path, "degenerate mesh (flat: thinner than 0.5 mm)", skip_bad)
+        hint = " (units in m? pass --units m)" if units == "mm" else ""
+        return _fail(path, f"degenerate mesh (flat: thinner than 0.5 mm){hint}", skip_bad)
     try:
         hull = mesh.convex_hull
     except Exception as e:  # qhull refuses (near-)coplanar point sets
@@ -446,17 +470,44 @@ def load_mesh_folder(path: str | Path, skip_bad: bool = False, **kwargs) -> list
     return [m for m in models if m is not None]
 
 
-def resolve_objects(spec: str, skip_bad: bool = False) -> tuple[str, list[ObjectModel]]:
-    """(set name, models) for an embedded set name or a folder of meshes (named after the folder).
+def folder_label(spec: str) -> str:
+    """A mesh folder's name in reports: its own name, or the path as given where that name is an
+    embedded set's (a folder is never reported as ``adversarial``) or empty (``.``)."""
+    name = Path(spec).name
+    return name if name and name not in SET_NAMES else (spec.rstrip("/") or spec)
 
-    ``skip_bad`` skips unreadable mesh files with a warning instead of failing on the first one.
+
+def resolve_objects(spec: str, skip_bad: bool = False, units: str = "auto",
+                    label: str | None = None) -> tuple[str, list[ObjectModel]]:
+    """(set name, models) for an embedded set name or a folder of meshes (named by :func:`folder_label`,
+    or ``label``).
+
+    ``skip_bad`` skips unreadable mesh files with a warning instead of failing on the first one;
+    ``units`` is :func:`load_mesh`'s (embedded sets are in metres).
     """
     if spec in SET_NAMES:
         return spec, object_set(spec)
     path = Path(spec)
     if path.is_dir():
-        models = load_mesh_folder(path, skip_bad=skip_bad)
+        label = label or folder_label(spec)
+        models = load_mesh_folder(path, skip_bad=skip_bad, units=units, set_name=label)
         if not models:
             raise DataError(f"{path}: no readable meshes")
-        return path.name, models
+        return label, models
     raise DataError(f"objects {spec!r}: not a set ({', '.join(SET_NAMES)}) nor a folder of meshes")
+
+
+def resolve_sets(specs: list[str], skip_bad: bool = False, units: str = "auto") -> list[tuple[str, list[ObjectModel]]]:
+    """:func:`resolve_objects` of each spec, a set given twice once, and every set's name unique in the run:
+    folders that share a name (``a/meshes b/meshes``) are named by their paths as given, so the table,
+    the plot and results.json keep them apart."""
+    chosen: dict[str, str] = {}  # what the spec names (a set, or a folder's real path) → the spec
+    for spec in specs:
+        key = spec if spec in SET_NAMES else str(Path(spec).resolve())
+        chosen.setdefault(key, spec)
+    labels = {spec: spec if spec in SET_NAMES else folder_label(spec) for spec in chosen.values()}
+    counts = Counter(labels.values())
+    for spec, label in labels.items():
+        if counts[label] > 1 and spec not in SET_NAMES:
+            labels[spec] = spec.rstrip("/") or spec
+    return [resolve_objects(spec, skip_bad=skip_bad, units=units, label=labels[spec]) for spec in chosen.values()]
