@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from urllib.parse import quote
 
 import cv2
 import numpy as np
@@ -24,7 +25,7 @@ from mgdata.records import Episode
 from mgrobot.replay.maps import trial_key
 from mgrobot.sim.constants import MAX_OPENING
 
-__all__ = ["TILE", "TrialRenderer", "policy_view", "trial_picture", "write_frames"]
+__all__ = ["TILE", "TrialRenderer", "frame_stem", "policy_view", "trial_picture", "write_frames"]
 
 TILE = 256  # px: side of each tile of the picture
 
@@ -156,9 +157,14 @@ def trial_picture(ep: Episode, renderer: TrialRenderer, models: dict, maps: np.n
     return sheet
 
 
+def frame_stem(ep: Episode) -> str:
+    """``<shard>_trial_<id>``, the shard quoted so that a set named by its path (``a/meshes``) stays one file name."""
+    return f"{quote(ep.shard, safe='')}_trial_{ep.episode_id}"
+
+
 def write_frames(episodes: list[Episode], out_dir: str | Path, maps: dict[str, np.ndarray] | None = None,
                  n_frames: int = 7) -> list[Path]:
-    """One PNG per trial in ``out_dir`` (``<shard>_trial_<id>.png``); returns the paths written."""
+    """One PNG per trial in ``out_dir`` (:func:`frame_stem`, each written whole); returns the paths written."""
     from mgrobot.replay.trials import object_models
 
     if not episodes:
@@ -173,7 +179,7 @@ def write_frames(episodes: list[Episode], out_dir: str | Path, maps: dict[str, n
         if key not in renderers:
             renderers[key] = TrialRenderer(*key)
         picture = trial_picture(ep, renderers[key], models, (maps or {}).get(trial_key(ep)), n_frames)
-        path = out / f"{ep.shard}_trial_{ep.episode_id}.png"
+        path = out / f"{frame_stem(ep)}.png"
         with atomic_path(path) as tmp:
             write_png(str(tmp), picture)
         written.append(path)

@@ -3,22 +3,35 @@
 An episode sits at one step of the ``episode`` timeline: pre/post images, their masks as
 segmentation images, the grasp (closing line at the open fingers' span, to scale, and its centre)
 coloured by outcome as the contact sheet draws it, and the label.
+
+A recording saved to a file is written under a temporary name in its folder and renamed once
+Rerun has flushed it (:func:`recording`), so a failure (a full disk, a folder in the way) is one
+line and leaves no partial .rrd.
 """
 
 from __future__ import annotations
 
 import math
+import os
+import shutil
+import tempfile
+import threading
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager, suppress
+from pathlib import Path
 
 import numpy as np
 import rerun as rr
 
+from mgdata.atomic import atomic_path
 from mgdata.errors import DataError
 from mgdata.inspect import GREEN, RED, pixels_per_metre
 from mgdata.records import Episode
 
 from mgrobot.sim.constants import MAX_OPENING
 
-__all__ = ["CENTRE_COLOUR", "OBJECT_CLASS", "close_recording", "log_episode", "open_recording"]
+__all__ = ["CENTRE_COLOUR", "OBJECT_CLASS", "close_recording", "log_episode", "open_recording", "recording"]
 
 OBJECT_CLASS = 1
 CENTRE_COLOUR = (250, 220, 0)
@@ -79,3 +92,96 @@ def close_recording(rec: rr.RecordingStream) -> None:
     """Flush what was logged and let go of the file or viewer."""
     rec.flush()
     rec.disconnect()
+
+
+def _check_footer(path: Path) -> None:
+    """A whole recording ends with a footer, which Rerun's reader finds without scanning the file."""
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        RrdReader(str(path))
+    if any("no footer" in str(w.message) for w in caught):
+        raise RuntimeError("the file ends before its footer")
+
+
+@contextmanager
+def _piped(path: Path) -> Iterator[str]:
+    """A pipe for Rerun's file sink, copied to ``path`` by a thread with Python's own file I/O.
+
+    Rerun's file writer meets a full disk badly (rerun-sdk 0.46, measured on a small tmpfs): it
+    may keep a truncated file and say so only in its log, or deadlock its flush and the process's
+    exit. Writing into a pipe that is always drained, it never meets the disk; the copy does, and
+    its first OSError is raised when the block ends (the pipe is drained to the end regardless).
+    """
+    folder = tempfile.mkdtemp(prefix="metagrasp-rrd-")
+    pipe = os.path.join(folder, "recording.rrd")
+    os.mkfifo(pipe)
+    failures: list[OSError] = []
+
+    def copy() -> None:
+        try:
+            with open(pipe, "rb") as src:
+                try:
+                    dst = open(path, "wb")
+                except OSError as e:
+                    failures.append(e)
+                    dst = None
+                while chunk := src.read(1 << 20):
+                    if dst is not None and not failures:
+                        try:
+                            dst.write(chunk)
+                        except OSError as e:
+                            failures.append(e)
+                if dst is not None:
+                    try:
+                        dst.close()
+                    except OSError as e:
+                        failures.append(e)
+        except OSError as e:
+            failures.append(e)
+
+    thread = threading.Thread(target=copy, name="metagrasp-rrd-copy", daemon=True)
+    thread.start()
+    try:
+        yield pipe
+    finally:
+        thread.join(timeout=60)  # the caller closed the recording: the end of the pipe is there
+        if thread.is_alive():  # Rerun never opened the pipe: an empty writer ends the copy
+            try:
+                os.close(os.open(pipe, os.O_WRONLY | os.O_NONBLOCK))
+            except OSError:
+                pass
+            thread.join(timeout=10)
+        shutil.rmtree(folder, ignore_errors=True)
+    if failures:
+        raise failures[0]
+
+
+@contextmanager
+def recording(name: str, save: str | Path | None) -> Iterator[rr.RecordingStream]:
+    """:func:`open_recording` … :func:`close_recording` around the block; a file ``save`` appears only
+    whole: a full disk is an ``OSError`` naming it, Rerun's own failure a one-line :class:`DataError`."""
+    if not save:
+        rec = open_recording(name, None)
+        yield rec
+        close_recording(rec)
+        return
+    save = Path(save)
+    with atomic_path(save) as tmp:
+        try:
+            with _piped(tmp) as pipe:
+                rec = open_recording(name, pipe)
+                try:
+                    yield rec
+                except BaseException:
+                    with suppress(Exception):
+                        close_recording(rec)
+                    raise
+                close_recording(rec)
+            _check_footer(tmp)
+        except OSError as e:
+            raise OSError(e.errno, e.strerror, str(save)) from None
+        except RuntimeError as e:
+            first = (str(e).strip().splitlines() or [type(e).__name__])[0][:160]
+            raise DataError(f"{save}: Rerun could not write the recording ({first}); nothing was kept") from None

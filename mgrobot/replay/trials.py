@@ -19,7 +19,7 @@ from mgdata.errors import DataError
 from mgdata.records import Episode
 
 from mgrobot.replay.maps import load_maps, trial_key
-from mgrobot.replay.rerun_log import close_recording, log_episode, open_recording
+from mgrobot.replay.rerun_log import log_episode, recording
 
 __all__ = ["load_trials", "log_trial_3d", "object_meshes", "object_models", "replay"]
 
@@ -128,11 +128,10 @@ def replay(episodes: list[Episode], save: str | None = None, maps: dict[str, np.
     """
     if not episodes:
         raise DataError("no trials to replay")
-    rec = open_recording("replay", save)
     meshes = object_meshes(episodes)
-    for step, ep in enumerate(episodes):
-        log_episode(rec, ep, step)
-        log_trial_3d(rec, ep, meshes, prefix=f"{rr.escape_entity_path_part(ep.shard)}/trial_{ep.episode_id}",
-                     maps=None if maps is None else maps.get(trial_key(ep)))
-    close_recording(rec)
+    with recording("replay", save) as rec:
+        for step, ep in enumerate(episodes):
+            log_episode(rec, ep, step)
+            log_trial_3d(rec, ep, meshes, prefix=f"{rr.escape_entity_path_part(ep.shard)}/trial_{ep.episode_id}",
+                         maps=None if maps is None else maps.get(trial_key(ep)))
     return len(episodes)
