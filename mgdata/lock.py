@@ -61,6 +61,13 @@ class FolderLock:
         self._fd = fd
         return self
 
+    def fileno(self) -> int:
+        """The locked file's descriptor, for a child process that must hold the lock too (flock follows
+        the open file, so the folder stays locked until its last holder is gone)."""
+        if self._fd is None:
+            raise DataError(f"{self.path}: not locked")
+        return self._fd
+
     def release(self) -> None:
         if self._fd is not None:
             fcntl.flock(self._fd, fcntl.LOCK_UN)

@@ -22,6 +22,7 @@ import pytest
 pytestmark = pytest.mark.sim
 
 from metagrasp.cli import main  # noqa: E402
+from mgdata.lock import LOCK_FILE  # noqa: E402
 from mgdata.mcap import McapReader, mcap_summary  # noqa: E402
 from mgdata.records import IMAGE_FIELDS, episodes_equal  # noqa: E402
 from mgdata.zarr import COLUMNS, ZarrShard  # noqa: E402
@@ -103,8 +104,9 @@ def runs(tmp_path_factory):
 
 def test_collect_writes_exact_valid_shards_and_logs(runs):
     out, summary = runs[0]
-    assert sorted(p.name for p in out.iterdir()) == [
-        COLLECT_FILE, "shard-000.part-000.mcap", "shard-000.zarr", "shard-001.part-000.mcap", "shard-001.zarr"]
+    assert sorted(p.name for p in out.iterdir()) == [  # the lock file stays, unlocked, for the next run
+        LOCK_FILE, COLLECT_FILE, "shard-000.part-000.mcap", "shard-000.zarr", "shard-001.part-000.mcap",
+        "shard-001.zarr"]
     _, episodes = check_run(out)
     for part in out.glob("*.mcap"):
         assert mcap_summary(part)["truncated"] is False  # closed with its summary and footer

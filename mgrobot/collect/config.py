@@ -16,13 +16,14 @@ from pathlib import Path
 from mgdata import __version__
 from mgdata.atomic import write_json
 from mgdata.errors import DataError
+from mgdata.lock import LOCK_FILE
 from mgdata.recording import shard_name
 from mgdata.zarr import DEFAULT_BLOCK
 
 from mgrobot.errors import FieldError
-from mgrobot.sim.constants import COLLECTORS, PROFILES
+from mgrobot.sim.constants import COLLECTORS, PROFILES, UNITS
 
-__all__ = ["COLLECT_FILE", "MAX_PILE", "CollectConfig", "prepare_run", "shard_name", "stored_config",
+__all__ = ["COLLECT_FILE", "MAX_PILE", "CollectConfig", "check_run", "prepare_run", "shard_name", "stored_config",
            "write_record"]
 
 COLLECT_FILE = "collect.json"
@@ -44,6 +45,7 @@ class CollectConfig:
     continuous_angle: bool = False
     block: int = DEFAULT_BLOCK
     pile: int = 0  # 0: one object per trial (the paper); N ≥ 2: a fresh pile of 2..N objects per trial
+    units: str = "auto"  # length unit of a mesh folder's files (mgrobot.sim.objects.load_mesh)
     out: str = ""
 
     def __post_init__(self):
@@ -59,6 +61,7 @@ class CollectConfig:
             (self.block >= 1, "block", f"{self.block} must be at least 1"),
             (self.pile == 0 or 2 <= self.pile <= MAX_PILE, "pile",
              f"{self.pile} must be 0 (one object) or 2..{MAX_PILE}"),
+            (self.units in UNITS, "units", f"{self.units!r} is not one of {', '.join(UNITS)}"),
         ]
         for ok, name, problem in checks:
             if not ok:
@@ -118,31 +121,40 @@ def write_record(config: CollectConfig, sessions: list[dict]) -> None:
     write_json(Path(config.out) / COLLECT_FILE, doc, indent=2)
 
 
-def prepare_run(config: CollectConfig, resume: bool) -> list[dict]:
-    """Check ``config.out`` for this run and record the config; returns the earlier sessions.
+def check_run(config: CollectConfig, resume: bool) -> list[dict]:
+    """Whether ``config.out`` takes this run, touching nothing; returns the earlier sessions.
 
     ``resume`` continues a collection in a non-empty folder whose collect.json holds the same
-    configuration; without it such a folder is refused.
+    configuration; without it such a folder is refused (its lock file alone does not count).
     """
     if not config.out:
         raise FieldError("out", "give the folder to collect into")
     out = Path(config.out)
     if out.exists() and not out.is_dir():
         raise DataError(f"{out}: exists and is not a folder; choose another --out")
-    busy = out.is_dir() and any(out.iterdir())
+    busy = out.is_dir() and any(p.name != LOCK_FILE for p in out.iterdir())
     if busy and not resume:
         raise DataError(f"{out}: not empty; pass --resume to continue the collection there, or choose a new --out")
-    sessions: list[dict] = []
-    if busy:
-        stored = stored_config(out)
-        if stored is None:
-            raise DataError(f"{out}: not empty and holds no {COLLECT_FILE}, so it is no collection to resume; "
-                            "choose a new --out")
-        changed = stored.differences(config)
-        if changed:
-            raise DataError(f"{out} was collected with {', '.join(changed)}; --resume cannot change that "
-                            "(drop those flags, or collect into a new --out)")
-        sessions = _read_record(out).get("sessions", [])
-    out.mkdir(parents=True, exist_ok=True)
+    if not busy:
+        return []
+    stored = stored_config(out)
+    if stored is None:
+        raise DataError(f"{out}: not empty and holds no {COLLECT_FILE}, so it is no collection to resume; "
+                        "choose a new --out")
+    changed = stored.differences(config)
+    if changed:
+        raise DataError(f"{out} was collected with {', '.join(changed)}; --resume cannot change that "
+                        "(drop those flags, or collect into a new --out)")
+    return _read_record(out).get("sessions", [])
+
+
+def prepare_run(config: CollectConfig, resume: bool) -> list[dict]:
+    """:func:`check_run`, then record the config in ``config.out``; returns the earlier sessions.
+
+    The caller holds the folder's lock (:class:`mgdata.lock.FolderLock`), so what was checked
+    still holds when the workers start.
+    """
+    sessions = check_run(config, resume)
+    Path(config.out).mkdir(parents=True, exist_ok=True)
     write_record(config, sessions)
     return sessions

@@ -1,8 +1,11 @@
 """The local engine: one process per worker, progress on one bar, and the run's record.
 
 A killed worker loses only the episode in flight (see :mod:`mgdata.recording`); ``resume``
-continues a collection from what its folder holds. Worker processes ask Linux to die with their
-parent, so a killed collect leaves no writers behind.
+continues a collection from what its folder holds, first closing the logs a kill left cut
+(:mod:`mgrobot.collect.repair`). Worker processes ask Linux to die with their parent, so a killed
+collect leaves no writers behind. One writer per folder: the run holds the folder's
+:class:`~mgdata.lock.FolderLock` from its check of the folder to its last record, and every worker
+holds the same open lock file, so the kernel frees the folder only when the last of them is gone.
 """
 
 from __future__ import annotations
@@ -15,12 +18,17 @@ import queue as queue_mod
 import signal
 import sys
 import time
+import warnings
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Callable
 
 from mgdata.errors import DataError
+from mgdata.lock import FolderLock
 
-from mgrobot.collect.config import CollectConfig, prepare_run, write_record
+from mgrobot.collect.config import CollectConfig, check_run, prepare_run, write_record
+from mgrobot.collect.repair import repair_cut_logs
+from mgrobot.collect.resources import check_resources
 from mgrobot.collect.worker import collect_worker
 
 __all__ = ["CollectSummary", "collect"]
@@ -37,7 +45,24 @@ def _die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
 
-def _process_main(events, config: dict, worker: int, ids: range, out_dir: str, parent_pid: int) -> None:
+class _HeldLock:
+    """The collection lock's open file, handed to a worker process: pickled for the spawn as the
+    descriptor itself (passed to the child), so the worker holds the lock as long as it lives.
+    The worker never unlocks it (that would free the folder for every holder); its exit closes it."""
+
+    def __init__(self, fd: int):
+        self.fd = fd
+
+    def __reduce__(self):
+        return _HeldLock._rebuild, (mp.reduction.DupFd(self.fd),)
+
+    @staticmethod
+    def _rebuild(dup) -> "_HeldLock":
+        return _HeldLock(dup.detach())
+
+
+def _process_main(events, config: dict, worker: int, ids: range, out_dir: str, parent_pid: int,
+                  lock: _HeldLock | None = None) -> None:
     """Entry point of one local worker process: run :func:`collect_worker`, report through ``events``."""
     _die_with_parent(parent_pid)
 
@@ -62,6 +87,8 @@ class CollectSummary:
     config: CollectConfig
     workers: list[dict]
     wall_s: float
+    repaired: list[dict] = field(default_factory=list)  # the cut logs this session closed before it started
+    started: str = ""  # UTC time the workers were started (ISO 8601)
 
     def total(self, key: str) -> int:
         return sum(w[key] for w in self.workers)
@@ -73,8 +100,9 @@ class CollectSummary:
     def session(self, started: str) -> dict:
         """This session's line in collect.json."""
         t = self.total
-        return {"started": started, "wall_s": round(self.wall_s, 2), "trials": t("trials"),
+        line = {"started": started, "wall_s": round(self.wall_s, 2), "trials": t("trials"),
                 "collected": t("collected"), "recovered": t("recovered"), "episodes": t("episodes")}
+        return {**line, "repaired_logs": self.repaired} if self.repaired else line
 
     def report(self) -> str:
         c, t = self.config, self.total
@@ -92,32 +120,61 @@ class CollectSummary:
             lines.append(f"  {self.trials_per_s:.1f} trials/s; per trial: physics {t('physics_s') * per:.1f} ms, "
                          f"render {t('render_s') * per:.1f} ms, recording {t('record_s') * per:.1f} ms "
                          f"({100 * t('record_s') / sim:.0f} % of the workers' loop)")
+        for r in self.repaired:
+            lines.append(f"  {r['part']}: cut by a kill, {r['action']} ({r['episodes']} complete episodes)")
         for w in self.workers:
             lines.append(f"  {w['shard']} ({w['episodes']} episodes) + {len(w['logs'])} MCAP part(s)")
         return "\n".join(lines)
 
 
-def collect(config: CollectConfig, resume: bool = False, show_progress: bool = True) -> CollectSummary:
+def _now() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+def collect(config: CollectConfig, resume: bool = False, show_progress: bool = True,
+            warn: Callable[[str], None] | None = None) -> CollectSummary:
     """Run ``config.workers`` local worker processes into ``config.out`` and wait for all of them.
 
     ``resume`` continues a collection in a non-empty ``config.out`` (whose collect.json must hold
-    the same configuration); without it such a folder is refused.
+    the same configuration); without it such a folder is refused, and so is a folder another run
+    is writing. What the machine cannot hold is refused before anything starts
+    (:func:`~mgrobot.collect.resources.check_resources`); its warnings go to ``warn`` (default
+    :func:`warnings.warn`).
     """
-    from tqdm import tqdm
-
     from mgrobot.sim.objects import resolve_objects
 
-    resolve_objects(config.objects)  # a bad set name or mesh folder fails here, once, not in every worker
-    sessions = prepare_run(config, resume)
-    started_at = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    check_run(config, resume)  # refusals that need no lock touch nothing, not even the lock file
+    for note in check_resources(config, resume):
+        (warn or (lambda text: warnings.warn(text, stacklevel=3)))(note)
+    resolve_objects(config.objects, units=config.units)  # a bad set or mesh fails here, once, not in every worker
+    with FolderLock(config.out) as lock:
+        sessions = prepare_run(config, resume)
+        repaired = repair_cut_logs(config.out) if resume else []
+        if repaired:  # on record at once: this session may be killed too
+            write_record(config, sessions + [{"started": _now(), "repaired_logs": repaired, "finished": False}])
+        summary = _run_workers(config, _HeldLock(lock.fileno()), show_progress)
+        summary.repaired = repaired
+        write_record(config, sessions + [summary.session(summary.started)])
+    return summary
+
+
+def _run_workers(config: CollectConfig, lock: _HeldLock, show_progress: bool) -> CollectSummary:
+    """Start the workers, follow their events on one bar, wait for all; stop them all on any failure."""
+    from tqdm import tqdm
+
+    started_at = _now()
     ctx = mp.get_context("spawn")  # SAPIEN's Vulkan and PhysX state does not survive a fork
     events = ctx.Queue()
     procs = {w: ctx.Process(target=_process_main, name=f"metagrasp-collect-{w}", daemon=True,
-                            args=(events, config.to_dict(), w, config.worker_ids(w), config.out, os.getpid()))
+                            args=(events, config.to_dict(), w, config.worker_ids(w), config.out, os.getpid(), lock))
              for w in range(config.workers)}
     t0 = time.perf_counter()
-    for p in procs.values():
-        p.start()
+    try:
+        for p in procs.values():
+            p.start()
+    except BaseException:
+        _stop(procs, graceful=False)
+        raise
     bar = tqdm(total=config.samples, desc="collecting", unit="ep", disable=None if show_progress else True,
                smoothing=0.05)
     results: dict[int, dict] = {}
@@ -154,9 +211,7 @@ def collect(config: CollectConfig, resume: bool = False, show_progress: bool = T
         bar.close()
     for p in procs.values():
         p.join()
-    summary = CollectSummary(config, [results[w] for w in sorted(results)], time.perf_counter() - t0)
-    write_record(config, sessions + [summary.session(started_at)])
-    return summary
+    return CollectSummary(config, [results[w] for w in sorted(results)], time.perf_counter() - t0, started=started_at)
 
 
 def _next_event(events, procs: dict, results: dict) -> dict:
@@ -179,6 +234,8 @@ def _stop(procs: dict, graceful: bool) -> None:
     otherwise kill them: what they logged survives, and --resume picks it up."""
     deadline = time.monotonic() + (10.0 if graceful else 0.0)
     for p in procs.values():
+        if p.pid is None:  # never started
+            continue
         p.join(timeout=max(0.0, deadline - time.monotonic()))
         if p.is_alive():
             p.kill()

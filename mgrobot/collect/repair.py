@@ -1,0 +1,48 @@
+"""``--resume`` closes what a killed session left open, so the folder validates clean again.
+
+A killed worker's MCAP part has no summary or footer: its complete episodes are readable (and
+recovered into the shard), but ``metagrasp validate`` rightly calls the file truncated. Before the
+workers start, a resume rewrites each cut part's complete episodes into a closed file of the same
+name (a temporary renamed over it, so a kill during the repair leaves the cut part as it was) and
+removes a cut part that holds no complete episode; what it did goes into the session's line of
+collect.json. Nothing recoverable is dropped: the bytes after the last complete episode belonged
+to the episode in flight, which the resume collects again.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from pathlib import Path
+
+from mgdata.atomic import atomic_path
+from mgdata.mcap import McapReader, McapWriter, TruncatedMcapWarning, mcap_summary
+
+__all__ = ["PART_GLOB", "repair_cut_logs"]
+
+#: The MCAP parts of a collection folder (``mgdata.recording.part_name``).
+PART_GLOB = "shard-[0-9][0-9][0-9].part-[0-9][0-9][0-9].mcap"
+
+
+def repair_cut_logs(out: str | os.PathLike) -> list[dict]:
+    """Close every cut MCAP part in ``out``; returns one record per part repaired or removed."""
+    done = []
+    for part in sorted(Path(out).glob(PART_GLOB)):
+        summary = mcap_summary(part)
+        if not summary["truncated"]:
+            continue
+        size = part.stat().st_size
+        if not summary["episodes"]:
+            part.unlink()
+            done.append({"part": part.name, "cut_bytes": size, "episodes": 0,
+                         "action": "removed (no complete episode)"})
+            continue
+        n = 0
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", TruncatedMcapWarning)  # the cut is what is being repaired
+            with atomic_path(part) as tmp, McapWriter(tmp) as writer:
+                for episode in McapReader(part).episodes():
+                    writer.write(episode)
+                    n += 1
+        done.append({"part": part.name, "cut_bytes": size, "episodes": n, "action": "rewritten closed"})
+    return done

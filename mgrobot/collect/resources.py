@@ -1,0 +1,127 @@
+"""What a collection asks of the machine, checked before any worker starts.
+
+Every worker is a process with its own SAPIEN scene; measured here (2 CPUs, lavapipe, peak RSS of
+the worker process over a whole run): 335 MiB at 96², 354 MiB at 224², 716 MiB at 1024², i.e.
+≈ 332 MiB + 384 bytes per image pixel (the estimate takes 340 MiB, above all three); the parent
+adds ≈ 180 MiB. A collection on disk (Zarr
+shard + MCAP log) took 14.8 kB per episode at 224² and 66.6 kB at 1024² (≈ 12 kB + 0.052 bytes
+per pixel); the estimate doubles that, for busier scenes (piles) than the measured ones.
+
+Bounds: at most :data:`WORKERS_PER_CPU` workers per CPU this process may use (more only queue for
+the same cores) and no more than the available memory holds at the estimate above: more is an
+error naming the largest count that fits, not a silently smaller pool, since the worker count
+decides how the ids are split into shards. On ``--resume`` the count is the collection's own, so
+more than the CPUs is only a warning there; more than the memory holds stays an error. A
+collection whose estimated size exceeds the free disk space is refused; one that would fill
+more than half of it gets a warning.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+from mgrobot.collect.config import CollectConfig
+from mgrobot.errors import FieldError
+from mgrobot.sim.constants import WORKERS_PER_CPU
+
+__all__ = ["PARENT_BYTES", "WORKERS_PER_CPU", "available_memory", "check_resources", "cpu_count", "episode_bytes",
+           "worker_bytes"]
+
+PARENT_BYTES = 200 * 2**20
+_MiB = 2**20
+
+
+def worker_bytes(image_size: int) -> int:
+    """Estimated peak resident memory of one worker process at ``image_size``² images (measured, see above)."""
+    return 340 * _MiB + 384 * image_size * image_size
+
+
+def episode_bytes(image_size: int) -> int:
+    """Estimated disk bytes of one episode (shard + log), twice the measured size."""
+    return int(2 * (12_000 + 0.052 * image_size * image_size))
+
+
+def cpu_count() -> int:
+    """CPUs this process may run on (its affinity mask, e.g. a container's share), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def available_memory() -> int | None:
+    """Bytes the kernel could give new processes without swapping (MemAvailable), or None where unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "kB", "MB", "GB", "TB", "PB"):
+        if n < 1000 or unit == "PB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    return ""
+
+
+def _used_bytes(folder: Path) -> int:
+    total = 0
+    for root, _, files in os.walk(folder):
+        for name in files:
+            try:
+                total += os.lstat(os.path.join(root, name)).st_size
+            except OSError:
+                pass
+    return total
+
+
+def _free_bytes(folder: Path) -> int | None:
+    """Free space on the file system ``folder`` is (or will be) on: that of its nearest existing ancestor."""
+    path = folder.resolve()
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    try:
+        return shutil.disk_usage(path).free
+    except OSError:
+        return None
+
+
+def check_resources(config: CollectConfig, resume: bool = False) -> list[str]:
+    """Refuse (:class:`FieldError` on ``workers`` or ``samples``) what this machine cannot hold; returns warnings."""
+    notes = []
+    cpus, per_worker = cpu_count(), worker_bytes(config.image_size)
+    cpu_bound = WORKERS_PER_CPU * cpus
+    if config.workers > cpu_bound:
+        why = f"{config.workers} is more than {WORKERS_PER_CPU} per CPU ({cpus} CPUs here: at most {cpu_bound})"
+        if not resume:
+            raise FieldError("workers", f"{why}; more only wait for the same cores")
+        notes.append(f"--workers: the collection's {why}; it will run, slowly")
+    memory = available_memory()
+    if memory is not None:
+        fits = max(0, (memory - PARENT_BYTES) // per_worker)
+        if config.workers > fits:
+            raise FieldError("workers", f"{config.workers} workers need ≈ {_size(config.workers * per_worker)} "
+                                        f"(≈ {_size(per_worker)} each at {config.image_size}² images) but "
+                                        f"{_size(memory)} is available: at most {fits} fit"
+                                        + ("; resume on a machine with more memory" if resume else ""))
+    out = Path(config.out)
+    need = config.samples * episode_bytes(config.image_size)
+    if resume and out.is_dir():
+        need = max(0, need - _used_bytes(out))
+    free = _free_bytes(out)
+    if free is not None:
+        if need > free:
+            raise FieldError("samples", f"{config.samples} episodes at {config.image_size}² need ≈ {_size(need)} "
+                                        f"more on disk, {_size(free)} is free where {out} is; "
+                                        "collect fewer, or into a folder on a larger disk")
+        if need > free / 2:
+            notes.append(f"--samples: the collection will take ≈ {_size(need)} of the {_size(free)} free "
+                            f"where {out} is")
+    return notes
