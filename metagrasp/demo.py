@@ -66,7 +66,7 @@ def run_demo(args) -> int:
            "--seed", str(args.seed), "--out", str(data), *resume])
     shards = sorted(str(p) for p in data.glob("shard-*.zarr"))
     _step("2/6 inspect the dataset",
-          ["inspect", *shards, "--grid", str(out / "contact_sheet.png"), "--seed", str(args.seed)])
+          ["inspect", *shards, "--grid", str(out / "contact_sheet.png"), "--seed", str(args.seed), "--force"])
     resume = ["--resume"] if (run / "last.pt").exists() else []
     _step("3/6 train the affordance interpreter network (small preset, 22× augmentation on the fly)",
           ["train", "--data", *shards, "--out", str(run), "--preset", "small", "--arch", "metagrasp",
@@ -78,16 +78,15 @@ def run_demo(args) -> int:
               ["predict", str(image), "--checkpoint", str(checkpoint), "--out", str(out / "affordance.png"),
                "--force"])
     trials = ev / "trials.mcap"
-    ev.mkdir(exist_ok=True)
-    trials.unlink(missing_ok=True)
+    # --force below: a second run of the demo redoes these steps over its own earlier outputs
     _step("5/6 evaluate on household: network vs random vs antipodal (singular objects)",
           ["evaluate", "--policy", "network", "random", "antipodal", "--checkpoint", str(checkpoint),
            "--scenario", "singular", "--objects", "household", "--grasps", str(args.grasps),
-           "--seed", str(args.seed), "--out", str(ev), "--record", str(trials)])
+           "--seed", str(args.seed), "--out", str(ev), "--record", str(trials), "--force"])
     _step("6/6 Rerun recordings: the dataset and the evaluation trials",
-          ["view", *shards, "--limit", "200", "--save", str(out / "dataset.rrd")])
+          ["view", *shards, "--limit", "200", "--save", str(out / "dataset.rrd"), "--force"])
     _step("   replay", ["replay", str(trials), "--trials", "30", "--save", str(out / "trials.rrd"),
-                        "--frames", str(out / "frames")])
+                        "--frames", str(out / "frames"), "--force"])
     minutes = (time.perf_counter() - started) / 60
     table = json.loads((ev / "results.json").read_text())["table"]
     made = sorted([out / "contact_sheet.png", out / "affordance.png", run / "curves.png", ev / "success_rate.png",

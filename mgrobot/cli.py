@@ -12,18 +12,23 @@ from pathlib import Path
 
 from mgdata.cliargs import at_least, one_line_errors
 from mgdata.errors import DataError
+from mgdata.outputs import claim_output
 
 from mgrobot.errors import FieldError
 from mgrobot.evaluation.policies import NETWORK_POLICIES, POLICIES
 from mgrobot.evaluation.report import PLOT_NAME, RESULTS_NAME
 from mgrobot.evaluation.scenarios import SCENARIOS, UNSEEN_TEXTURES
-from mgrobot.sim.constants import COLLECTORS, PROFILES, SET_NAMES
+from mgrobot.sim.constants import (AUTO_METRES_MAX, AUTO_MM_MIN, COLLECTORS, PROFILES, SET_NAMES, UNITS,
+                                   WORKERS_PER_CPU)
 
 __all__ = ["register", "register_evaluate"]
 
 #: Flags that shape the dataset; with --resume they default to what the folder was collected with.
 _CONFIG_FLAGS = ("objects", "samples", "workers", "collector", "seed", "confirm", "image_size", "profile",
-                 "continuous_angle", "block", "pile")
+                 "continuous_angle", "block", "pile", "units")
+#: What ``--units`` says in every verb that reads mesh folders.
+_UNITS_HELP = (f"length unit of mesh files: m, mm, or auto (default): at most {AUTO_METRES_MAX:g} unit across is "
+               f"metres, more than {AUTO_MM_MIN:g} millimetres (with a warning), in between refused as ambiguous")
 #: ScenarioConfig fields that ``metagrasp evaluate`` sets from a flag of the same name.
 _SCENARIO_FLAGS = ("grasps", "rounds", "textures", "image_size", "profile", "seed")
 
@@ -41,12 +46,17 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Run simulated grasp trials in parallel worker processes and record one episode per sample: "
                     "each worker writes its Zarr shard DIR/shard-WWW.zarr and MCAP logs DIR/shard-WWW.part-KKK.mcap. "
                     "The same --seed gives the same dataset. A killed run loses at most the episodes in flight: "
-                    "run the same command with --resume to finish it.")
+                    "run the same command with --resume to finish it. One run at a time per DIR: a run holds "
+                    "DIR/.metagrasp.lock, and a second one is refused with the first's pid.")
     p.add_argument("--out", required=True, metavar="DIR", help="folder of the collection (new, or with --resume)")
     p.add_argument("--objects", metavar="SET|DIR",
                    help=f"object set ({', '.join(SET_NAMES)}) or a folder of .obj/.stl/.glb meshes (default train)")
-    p.add_argument("--samples", type=at_least(1), metavar="N", help="episodes to collect (default 6370, the paper's)")
-    p.add_argument("--workers", type=at_least(1), metavar="N", help="worker processes (default 1)")
+    p.add_argument("--samples", type=at_least(1), metavar="N",
+                   help="episodes to collect (default 6370, the paper's); refused when the estimated size "
+                        "(≈ 30 kB per episode at 224²) exceeds the free disk space")
+    p.add_argument("--workers", type=at_least(1), metavar="N",
+                   help=f"worker processes (default 1); at most {WORKERS_PER_CPU} per CPU and as many as the "
+                        "available memory holds at ≈ 375 MB each (224²): more is refused, naming the bound")
     p.add_argument("--collector", choices=COLLECTORS,
                    help="cgs: corrective grasp strategy (default); random: the No-CGS ablation")
     p.add_argument("--seed", type=at_least(0), metavar="S", help="seed of the whole run (default 0)")
@@ -62,9 +72,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--pile", type=at_least(0), metavar="N",
                    help="drop a fresh pile of 2..N objects for every trial and grasp a random pixel of any of "
                         "them (clutter data; default 0: one object per trial, as in the paper)")
+    p.add_argument("--units", choices=UNITS, help=_UNITS_HELP)
     p.add_argument("--resume", action="store_true",
-                   help="continue the collection in DIR (recovering episodes a killed run logged), "
-                        "with the settings it was started with")
+                   help="continue the collection in DIR (recovering episodes a killed run logged, and "
+                        "rewriting its cut MCAP parts closed), with the settings it was started with")
     p.set_defaults(func=_collect)
     one_line_errors(p)
 
@@ -74,7 +85,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="One episode per step of the 'episode' timeline: pre/post images, masks as "
                                    "segmentation images, the grasp (closing line and centre), label and object id.")
     p.add_argument("paths", nargs="+", metavar="PATH", help="MCAP file(s) or Zarr shard(s)")
-    p.add_argument("--save", metavar="OUT.rrd", help="write a recording file instead of opening the viewer")
+    p.add_argument("--save", metavar="OUT.rrd", help=_SAVE_HELP)
+    p.add_argument("--force", action="store_true", help="replace an existing --save file (an input never)")
     p.add_argument("--limit", type=at_least(1), metavar="N", help="only the first N episodes")
     p.set_defaults(func=_view)
     one_line_errors(p)
@@ -86,13 +98,20 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "(`metagrasp evaluate --record FILE.mcap`, or a collection log) "
                                    "or a folder of them.")
     p.add_argument("run", metavar="RUN", help="MCAP file or folder with *.mcap")
-    p.add_argument("--save", metavar="OUT.rrd", help="write a recording file instead of opening the viewer")
+    p.add_argument("--save", metavar="OUT.rrd", help=_SAVE_HELP)
     p.add_argument("--trials", type=at_least(1), default=20, metavar="N", help="replay the first N trials (default 20)")
     p.add_argument("--frames", metavar="DIR",
                    help="render each trial's replay to DIR/<shard>_trial_<id>.png (policy view, affordance map, "
-                        "frames over time) instead of opening the viewer; with --save, both")
+                        "frames over time) instead of opening the viewer; with --save, both. A DIR that exists and "
+                        "is not empty needs --force (its pictures of the same trials are replaced, other files stay)")
+    p.add_argument("--force", action="store_true",
+                   help="replace an existing --save file, and render into a non-empty --frames DIR (an input never)")
     p.set_defaults(func=_replay)
     one_line_errors(p)
+
+
+_SAVE_HELP = ("write a recording file instead of opening the viewer (a new .rrd name, or an existing one with "
+              "--force; never an input; written whole or not at all)")
 
 
 def register_evaluate(sub: argparse._SubParsersAction) -> None:
@@ -102,7 +121,9 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
         description="Run grasp policies through the paper's evaluation scenarios and print a table shaped like its "
                     "Table I (rows object sets, columns policies, cells 'rate [95 % Wilson interval]'). With --out, "
                     f"write DIR/{RESULTS_NAME} (summaries, per-object rows, every attempt) and DIR/{PLOT_NAME}. "
-                    "The same --seed gives the same scenes for every policy.")
+                    "The same --seed gives the same scenes for every policy. Every set's name is unique in a run: "
+                    "a mesh folder is named after itself, or by its path as given where that name is an embedded "
+                    "set's or another folder's. Outputs are checked before anything is simulated.")
     p.add_argument("--policy", nargs="+", required=True, choices=POLICIES, metavar="POLICY",
                    help=f"one or more of {', '.join(POLICIES)}")
     p.add_argument("--checkpoint", action="append", default=[], metavar="[POLICY=]PATH",
@@ -124,11 +145,17 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--profile", choices=PROFILES, default="default",
                    help="physics and motion profile (default: default)")
     p.add_argument("--seed", type=at_least(0), default=0, metavar="S", help="seed of scenes and policies (default 0)")
-    p.add_argument("--out", metavar="DIR", help=f"write {RESULTS_NAME} and the plot here")
+    p.add_argument("--units", choices=UNITS, default="auto", help=_UNITS_HELP)
+    p.add_argument("--out", metavar="DIR",
+                   help=f"write {RESULTS_NAME} and the plot here (made if missing; results already there are "
+                        "replaced only with --force)")
     p.add_argument("--record", metavar="FILE.mcap",
                    help="also log every attempt as an episode (collector 'eval') to this MCAP file, and the "
                         "network policies' 16 affordance maps of the first --record-maps attempts to FILE.maps.npz; "
-                        "play them back with `metagrasp replay FILE.mcap`")
+                        "play them back with `metagrasp replay FILE.mcap`. Its folder is made if missing; an "
+                        "existing file is replaced only with --force; written whole when the evaluation ends")
+    p.add_argument("--force", action="store_true",
+                   help="replace existing --out results and --record files (an input never)")
     p.add_argument("--record-maps", type=at_least(0), default=8, metavar="N",
                    help="attempts per network policy whose maps are kept (default 8; float16, ~5 MB each at 224²)")
     p.set_defaults(func=_evaluate)
@@ -142,10 +169,10 @@ def _collect(args) -> int:
     base = stored_config(args.out) if args.resume else None
     try:
         config = CollectConfig(**{**(base.to_dict() if base else {}), **given, "out": args.out})
+        summary = collect(config, resume=args.resume,
+                          warn=lambda text: print(f"metagrasp collect: warning: {text}", file=sys.stderr))
     except FieldError as e:
         raise _as_flag(e, _CONFIG_FLAGS) from None
-    try:
-        summary = collect(config, resume=args.resume)
     except KeyboardInterrupt:
         print(f"metagrasp collect: stopped; run it again with --resume to finish {args.out}", file=sys.stderr)
         raise
@@ -179,16 +206,34 @@ def _checkpoints(policies: list[str], given: list[str]) -> dict[str, str]:
     return out
 
 
+def _claim_evaluation_outputs(args, inputs: list[str]) -> None:
+    """--out and --record checked from the arguments alone, so a bad one fails before the first scene."""
+    from mgdata.outputs import same_path
+
+    from mgrobot.replay.maps import maps_path
+
+    if args.out:
+        claim_output(args.out, inputs, force=True, folder=True)  # an existing folder takes new results
+        for name in (RESULTS_NAME, PLOT_NAME):
+            claim_output(Path(args.out) / name, inputs, force=args.force)
+    if args.record:
+        if args.out and same_path(args.record, args.out):
+            raise DataError(f"--record {args.record}: is the --out folder; give the recording a file name")
+        claim_output(args.record, inputs, force=args.force)
+        claim_output(maps_path(args.record), inputs, force=args.force)
+
+
 def _evaluate(args) -> int:
+    from contextlib import nullcontext
+
     from mgrobot.evaluation import ScenarioConfig, TrialRecorder, evaluate_all, format_table, write_results
     from mgrobot.evaluation.policies import load_model
-    from mgrobot.sim.objects import resolve_objects
+    from mgrobot.sim.objects import resolve_sets
 
     paths = _checkpoints(args.policy, args.checkpoint)
+    _claim_evaluation_outputs(args, [*paths.values(), *(s for s in args.objects if s not in SET_NAMES)])
     models = {name: load_model(path) for name, path in paths.items()}
-    sets = [resolve_objects(spec, skip_bad=True) for spec in dict.fromkeys(args.objects)]
-    if args.record and not Path(args.record).resolve().parent.is_dir():
-        raise DataError(f"--record {args.record}: its folder does not exist")
+    sets = resolve_sets(args.objects, skip_bad=True, units=args.units)
     trained_at = {name: m.config.input_size for name, m in models.items() if hasattr(m, "config")}
     image_size = args.image_size or next(iter(trained_at.values()), 224)
     for name, size in trained_at.items():
@@ -200,13 +245,9 @@ def _evaluate(args) -> int:
                                 image_size=image_size, profile=args.profile, seed=args.seed)
     except FieldError as e:
         raise _as_flag(e, _SCENARIO_FLAGS) from None
-    recorder = TrialRecorder(args.record, args.record_maps) if args.record else None
-    try:
+    with TrialRecorder(args.record, args.record_maps) if args.record else nullcontext() as recorder:
         results = evaluate_all(args.policy, args.scenario, sets, config, models=models, checkpoints=paths,
                                recorder=recorder)
-    finally:
-        if recorder is not None:
-            recorder.close()
     print(format_table(results))
     if args.out:
         json_path, plot_path = write_results(results, args.out, {k: v for k, v in vars(args).items() if k != "func"})
@@ -217,11 +258,26 @@ def _evaluate(args) -> int:
     return 0
 
 
+def _claim_rrd(save: str | None, inputs: list[str], force: bool) -> None:
+    """``--save``: a new ``.rrd`` file (an existing one only with ``--force``), never an input."""
+    from mgdata.outputs import same_path
+
+    if save is None:
+        return
+    for src in inputs:
+        if same_path(save, src):
+            raise DataError(f"{save}: is the input {src}; choose another output, the input is never overwritten")
+    if Path(save).suffix.lower() != ".rrd":
+        raise DataError(f"--save {save}: give a .rrd file name (Rerun's recording format)")
+    claim_output(save, inputs, force=force)
+
+
 def _view(args) -> int:
     from mgdata.formats import iter_episodes
 
     from mgrobot.replay.view import view
 
+    _claim_rrd(args.save, args.paths, args.force)
     n = view(iter_episodes(args.paths), save=args.save, limit=args.limit)
     print(f"logged {n} episodes" + (f" to {args.save}" if args.save else " to the Rerun viewer"))
     return 0
@@ -230,6 +286,11 @@ def _view(args) -> int:
 def _replay(args) -> int:
     from mgrobot.replay.trials import load_trials, replay
 
+    _claim_rrd(args.save, [args.run], args.force)
+    if args.frames:
+        frames = Path(args.frames)
+        empty = frames.is_dir() and not any(frames.iterdir())
+        claim_output(frames, [args.run], force=args.force or empty, folder=True)
     episodes, maps = load_trials(args.run, args.trials)
     if args.frames:
         from mgrobot.replay.frames import write_frames

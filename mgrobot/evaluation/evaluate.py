@@ -9,16 +9,18 @@ results.json and the plot.
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
+from mgdata.atomic import remove_stale, temporary_name
 from mgdata.errors import DataError
 from mgdata.records import Episode
 
 from mgrobot.evaluation.policies import Policy, make_policy
 from mgrobot.evaluation.scenarios import ScenarioConfig, ScenarioRun
 from mgrobot.evaluation.stats import EvalResult
-from mgrobot.replay.maps import save_maps, trial_key
+from mgrobot.replay.maps import maps_path, save_maps, trial_key
 
 __all__ = ["TrialRecorder", "evaluate", "evaluate_all"]
 
@@ -49,13 +51,22 @@ def evaluate(policy: Policy, scenario: str, objects, *, config: ScenarioConfig |
 
 class TrialRecorder:
     """Every attempt's episode into one MCAP file (collector "eval"), and the 16 affordance maps of
-    the first ``keep_maps`` attempts of each network policy's run beside it, for the replay."""
+    the first ``keep_maps`` attempts of each network policy's run beside it, for the replay.
+
+    The file is written under a temporary name in its folder and renamed by :meth:`close`, with
+    the maps beside it (an older maps file of that name goes, so no stale maps sit beside a new
+    recording); :meth:`discard` (or leaving the ``with`` block by an exception) drops it, so a
+    failed evaluation leaves no recording. Whether ``path`` may be replaced is decided before.
+    """
 
     def __init__(self, path: str | Path, keep_maps: int = 8):
         from mgdata.mcap import McapWriter
 
         self.path, self.keep_maps = Path(path), keep_maps
-        self.writer = McapWriter(self.path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale(self.path)
+        self._tmp = temporary_name(self.path)
+        self.writer = McapWriter(self._tmp)
         self.maps: dict[str, object] = {}
 
     def watch(self, policy: Policy) -> None:
@@ -70,9 +81,31 @@ class TrialRecorder:
             self.maps[trial_key(episode)] = kept.astype("float16")
 
     def close(self) -> None:
+        """Finish the recording and put it, and its maps, in place."""
+        try:
+            self.writer.close()
+            if self.maps:
+                save_maps(self.path, self.maps)
+            else:
+                maps_path(self.path).unlink(missing_ok=True)
+            os.replace(self._tmp, self.path)
+        except BaseException:
+            self._tmp.unlink(missing_ok=True)
+            raise
+
+    def discard(self) -> None:
+        """Drop the recording of a run that did not finish."""
         self.writer.close()
-        if self.maps:
-            save_maps(self.path, self.maps)
+        self._tmp.unlink(missing_ok=True)
+
+    def __enter__(self) -> "TrialRecorder":
+        return self
+
+    def __exit__(self, kind, *exc) -> None:
+        if kind is None:
+            self.close()
+        else:
+            self.discard()
 
 
 def evaluate_all(policies: list[str], scenarios: list[str], sets: list[tuple[str, list]], config: ScenarioConfig,

@@ -17,7 +17,6 @@ from urllib.parse import quote
 import cv2
 import numpy as np
 
-from mgdata.atomic import atomic_path
 from mgdata.errors import DataError
 from mgdata.inspect import draw_grasp, pixels_per_metre, write_png
 from mgdata.records import Episode
@@ -180,7 +179,6 @@ def write_frames(episodes: list[Episode], out_dir: str | Path, maps: dict[str, n
             renderers[key] = TrialRenderer(*key)
         picture = trial_picture(ep, renderers[key], models, (maps or {}).get(trial_key(ep)), n_frames)
         path = out / f"{frame_stem(ep)}.png"
-        with atomic_path(path) as tmp:
-            write_png(str(tmp), picture)
+        write_png(path, picture)  # whole or not at all
         written.append(path)
     return written
