@@ -81,9 +81,36 @@ def test_bench_collect_times_the_bare_loop_and_the_full_collector():
     assert re.search(r"^load average [\d.]+ at the end", out, re.M)
 
 
-def _messages(path) -> list:
+def _messages(path) -> dict[str, list[bytes]]:
+    """Each topic's messages in file order, their times left out: the committed file predates the writer's
+    time model (docs/DESIGN.md §4), so its log times and Foxglove timestamps differ by design."""
+    from mcap_protobuf.decoder import DecoderFactory
+
+    out: dict[str, list[bytes]] = {}
     with open(path, "rb") as f:
-        return [(c.topic, m.log_time, m.data) for _, c, m in make_reader(f).iter_messages(log_time_order=False)]
+        reader = make_reader(f)
+        schemas = reader.get_summary().schemas
+        for _, c, m in reader.iter_messages(log_time_order=False):
+            data = m.data
+            if c.message_encoding == "protobuf":
+                data = _untimed(DecoderFactory().decoder_for("protobuf", schemas[c.schema_id])(data))
+            out.setdefault(c.topic, []).append(data)
+    return out
+
+
+def _untimed(msg) -> bytes:
+    """``msg`` serialized with every google.protobuf.Timestamp in it cleared."""
+    from google.protobuf.message import Message
+
+    for fd, value in msg.ListFields():
+        if fd.message_type is None:
+            continue
+        if fd.message_type.full_name == "google.protobuf.Timestamp":
+            msg.ClearField(fd.name)
+        else:
+            for inner in [value] if isinstance(value, Message) else value:
+                _untimed(inner)
+    return msg.SerializeToString()
 
 
 def test_make_fixtures_makes_the_committed_fixtures(tmp_path):

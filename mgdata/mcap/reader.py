@@ -1,8 +1,10 @@
 """Grasp episodes out of MCAP files, bit-exact, also from a file cut by a crash (docs/DESIGN.md §4).
 
-The reader walks the file in file order with the non-seeking stream reader (log times of
-neighbouring episodes may overlap; file order is the truth) and keeps an episode once its
-``/episode`` message, the commit marker, has been read (layout: :mod:`mgdata.mcap.topics`).
+The reader walks the file in file order with the non-seeking stream reader (file order is the
+truth: in files written before the writer's time model, log times of neighbouring episodes
+overlap) and keeps an episode once its ``/episode`` message, the commit marker, has been read
+(layout: :mod:`mgdata.mcap.topics`). The same walk finds whether the file keeps the time model
+(:class:`TimeOrder`).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import struct
 import warnings
 from collections import Counter
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -29,7 +32,7 @@ from mgdata.errors import DataError
 from mgdata.mcap.topics import EPISODE_TOPIC, IMAGE_TOPICS, MAGIC
 from mgdata.records import Episode
 
-__all__ = ["McapReader", "Scan", "TruncatedMcapWarning", "mcap_summary", "read_mcap"]
+__all__ = ["McapReader", "Scan", "TimeOrder", "TruncatedMcapWarning", "mcap_summary", "read_mcap"]
 
 # What the mcap stream reader raises on bytes that stop mid-record or do not decode.
 _READ_ERRORS = (McapError, struct.error, zstandard.ZstdError, ValueError, EOFError, RuntimeError)
@@ -69,17 +72,45 @@ def _decode_image(field: str, schema: Schema | None, data: bytes, where: str) ->
     return arr if want != "mono8" else arr != 0
 
 
+@dataclass
+class TimeOrder:
+    """How a file's log times sit on its timeline, as ``rerun mcap check`` and ``rerun mcap info`` judge it.
+
+    ``unordered`` counts, per topic, the chunks that start before an earlier chunk (in file order)
+    of that topic ended; ``overlapping`` says whether any two chunks' time ranges overlap. Files
+    written under :class:`~mgdata.mcap.writer.McapWriter`'s time model have neither.
+    """
+
+    chunks: dict[str, int]
+    unordered: dict[str, int]
+    overlapping: bool
+
+    @property
+    def ok(self) -> bool:
+        return not self.unordered and not self.overlapping
+
+    def line(self) -> str:
+        """The findings in a few words, e.g. ``/tf unordered in 5 of 6 chunks; chunk time ranges overlap``."""
+        out = [f"{topic} unordered in {n} of {self.chunks[topic]} chunks" for topic, n in self.unordered.items()]
+        return "; ".join(out + ["chunk time ranges overlap"] * self.overlapping)
+
+
 class Scan:
     """The records of an MCAP file in file order, stopping cleanly where a cut file ends.
 
     After iteration ``truncated`` says whether the footer was missing and ``end`` is the byte
     where reading stopped. A read error before the end of the file is damage, not a cut: it raises.
+    :meth:`time_order` judges the log times of the part read.
     """
 
     def __init__(self, path: Path):
         self.path, self.truncated, self.end, self.chunks = path, False, 0, 0
         self.schemas: dict[int, Schema] = {}  # filled as the scan goes: every reader needs them
         self.channels: dict[int, Channel] = {}
+        self._latest: dict[int, int] = {}  # channel → largest log time in the chunks before
+        self._in_chunks: Counter[int] = Counter()
+        self._unordered: Counter[int] = Counter()
+        self._ranges: list[tuple[int, int]] = []
 
     def __iter__(self) -> Iterator[object]:
         with open(self.path, "rb") as f:
@@ -105,7 +136,9 @@ class Scan:
                         raise DataError(f"{self.path}: damaged MCAP data before byte {self.end}: {e}") from None
                     self.truncated = True
                     return
-                self.chunks += isinstance(record, Chunk)
+                if isinstance(record, Chunk):
+                    self.chunks += 1
+                    self._order(record, inner)
                 for rec in inner:
                     if isinstance(rec, Schema):
                         self.schemas[rec.id] = rec
@@ -113,11 +146,45 @@ class Scan:
                         self.channels[rec.id] = rec
                     yield rec
 
+    def _order(self, chunk: Chunk, inner: list) -> None:
+        """Note the chunk's range and, per channel, whether it starts before an earlier chunk ended."""
+        span: dict[int, list[int]] = {}
+        for rec in inner:
+            if isinstance(rec, Message):
+                lo_hi = span.get(rec.channel_id)
+                if lo_hi is None:
+                    span[rec.channel_id] = [rec.log_time, rec.log_time]
+                else:
+                    lo_hi[0], lo_hi[1] = min(lo_hi[0], rec.log_time), max(lo_hi[1], rec.log_time)
+        if not span:
+            return
+        self._ranges.append((chunk.message_start_time, chunk.message_end_time))
+        for cid, (lo, hi) in span.items():
+            latest = self._latest.get(cid)
+            self._unordered[cid] += latest is not None and lo < latest
+            self._in_chunks[cid] += 1
+            self._latest[cid] = hi if latest is None else max(latest, hi)
+
+    def time_order(self) -> TimeOrder:
+        """The time order of the chunks read so far (see :class:`TimeOrder`)."""
+        topic = {cid: ch.topic for cid, ch in self.channels.items()}
+        chunks: Counter[str] = Counter()
+        unordered: Counter[str] = Counter()
+        for cid, n in self._in_chunks.items():
+            chunks[topic.get(cid, str(cid))] += n
+            unordered[topic.get(cid, str(cid))] += self._unordered[cid]
+        end, overlapping = None, False
+        for lo, hi in sorted(self._ranges):
+            overlapping |= end is not None and lo < end
+            end = hi if end is None else max(end, hi)
+        return TimeOrder(dict(chunks), {t: n for t, n in unordered.items() if n}, overlapping)
+
 
 class McapReader:
     """Episodes of an MCAP file written by :class:`McapWriter`, in the order they were written.
 
-    ``truncated`` is known once :meth:`episodes` has run to the end (``None`` before).
+    ``truncated`` and ``time_order`` (a :class:`TimeOrder`) are known once :meth:`episodes` has run
+    to the end (``None`` before).
     """
 
     def __init__(self, path: str | os.PathLike):
@@ -129,6 +196,7 @@ class McapReader:
         if head != MAGIC[:len(head)]:
             raise DataError(f"{self.path} is not an MCAP file")
         self.truncated: bool | None = None
+        self.time_order: TimeOrder | None = None
 
     def __iter__(self) -> Iterator[Episode]:
         return self.episodes()
@@ -159,7 +227,7 @@ class McapReader:
                     if field in pending:
                         raise DataError(f"{where}: two {channel.topic} messages without an /episode between them")
                     pending[field] = _decode_image(field, scan.schemas.get(channel.schema_id), record.data, where)
-        self.truncated = scan.truncated
+        self.truncated, self.time_order = scan.truncated, scan.time_order()
         if scan.truncated:
             lost = f"; the episode in flight ({len(pending)} images) is lost" if pending else ""
             warnings.warn(f"{self.path}: MCAP file is truncated at byte {scan.end} (no footer); "

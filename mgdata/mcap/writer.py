@@ -1,7 +1,8 @@
 """Grasp episodes into MCAP files: Foxglove images and transforms plus a JSON record (docs/DESIGN.md §4).
 
 The layout is described in :mod:`mgdata.mcap.topics`; each episode ends its own chunk, so a file
-cut after :meth:`McapWriter.write` returned still holds that episode.
+cut after :meth:`McapWriter.write` returned still holds that episode. Log times follow the time
+model described in :class:`McapWriter`.
 """
 
 from __future__ import annotations
@@ -37,13 +38,15 @@ from mgdata.mcap.topics import (ANNOTATION_TOPIC, CALIBRATION_TOPIC, CAMERA_FRAM
 from mgdata.records import EPISODE_SCHEMA, Episode
 from mgdata.schema import CURRENT, load, parse_version
 
-__all__ = ["CHUNK_SIZE", "COMPRESSION", "McapWriter"]
+__all__ = ["CHUNK_SIZE", "COMPRESSION", "EPISODE_GAP_NS", "McapWriter"]
 
 #: Compression name → the mcap library's constant.
 COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 #: Large enough that the writer never cuts an episode into two chunks on its own; write() ends
 #: every chunk itself, so this is an upper bound on one episode, not a buffer that fills up.
 CHUNK_SIZE = 256 * 2**20
+#: Empty time between one episode's interval and the next, so a viewer's timeline shows where a trial ends.
+EPISODE_GAP_NS = 100_000_000
 _PNG_LEVEL = [cv2.IMWRITE_PNG_COMPRESSION, 1]
 
 
@@ -101,6 +104,18 @@ class McapWriter:
     ``foxglove.CompressedImage`` for tools that want encoded images, ≈4× slower and, after zstd, not
     smaller on synthetic images. The file is opened and written only by this object; use one writer
     per file (MCAP files cannot be appended to).
+
+    Time model: each episode owns the interval [start, end] of the file's timeline, after the
+    previous one's: ``start = max(episode.stamp_ns, previous end + EPISODE_GAP_NS)`` (the first at
+    its stamp), ``end = start + trajectory.t_ns[-1]``. The pre images, calibration, annotation and
+    camera transform are at ``start``, the gripper transforms at ``start + t_ns``, the post images
+    and the ``/episode`` record at ``end``; log time, publish time and every message's own
+    ``timestamp`` are that time, and the file holds the messages of a chunk in that order. So on
+    every channel log times never decrease from chunk to chunk and no two chunks' time ranges
+    overlap (what ``rerun mcap check`` asks), and time-ordered playback shows one trial after
+    another. The wall clock stays in the record's ``stamp_ns``; the timeline runs ahead of it only
+    where simulated trajectories outlast the wall time between trials. The same episodes in the same
+    order get the same times in any file, so a repaired or converted log keeps its timeline.
     """
 
     def __init__(self, path: str | os.PathLike, *, image_encoding: str = "raw", compression: str = "zstd"):
@@ -120,6 +135,7 @@ class McapWriter:
                                                 "software_version": __version__, "image_encoding": image_encoding})
         self._channels: dict[str, int] = {}
         self._sequence: Counter[str] = Counter()
+        self._free_ns = 0  # the earliest time the next episode's interval may start
         self._closed = False
         self.written = 0
         self._file.flush()
@@ -148,33 +164,37 @@ class McapWriter:
         """Append one episode and end its chunk on disk, so a crash later cannot lose it."""
         if self._closed:
             raise DataError(f"{self.path}: writer is closed")
+        t0 = max(int(episode.stamp_ns), self._free_ns)
         # Encode and serialize everything before the first add: a failure leaves nothing half-written.
-        messages = [(topic, ns, msg, _serialize(msg)) for topic, ns, msg in self._messages(episode)]
+        messages = [(topic, ns, msg, _serialize(msg)) for topic, ns, msg in self._messages(episode, t0)]
         for topic, ns, msg, data in messages:
             self._writer.add_message(self._channel(topic, msg), log_time=ns, publish_time=ns, data=data,
                                      sequence=self._sequence[topic])
             self._sequence[topic] += 1
         self._writer.flush()  # ends the chunk, writes its message index and flushes the file
+        self._free_ns = messages[-1][1] + EPISODE_GAP_NS
         self.written += 1
 
-    def _messages(self, ep: Episode) -> list[tuple[str, int, object]]:
-        """(topic, log time, message) in file order; log times start at the episode's stamp."""
-        t0 = int(ep.stamp_ns)
+    def _messages(self, ep: Episode, t0: int) -> list[tuple[str, int, object]]:
+        """(topic, log time, message) in file order, which is time order, for the interval starting at ``t0``."""
+        traj = ep.trajectory
+        end = t0 + (int(traj.t_ns[-1]) if len(traj.t_ns) else 0)
+        images = [(field, topic, getattr(ep, field)) for field, topic in IMAGE_TOPICS.items()]
         out: list[tuple[str, int, object]] = []
-        for field, topic in IMAGE_TOPICS.items():
-            arr = getattr(ep, field)
-            if arr is not None:
+        for field, topic, arr in images:
+            if arr is not None and not field.startswith("post"):
                 out.append((topic, t0, _encode_image(field, arr, t0, self._png)))
         cam = ep.camera
         out.append((CALIBRATION_TOPIC, t0, _calibration(ep, t0)))
         out.append((ANNOTATION_TOPIC, t0, _annotation(ep, t0)))
         out.append((TF_TOPIC, t0, _transform(t0, CAMERA_FRAME, cam.world_T_camera[:3, 3],
                                              _quat_xyzw(cam.world_T_camera[:3, :3]))))
-        traj = ep.trajectory
         for dt, pose in zip(traj.t_ns.tolist(), traj.pose):
             q = pose[3:7] / (np.linalg.norm(pose[3:7]) or 1.0)
             out.append((TF_TOPIC, t0 + dt, _transform(t0 + dt, GRIPPER_FRAME, pose[:3], (q[1], q[2], q[3], q[0]))))
-        end = t0 + (int(traj.t_ns[-1]) if len(traj.t_ns) else 0)
+        for field, topic, arr in images:
+            if arr is not None and field.startswith("post"):
+                out.append((topic, end, _encode_image(field, arr, end, self._png)))
         out.append((EPISODE_TOPIC, end, ep.meta()))  # last: the commit marker
         return out
 
