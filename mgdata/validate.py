@@ -4,8 +4,10 @@ For a Zarr shard that is more than its episodes' JSON: every chunk file of every
 there (zarr reads an absent one as zeros: an all-black image, label 0), every chunk must decode
 and pass its crc32c where the shard carries them, and the per-sample columns that samplers and
 the augmenter read instead of the JSON must agree with it. An augmented shard is checked as
-what it is: its columns against its own attributes. validate never raises: whatever the bytes,
-the report is one line.
+what it is: its columns against its own attributes. An MCAP file's log times are checked against
+the writer's time model (:class:`mgdata.mcap.TimeOrder`); an older file that breaks it reads the
+same, so that is a remark, not INVALID. validate never raises: whatever the bytes, the report is
+one line.
 """
 
 from __future__ import annotations
@@ -96,6 +98,11 @@ def _validate_mcap(path: str, report: Report) -> None:
     for w in caught:
         if issubclass(w.category, TruncatedMcapWarning):
             report.notes.append(str(w.message))
+    order = reader.time_order
+    if order is not None and not order.ok:  # readable all the same: a remark, not a fault
+        report.remarks.append(f"log times out of order ({order.line()}): written before the time model, so "
+                              f"time-ordered playback interleaves episodes; `metagrasp convert` into a new file "
+                              f"puts it on the model")
 
 
 def _validate_zarr(path: str, report: Report) -> None:
