@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import errno
 import importlib
+import logging
 import os
 import sys
 
@@ -60,6 +61,9 @@ def _foreign_error(e: Exception) -> str | None:
 def main(argv: list[str] | None = None) -> int:
     from mgdata.errors import DataError
 
+    # zarr runs its reads on an asyncio loop; after a read error its pending tasks are collected at exit and
+    # asyncio logs "Task was destroyed but it is pending!", a second line under the one error line.
+    logging.getLogger("asyncio").setLevel(logging.CRITICAL)
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
