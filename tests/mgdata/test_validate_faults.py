@@ -24,7 +24,7 @@ from mgdata.zarr import ZarrShard
 
 from helpers import REPO, cli, sigkill, wait_for, write_log, write_shard
 
-FIXTURES = Path(__file__).parent / "fixtures" / "v1_0"
+FIXTURES = REPO / "tests" / "fixtures" / "v1_0"
 N, BLOCK, SIZE = 20, 8, 64  # three shard files per image array: samples [0, 8), [8, 16), [16, 20)
 
 

@@ -7,7 +7,6 @@ import signal
 import subprocess
 import textwrap
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,9 +19,9 @@ from mgdata.records import episodes_equal
 from mgdata.synthetic import synthetic_episode
 from mgdata.zarr import ZarrShard
 
-from helpers import cli, sigkill
+from helpers import REPO, cli, sigkill
 
-FIXTURES = Path(__file__).parent / "fixtures" / "v1_0"
+FIXTURES = REPO / "tests" / "fixtures" / "v1_0"
 
 
 def assert_one_line_error(proc):

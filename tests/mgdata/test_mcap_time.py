@@ -23,10 +23,10 @@ from mgdata.mcap.writer import EPISODE_GAP_NS
 from mgdata.records import episodes_equal
 from mgdata.synthetic import synthetic_episode
 
-from helpers import cli, write_log, write_shard
+from helpers import REPO, cli, write_log, write_shard
 
 RERUN = Path(sys.executable).with_name("rerun")
-FIXTURE = Path(__file__).parent / "fixtures" / "v1_0" / "episodes.mcap"
+FIXTURE = REPO / "tests" / "fixtures" / "v1_0" / "episodes.mcap"
 #: One row of ``rerun mcap check``'s table: status, channel id, chunks, topic, issues.
 ROW = re.compile(r"^(ok|PROBLEM|\S+)\s+(\d+)\s+(\d+)\s+(/\S+)\s+(.*)$")
 

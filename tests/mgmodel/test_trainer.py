@@ -1,4 +1,4 @@
-"""Training, checkpoints, resume and the train/predict verbs, on tiny synthetic 64² shards."""
+"""Training, checkpoints, resume and the train verb (mgmodel.trainer), on tiny synthetic 64² shards."""
 
 import json
 import math
@@ -22,39 +22,12 @@ from mgmodel.nets import ModelConfig
 from mgmodel.trainer import amp_dtype, grasp_score, pick_device, segment_distance, DistEnv
 
 from helpers import write_shard
+from runs import FAST, SIZE, one_line, train_run
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
-SIZE = 64
-FAST = ["--batch", "4", "--predict-episodes", "2", "--no-progress"]
-
-
-@pytest.fixture(scope="module")
-def shards(tmp_path_factory):
-    """Two shards of 24 episodes over 7 box objects (box-0…box-6)."""
-    root = tmp_path_factory.mktemp("shards")
-    paths = []
-    for k in range(2):
-        path = root / f"shard-{k:03d}.zarr"
-        write_shard(path, (synthetic_episode(i, seed=3, size=SIZE, traj_len=2, shard=f"shard-{k:03d}")
-                           for i in range(24 * k, 24 * (k + 1))), SIZE)
-        paths.append(str(path))
-    return paths
-
-
-def _train(shards, out, *extra) -> int:
-    return main(["train", "--data", *shards, "--out", str(out), *FAST, *extra])
-
-
 def _records(run, kind="train"):
     return [r for r in map(json.loads, (run / "metrics.jsonl").read_text().splitlines()) if r["kind"] == kind]
-
-
-@pytest.fixture(scope="module")
-def run(shards, tmp_path_factory):
-    out = tmp_path_factory.mktemp("runs") / "run"
-    assert _train(shards, out, "--steps", "4", "--eval-every", "2") == 0
-    return out
 
 
 # ---------------------------------------------------------------- train verb, checkpoint contents
@@ -128,7 +101,7 @@ def test_pile_scenes_need_the_target_split_and_train_with_it(tmp_path, capsys):
     write_shard(path, map(pile, range(28)), SIZE)
     capsys.readouterr()
     assert main(["train", "--data", str(path), "--out", str(tmp_path / "a"), "--steps", "1", *FAST]) == 2
-    assert "--split target" in _one_line(capsys)
+    assert "--split target" in one_line(capsys)
     out = tmp_path / "b"
     assert main(["train", "--data", str(path), "--out", str(out), "--steps", "2", "--split", "target", *FAST]) == 0
     info = torch.load(out / "last.pt", weights_only=True)["data"]
@@ -186,8 +159,8 @@ def _skipped(aug, val_objects) -> int:
 def test_resume_continues_the_run_exactly(shards, tmp_path):
     straight, split = tmp_path / "straight", tmp_path / "split"
     noisy = ["--save-every", "100", "--input-noise", "0.05"]  # the loop draws from the global RNG
-    assert _train(shards, straight, "--steps", "12", *noisy) == 0
-    assert _train(shards, split, "--steps", "5", *noisy) == 0
+    assert train_run(shards, straight, "--steps", "12", *noisy) == 0
+    assert train_run(shards, split, "--steps", "5", *noisy) == 0
     with (split / "metrics.jsonl").open("a") as f:  # what a run killed after its checkpoint leaves behind
         f.write(json.dumps({"kind": "train", "step": 6, "epoch": 0, "loss": 99.0}) + "\n")
         f.write('{"kind": "train", "st')
@@ -206,15 +179,15 @@ def test_resume_continues_the_run_exactly(shards, tmp_path):
 def test_resume_refuses_another_arch_a_newer_format_or_changed_options(run, tmp_path, capsys):
     capsys.readouterr()
     assert main(["train", "--out", str(run), "--resume", "--arch", "mag"]) == 2
-    assert "checkpoint is arch 'metagrasp', asked for 'mag'" in _one_line(capsys)
+    assert "checkpoint is arch 'metagrasp', asked for 'mag'" in one_line(capsys)
     assert main(["train", "--out", str(run), "--resume", "--lr", "0.01"]) == 2
-    assert "--lr 0.01 differs from the checkpoint's 0.001" in _one_line(capsys)
+    assert "--lr 0.01 differs from the checkpoint's 0.001" in one_line(capsys)
     newer = tmp_path / "newer"
     ckpt = torch.load(run / "last.pt", weights_only=True)
     ckpt["format_version"] = "2.0"
     save_checkpoint(newer / "last.pt", ckpt)
     assert main(["train", "--out", str(newer), "--resume"]) == 2
-    assert "checkpoint format 2.0 is newer than this code reads" in _one_line(capsys)
+    assert "checkpoint format 2.0 is newer than this code reads" in one_line(capsys)
     with pytest.raises(mgdata.errors.DataError, match="newer"):
         load_checkpoint(newer / "last.pt")
     ckpt["format_version"] = "1.7"  # a newer minor only adds keys: it loads
@@ -222,57 +195,10 @@ def test_resume_refuses_another_arch_a_newer_format_or_changed_options(run, tmp_
     assert load_checkpoint(newer / "last.pt")["step"] == 4
 
 
-# ---------------------------------------------------------------- predict verb
-
-@pytest.fixture(scope="module")
-def image(shards, tmp_path_factory):
-    ep = ZarrShard(shards[1]).episode(3)
-    path = tmp_path_factory.mktemp("img") / "scene.png"
-    cv2.imwrite(str(path), cv2.cvtColor(ep.pre_rgb, cv2.COLOR_RGB2BGR))
-    return path
-
-
-def test_predict_writes_the_maps_and_prints_the_grasp(run, image, tmp_path, capsys):
-    capsys.readouterr()
-    out = tmp_path / "maps.png"
-    assert main(["predict", str(image), "--checkpoint", str(run / "best.pt"), "--out", str(out), "--json"]) == 0
-    g = json.loads(capsys.readouterr().out)
-    assert 0 <= g["u"] < SIZE and 0 <= g["v"] < SIZE and 0 <= g["angle_index"] < 16 and 0 < g["score"] <= 1
-    assert g["angle_deg"] == pytest.approx(22.5 * g["angle_index"])
-    pic = cv2.imread(str(out))
-    assert pic is not None and pic.shape[1] > 2 * pic.shape[0] * 0.8  # input and maps side by side
-    grid = tmp_path / "grid.png"
-    assert main(["predict", str(image), "--checkpoint", str(run / "last.pt"), "--out", str(grid), "--grid"]) == 0
-    assert capsys.readouterr().out.startswith("u ")
-    assert cv2.imread(str(grid)).shape[:2] == (4 * (SIZE + 4), 4 * (SIZE + 4))
-
-
-def test_predict_resizes_only_when_asked_and_maps_the_grasp_back(run, image, tmp_path, capsys):
-    big = tmp_path / "big.png"
-    cv2.imwrite(str(big), cv2.resize(cv2.imread(str(image)), (2 * SIZE, 2 * SIZE), interpolation=cv2.INTER_NEAREST))
-    ckpt, out = str(run / "last.pt"), str(tmp_path / "m.png")
-    capsys.readouterr()
-    assert main(["predict", str(big), "--checkpoint", ckpt, "--out", out]) == 2
-    assert "image is 128x128, the network was trained on 64x64 images" in _one_line(capsys)
-    assert main(["predict", str(image), "--checkpoint", ckpt, "--out", out, "--json"]) == 0
-    small = json.loads(capsys.readouterr().out)
-    assert main(["predict", str(big), "--checkpoint", ckpt, "--out", out, "--json", "--size-mismatch", "resize",
-                 "--force"]) == 0
-    resized = json.loads(capsys.readouterr().out)
-    assert resized["resized"] and resized["angle_index"] == small["angle_index"]
-    assert abs(resized["u"] - (2 * small["u"] + 0.5)) <= 1 and abs(resized["v"] - (2 * small["v"] + 0.5)) <= 1
-
-
 # ---------------------------------------------------------------- bad input: one line, exit 2
 
-def _one_line(capsys) -> str:
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and err.startswith("metagrasp "), err
-    return err
-
-
 @pytest.mark.parametrize("case", ["no-shard", "not-a-shard", "odd-balanced", "run-exists", "no-run", "one-object"])
-def test_bad_train_input_is_one_line(case, shards, run, tmp_path, capsys):
+def test_bad_train_input_isone_line(case, shards, run, tmp_path, capsys):
     fresh = str(tmp_path / "new")
     one = tmp_path / "one.zarr"
     if case == "one-object":
@@ -286,25 +212,10 @@ def test_bad_train_input_is_one_line(case, shards, run, tmp_path, capsys):
             "one-object": ["--data", str(one), "--out", fresh]}[case]
     capsys.readouterr()
     assert main(["train", *argv, "--steps", "1", "--no-progress"]) == 2
-    message = _one_line(capsys)
+    message = one_line(capsys)
     assert {"no-shard": "missing.zarr", "not-a-shard": "shard", "odd-balanced": "even",
             "run-exists": "--resume", "no-run": "no last.pt", "one-object": "two objects"}[case] in message
     assert not (tmp_path / "new" / "last.pt").exists()
-
-
-@pytest.mark.parametrize("case", ["missing", "not-image", "folder", "bad-ckpt", "ckpt-folder", "bad-out"])
-def test_bad_predict_input_is_one_line(case, run, image, tmp_path, capsys):
-    junk = tmp_path / "junk.png"
-    junk.write_text("not an image")
-    img, ckpt, out = str(image), str(run / "last.pt"), str(tmp_path / "o.png")
-    img, ckpt, out = {"missing": (str(tmp_path / "nope.png"), ckpt, out), "not-image": (str(junk), ckpt, out),
-                      "folder": (str(tmp_path), ckpt, out), "bad-ckpt": (img, str(junk), out),
-                      "ckpt-folder": (img, str(run), out), "bad-out": (img, ckpt, str(tmp_path / "x" / "o.png"))}[case]
-    capsys.readouterr()
-    assert main(["predict", img, "--checkpoint", ckpt, "--out", out]) == 2
-    assert {"missing": "no such image", "not-image": "not a readable image", "folder": "is a folder",
-            "bad-ckpt": "not a checkpoint", "ckpt-folder": "is a folder",
-            "bad-out": "does not exist"}[case] in _one_line(capsys)
 
 
 # ---------------------------------------------------------------- metrics, devices
