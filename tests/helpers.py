@@ -5,15 +5,17 @@ Fixtures built on them are in ``conftest.py``; the grasp-marker images are in ``
 
 from __future__ import annotations
 
+import hashlib
 import os
 import signal
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Callable, Iterable
 
-from mgdata.mcap import McapWriter
+from mgdata.mcap import McapWriter, mcap_summary
 from mgdata.zarr import ZarrWriter
 
 REPO = Path(__file__).resolve().parents[1]
@@ -93,3 +95,26 @@ def sigkill(proc: subprocess.Popen, group: bool = False, timeout: float = 30) ->
         if pipe is not None:
             pipe.close()
     return proc.returncode
+
+
+def digest(*paths) -> dict:
+    """Every file under ``paths`` (files or folders) with its SHA-256: equal digests, identical bytes."""
+    out = {}
+    for root in map(Path, paths):
+        for p in sorted([root] if root.is_file() else root.rglob("*")):
+            if p.is_file():
+                out[str(p)] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
+
+
+def logged_count(out: Path) -> int:
+    """Episodes the MCAP parts in ``out`` hold right now (while a collector may be writing them)."""
+    total = 0
+    for part in Path(out).glob("*.mcap"):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                total += mcap_summary(part)["episodes"]
+        except Exception:  # caught mid-write: look again next time
+            pass
+    return total

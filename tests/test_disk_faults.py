@@ -7,13 +7,12 @@ refuses mounts (no root / CAP_SYS_ADMIN, e.g. an unprivileged container) the tes
 
 from __future__ import annotations
 
-import hashlib
 import subprocess
 from pathlib import Path
 
 import pytest
 
-from helpers import cli, write_log, write_shard
+from helpers import cli, digest, write_log, write_shard
 from mgdata.synthetic import synthetic_episode
 
 
@@ -63,11 +62,6 @@ def inputs(tmp_path_factory):
     return d
 
 
-def _digest(root: Path) -> dict:
-    files = [root] if root.is_file() else sorted(p for p in root.rglob("*") if p.is_file())
-    return {str(p): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
-
-
 def _one_line_error(proc, *words):
     err = proc.stderr.strip()
     assert proc.returncode not in (0, 1), proc.stdout + proc.stderr
@@ -86,39 +80,39 @@ WRITES = {
 
 @pytest.mark.parametrize("verb", sorted(WRITES))
 def test_a_full_disk_is_one_line_and_leaves_nothing(verb, inputs, full_disk):
-    before = _digest(inputs)
+    before = digest(inputs)
     proc = cli(*WRITES[verb](inputs, full_disk))
     if proc.returncode == 0:  # migrate of a current file only copies; a copy this small may fit
         assert verb == "migrate --out", proc.stdout + proc.stderr
         return
     _one_line_error(proc, "no space left")
     assert list(full_disk.iterdir()) == []
-    assert _digest(inputs) == before
+    assert digest(inputs) == before
 
 
 @pytest.mark.parametrize("verb", sorted(WRITES))
 def test_a_read_only_file_system_is_one_line_before_any_work(verb, inputs, read_only):
-    before = _digest(inputs)
+    before = digest(inputs)
     proc = cli(*WRITES[verb](inputs, read_only))
     _one_line_error(proc, str(read_only))
     assert "read-only" in proc.stderr or "not writable" in proc.stderr, proc.stderr
-    assert _digest(inputs) == before
+    assert digest(inputs) == before
 
 
 def test_training_onto_a_full_disk_is_one_line(inputs, full_disk):
-    before = _digest(inputs)
+    before = digest(inputs)
     proc = cli("train", "--data", inputs / "data.zarr", "--out", full_disk / "run", "--steps", "2", "--batch", "2",
                "--workers", "0", "--eval-every", "2")
     _one_line_error(proc)
     assert "space" in proc.stderr or "full" in proc.stderr, proc.stderr
     leftovers = [p.name for p in full_disk.rglob("*") if p.is_file() and p.stat().st_size and "tmp" in p.name]
     assert leftovers == []
-    assert _digest(inputs) == before
+    assert digest(inputs) == before
 
 
 def test_a_rerun_recording_onto_a_full_disk_is_one_line(inputs, full_disk):
-    before = _digest(inputs)
+    before = digest(inputs)
     proc = cli("view", inputs / "data.zarr", "--save", full_disk / "view.rrd")
     _one_line_error(proc)
     assert list(full_disk.iterdir()) == []
-    assert _digest(inputs) == before
+    assert digest(inputs) == before

@@ -3,7 +3,6 @@ in one line, with the right exit code, and the inputs are byte-identical afterwa
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import re
@@ -22,21 +21,10 @@ from mgdata.records import episodes_equal
 from mgdata.synthetic import synthetic_episode
 from mgdata.zarr import ZarrShard
 
-from helpers import REPO, cli, sigkill, wait_for, write_log, write_shard
+from helpers import REPO, cli, digest, sigkill, wait_for, write_log, write_shard
 
 FIXTURES = REPO / "tests" / "fixtures" / "v1_0"
 N, BLOCK, SIZE = 20, 8, 64  # three shard files per image array: samples [0, 8), [8, 16), [16, 20)
-
-
-def digest(path: Path) -> str:
-    """sha256 of a file, or of a folder's relative paths and contents."""
-    h = hashlib.sha256()
-    path = Path(path)
-    for p in sorted(path.rglob("*")) if path.is_dir() else [path]:
-        if p.is_file():
-            h.update(str(p.relative_to(path) if path.is_dir() else p.name).encode())
-            h.update(p.read_bytes())
-    return h.hexdigest()
 
 
 def one_line(proc: subprocess.CompletedProcess, code: int, pattern: str, stream: str = "stderr") -> str:

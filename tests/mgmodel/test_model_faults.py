@@ -3,7 +3,6 @@ input byte-identical; Ctrl-C and kills of ``train`` lose nothing that ``--resume
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import re
@@ -14,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from helpers import wait_for, write_log, write_shard
+from helpers import digest, wait_for, write_log, write_shard
 from metagrasp.cli import main
 from mgdata.errors import DataError
 from mgdata.synthetic import synthetic_episode
@@ -69,16 +68,6 @@ def image(collection, tmp_path_factory) -> Path:
     return path
 
 
-def snapshot(*paths) -> dict:
-    """Every file under ``paths`` (files or folders) with its SHA-256: equal snapshots, identical bytes."""
-    out = {}
-    for root in map(Path, paths):
-        for p in sorted([root] if root.is_file() else root.rglob("*")):
-            if p.is_file():
-                out[str(p)] = hashlib.sha256(p.read_bytes()).hexdigest()
-    return out
-
-
 def one_line(capsys) -> str:
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("metagrasp "), err
@@ -117,11 +106,11 @@ def test_predict_refuses_an_out_that_would_destroy_an_input_or_a_file(case, run,
         "is-checkpoint": (ckpt, ["--force"], "is the input"),
         "exists": (existing, [], "exists; pass --force"), "folder": (tmp_path, ["--force"], "is a folder"),
         "no-format": (tmp_path / "maps.txt", [], "no image format")}[case]
-    before = snapshot(image, ckpt, tmp_path)
+    before = digest(image, ckpt, tmp_path)
     capsys.readouterr()
     assert _predict(image, ckpt, out, *extra) == 2
     assert expected in one_line(capsys)
-    assert snapshot(image, ckpt, tmp_path) == before
+    assert digest(image, ckpt, tmp_path) == before
 
 
 def test_predict_checks_out_before_loading_the_model_and_replaces_only_with_force(run, image, tmp_path, capsys):
@@ -159,11 +148,11 @@ def test_train_data_that_is_no_shard_says_what_it_is_and_the_fix(case, shards, t
                       "missing": (tmp_path / "gone.zarr", "gone.zarr: no such file or folder"),
                       "folder-of-shards": (loose, f"not a shard; pass them: --data {loose}/*.zarr"),
                       "empty-collection": (empty, "a collection folder without shards")}[case]
-    before = snapshot(tmp_path, *shards)
+    before = digest(tmp_path, *shards)
     capsys.readouterr()
     assert main(["train", "--data", str(data), "--out", str(tmp_path / "run"), "--steps", "1", *FAST]) == 2
     assert expected in one_line(capsys)
-    assert snapshot(tmp_path, *shards) == before and not (tmp_path / "run").exists()
+    assert digest(tmp_path, *shards) == before and not (tmp_path / "run").exists()
 
 
 @pytest.mark.parametrize("case", ["file", "shard", "inside-shard", "file-resume"])
@@ -173,12 +162,12 @@ def test_train_out_that_is_a_file_or_an_input_is_refused_before_any_work(case, s
     out, expected = {"file": (afile, "exists and is a file"), "file-resume": (afile, "exists and is a file"),
                      "shard": (shards[0], "is the input"),
                      "inside-shard": (Path(shards[0]) / "run", "is the input")}[case]
-    before = snapshot(afile, *shards)
+    before = digest(afile, *shards)
     capsys.readouterr()
     extra = ["--resume"] if case == "file-resume" else ["--data", *shards]
     assert main(["train", *extra, "--out", str(out), "--steps", "1", *FAST]) == 2
     assert expected in one_line(capsys)
-    assert snapshot(afile, *shards) == before
+    assert digest(afile, *shards) == before
 
 
 # ---------------------------------------------------------------- resource bounds

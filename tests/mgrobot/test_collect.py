@@ -29,6 +29,7 @@ from mgdata.zarr import COLUMNS, ZarrShard  # noqa: E402
 from mgrobot.collect import COLLECT_FILE, CollectConfig, collect  # noqa: E402
 
 from helpers import cli as run_cli  # noqa: E402
+from helpers import logged_count  # noqa: E402
 
 N, WORKERS, SIZE, BLOCK, SEED = 80, 2, 96, 8, 5
 FLAGS = ["--samples", str(N), "--workers", str(WORKERS), "--image-size", str(SIZE), "--block", str(BLOCK),
@@ -47,19 +48,6 @@ def read_logs(path: Path) -> list:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # a killed session's part is truncated by design
         return list(McapReader(path).episodes())
-
-
-def logged_count(out: Path) -> int:
-    """Episodes the MCAP parts in ``out`` hold right now (while a collector may be writing them)."""
-    total = 0
-    for part in out.glob("*.mcap"):
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                total += mcap_summary(part)["episodes"]
-        except Exception:  # caught mid-write: look again next time
-            pass
-    return total
 
 
 def check_run(out: Path) -> tuple[list[ZarrShard], list]:

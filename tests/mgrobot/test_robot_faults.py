@@ -8,14 +8,12 @@ The simulating tests keep to a few episodes at small images; the rest stop befor
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import re
 import signal
 import subprocess
 import time
-import warnings
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -33,20 +31,9 @@ from mgrobot.collect import CollectConfig, check_resources
 from mgrobot.collect import resources as resources_mod
 from mgrobot.sim.objects import load_mesh, resolve_objects, resolve_sets
 
-from helpers import cli, wait_for, write_log, write_shard
+from helpers import cli, digest, logged_count, wait_for, write_log, write_shard
 
 SIZE = 32
-
-
-def digest(path: Path) -> str:
-    """sha256 of a file, or of a folder's relative paths and contents."""
-    h = hashlib.sha256()
-    path = Path(path)
-    for p in sorted(path.rglob("*")) if path.is_dir() else [path]:
-        if p.is_file():
-            h.update(str(p.relative_to(path) if path.is_dir() else p.name).encode())
-            h.update(p.read_bytes())
-    return h.hexdigest()
 
 
 def snapshot(*paths: Path) -> dict:
@@ -266,18 +253,6 @@ def test_set_labels_are_unique_in_a_run(tmp_path):
 N, WORKERS, COLLECT_SIZE, BLOCK, SEED = 40, 2, 96, 4, 5  # 96², seed 5: the settings test_collect knows to work
 
 
-def _logged(out: Path) -> int:
-    total = 0
-    for part in out.glob("*.mcap"):
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                total += mcap_summary(part)["episodes"]
-        except Exception:  # caught mid-write: look again
-            pass
-    return total
-
-
 def _children(pid: int) -> list[int]:
     try:
         return [int(x) for x in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
@@ -302,7 +277,7 @@ def test_second_writer_is_refused_and_a_killed_collection_resumes_to_a_clean_fol
     with open(tmp_path / "first.log", "w") as first_log:
         first = python_child("-m", "metagrasp.cli", "collect", "--out", out, *flags, stdout=first_log,
                              stderr=subprocess.STDOUT, start_new_session=True)
-        wait_for(first, lambda: (lock_owner(out) or {}).get("pid") == first.pid and _logged(out) >= 2 * WORKERS,
+        wait_for(first, lambda: (lock_owner(out) or {}).get("pid") == first.pid and logged_count(out) >= 2 * WORKERS,
                  timeout=120, what="the first collect")
         os.killpg(first.pid, signal.SIGSTOP)  # held mid-collection, however fast this machine is
         workers = _children(first.pid)
