@@ -37,14 +37,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("validate", help="check MCAP files / Zarr shards against the schemas",
                        description="Check every episode of MCAP files or Zarr shards: schema name and version, "
                                    "array shapes, counts, bad rows. Exit code 0 only when all is valid.")
-    p.add_argument("paths", nargs="+", metavar="PATH", help="MCAP file or Zarr shard (path or fsspec URL)")
+    p.add_argument("paths", nargs="+", metavar="PATH", help="MCAP file, Zarr shard (path or fsspec URL) or collection folder")
     p.set_defaults(func=_flushed(_validate))
     one_line_errors(p)
 
     p = sub.add_parser("inspect", help="dataset statistics and a contact sheet",
                        description="Totals, positives/negatives, per object, image sizes; --grid writes a contact "
                                    "sheet of random samples with the grasp drawn (green success, red failure).")
-    p.add_argument("paths", nargs="+", metavar="PATH", help="MCAP file(s) or Zarr shard(s)")
+    p.add_argument("paths", nargs="+", metavar="PATH", help="MCAP file(s), Zarr shard(s) or collection folder(s)")
     p.add_argument("--grid", metavar="OUT.png", help="write a contact sheet of samples to this PNG")
     p.add_argument("-n", "--samples", type=at_least(1), default=64, help="samples on the contact sheet (default 64)")
     p.add_argument("--seed", type=int, default=0, help="which random samples go on the sheet")
@@ -56,7 +56,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("convert", help="MCAP ↔ Zarr, or several inputs into one",
                        description="Copy every episode of the inputs into one new output. The output kind comes "
                                    "from --to or its name (.mcap → MCAP, anything else → Zarr shard).")
-    p.add_argument("paths", nargs="+", metavar="SRC... DST", help="inputs then the new output")
+    p.add_argument("paths", nargs="+", metavar="SRC... DST", help="inputs (files or collection folders) then the new output")
     p.add_argument("--to", choices=("mcap", "zarr"), help="output format (default: from DST's name)")
     p.add_argument("--renumber", action="store_true",
                    help="inputs whose episode ids repeat an earlier input's get their ids shifted past them (the "
@@ -83,7 +83,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "new local shard of kind 'augmented'. Written into DST.partial and renamed when "
                                    "complete; untrainable episodes and variants that would move the grasp out of "
                                    "the image are counted and listed in the shard's attributes, never written.")
-    p.add_argument("paths", nargs="+", metavar="SRC... DST", help="episode shards (paths or URLs) then the new output")
+    p.add_argument("paths", nargs="+", metavar="SRC... DST", help="episode shards (paths or URLs) or collection folders, then the new output")
     p.add_argument("--block", type=at_least(1), default=64, help="samples per shard file (default 64)")
     p.add_argument("--workers", type=at_least(1), help="worker processes (default: one per core)")
     p.add_argument("--codec", choices=("lz4", "zstd"), default="lz4",
@@ -92,13 +92,26 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _validate(args) -> int:
+    from mgdata.dataset import iter_inputs
+    from mgdata.errors import DataError
     from mgdata.validate import validate_path
 
     bad = 0
-    for path in args.paths:
-        report = validate_path(path)
-        print(report.line())
-        bad += not report.ok
+    for arg in args.paths:
+        try:
+            inputs = list(iter_inputs([arg], kind="any"))
+        except DataError as e:  # an incomplete collection is one INVALID line, like a broken file
+            print(f"INVALID {e}")
+            bad += 1
+            continue
+        for collection, files in inputs:
+            for path in files:
+                report = validate_path(path)
+                print(report.line())
+                bad += not report.ok
+            if collection is not None:
+                print(collection.line())
+                bad += not collection.ok
     return 1 if bad else 0
 
 
@@ -126,17 +139,28 @@ def _inspect(args) -> int:
     from mgdata.formats import iter_episodes, kind
     from mgdata.inspect import Stats, contact_sheet, write_png
 
-    for path in args.paths:
+    from mgdata.dataset import iter_inputs
+
+    folders, paths = [], []
+    for collection, files in iter_inputs(args.paths, kind="zarr"):
+        if collection is not None and collection not in folders:
+            folders.append(collection)
+        paths += files
+    for path in paths:
         kind(path)
     if args.grid:
         import cv2
 
-        _claim(args.grid, args.paths, args.force, folder=False)
+        _claim(args.grid, [*args.paths, *paths], args.force, folder=False)
         if not cv2.haveImageWriter(args.grid):
             raise DataError(f"{args.grid}: no image format for this name; end it in .png (or .jpg, .bmp)")
     stats, keep = Stats(), []
     rng = np.random.default_rng(args.seed)
-    for ep in tqdm(iter_episodes(args.paths), desc="reading", unit="ep", disable=None, leave=False):
+    for c in folders:  # a folder's parts; --json keeps stdout for the statistics alone
+        names = ", ".join(os.path.basename(f) for f in c.files("any"))
+        print(f"{c.path}: collection of {len(c.shards)} shards and {len(c.parts)} MCAP parts: {names}",
+              file=sys.stderr if args.json else sys.stdout)
+    for ep in tqdm(iter_episodes(paths), desc="reading", unit="ep", disable=None, leave=False):
         stats.add(ep)
         if args.grid:  # reservoir sampling: a uniform sample without holding every episode
             if len(keep) < args.samples:
@@ -163,10 +187,13 @@ def _convert(args) -> int:
 
     if len(args.paths) < 2:
         raise DataError("convert needs at least one SRC and one DST")
-    *sources, dest = args.paths
+    from mgdata.dataset import expand_inputs
+
+    *given, dest = args.paths
+    sources = expand_inputs(given, kind="zarr")
     out_kind = args.to or ("mcap" if dest.endswith(".mcap") else "zarr")
     logs = [s for s in sources if kind(s) == "mcap"]
-    _claim(dest, sources, args.force, folder=out_kind == "zarr")
+    _claim(dest, [*given, *sources], args.force, folder=out_kind == "zarr")
     for s in logs:  # an old log is refused before any is converted, naming the one command that recovers it
         try:
             version, current = mcap_version(s), CURRENT["metagrasp.grasp_episode"]
@@ -204,8 +231,11 @@ def _augment(args) -> int:
 
     if len(args.paths) < 2:
         raise DataError("augment needs at least one SRC and one DST")
-    *sources, dest = args.paths
-    _claim(dest, sources, None, folder=True)
+    from mgdata.dataset import expand_inputs
+
+    *given, dest = args.paths
+    sources = expand_inputs(given, kind="zarr")
+    _claim(dest, [*given, *sources], None, folder=True)
     t0 = time.perf_counter()
     shard = materialize(sources, dest, block=args.block, workers=args.workers, codec=args.codec)
     seconds = time.perf_counter() - t0

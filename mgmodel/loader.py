@@ -80,6 +80,7 @@ import torch.utils.data
 from mgdata import sampler
 from mgdata.augment import (AUGMENTED_KIND, VARIANTS, AugmentedShard, AugmentedView, augment, open_shard,
                             read_training, shard_kind)
+from mgdata.dataset import MANIFEST, iter_inputs
 from mgdata.errors import DataError
 from mgdata.labels import BACKGROUND, TABLE_GREY, LabelConfig, LabeledSample, label_map
 from mgdata.mcap.topics import MAGIC as MCAP_MAGIC
@@ -491,9 +492,8 @@ def pad_sample(s, size: int, pad: tuple[int, int]):
     return TrainingSample(rgb, mask, s.u + left, s.v + top, s.angle, s.label)
 
 
-#: The run record ``metagrasp collect`` writes beside its ``shard-*.zarr`` (mgrobot.collect; named here, as
-#: mgmodel never imports mgrobot).
-COLLECTION_FILE = "collect.json"
+#: The run record ``metagrasp collect`` writes beside its ``shard-*.zarr`` (read by :mod:`mgdata.dataset`).
+COLLECTION_FILE = MANIFEST
 
 
 def _is_mcap(path: Path) -> bool:
@@ -507,30 +507,33 @@ def _is_mcap(path: Path) -> bool:
 
 
 def resolve_shards(paths) -> list[str]:
-    """``--data`` as shard paths: a collection folder (``collect.json`` beside ``shard-*.zarr``) stands for
-    its shards, in order; whatever else is not a shard is refused with its fix (an MCAP log, a missing
-    path, a folder of shards). Other paths and URLs pass unchanged, for the shard reader to judge."""
+    """``--data`` as shard paths: a collection folder stands for its shards, in order, once
+    :mod:`mgdata.dataset` checked its manifest; an unexpanded glob for its matches; whatever else
+    is not a shard is refused with its fix (an MCAP log, a missing path, a folder of shards).
+    Other paths and URLs pass unchanged, for the shard reader to judge."""
     out = []
-    for p in map(os.fspath, paths):
-        path = Path(p)
-        if is_url(p) or (path / "zarr.json").is_file():
-            out.append(p)
-        elif not path.exists():
-            raise DataError(f"{p}: no such file or folder; --data takes the Zarr shards that metagrasp collect "
-                            f"or convert write (or a collection folder)")
-        elif path.is_file() and _is_mcap(path):
-            raise DataError(f"{p}: an MCAP log; training reads Zarr shards: run `metagrasp convert {p} "
-                            f"{path.with_suffix('.zarr')}` and train on that shard")
-        elif path.is_dir() and (path / COLLECTION_FILE).is_file():
-            shards = sorted(q for q in path.glob("shard-*.zarr") if q.is_dir())
-            if not shards:
-                raise DataError(f"{p}: a collection folder without shards (no shard-*.zarr); collect into it first")
-            out.extend(str(q) for q in shards)
-        elif path.is_dir() and (stores := sorted(q.name for q in path.glob("*.zarr") if q.is_dir())):
-            raise DataError(f"{p}: a folder of {len(stores)} Zarr store(s) ({', '.join(stores[:3])}"
-                            f"{', …' if len(stores) > 3 else ''}), not a shard; pass them: --data {p}/*.zarr")
-        else:
-            out.append(p)
+    for collection, files in iter_inputs(paths, kind="zarr"):
+        if collection is not None:
+            if not collection.shards:
+                raise DataError(f"{collection.path}: a collection folder without shards (no shard-*.zarr); "
+                                f"collect into it first")
+            out.extend(files)
+            continue
+        for p in files:
+            path = Path(p)
+            if is_url(p) or (path / "zarr.json").is_file():
+                out.append(p)
+            elif not path.exists():
+                raise DataError(f"{p}: no such file or folder; --data takes the Zarr shards that metagrasp collect "
+                                f"or convert write (or a collection folder)")
+            elif path.is_file() and _is_mcap(path):
+                raise DataError(f"{p}: an MCAP log; training reads Zarr shards: run `metagrasp convert {p} "
+                                f"{path.with_suffix('.zarr')}` and train on that shard")
+            elif path.is_dir() and (stores := sorted(q.name for q in path.glob("*.zarr") if q.is_dir())):
+                raise DataError(f"{p}: a folder of {len(stores)} Zarr store(s) ({', '.join(stores[:3])}"
+                                f"{', …' if len(stores) > 3 else ''}), not a shard; pass them: --data {p}/*.zarr")
+            else:
+                out.append(p)
     return out
 
 

@@ -84,7 +84,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("view", help="show episodes in the Rerun viewer (or save an .rrd)",
                        description="One episode per step of the 'episode' timeline: pre/post images, masks as "
                                    "segmentation images, the grasp (closing line and centre), label and object id.")
-    p.add_argument("paths", nargs="+", metavar="PATH", help="MCAP file(s) or Zarr shard(s)")
+    p.add_argument("paths", nargs="+", metavar="PATH", help="MCAP file(s), Zarr shard(s) or collection folder(s)")
     p.add_argument("--save", metavar="OUT.rrd", help=_SAVE_HELP)
     p.add_argument("--force", action="store_true", help="replace an existing --save file (an input never)")
     p.add_argument("--limit", type=at_least(1), metavar="N", help="only the first N episodes")
@@ -273,19 +273,24 @@ def _claim_rrd(save: str | None, inputs: list[str], force: bool) -> None:
 
 
 def _view(args) -> int:
+    from mgdata.dataset import expand_inputs
     from mgdata.formats import iter_episodes
 
     from mgrobot.replay.view import view
 
-    _claim_rrd(args.save, args.paths, args.force)
-    n = view(iter_episodes(args.paths), save=args.save, limit=args.limit)
+    paths = expand_inputs(args.paths, kind="zarr")
+    _claim_rrd(args.save, [*args.paths, *paths], args.force)
+    n = view(iter_episodes(paths), save=args.save, limit=args.limit)
     print(f"logged {n} episodes" + (f" to {args.save}" if args.save else " to the Rerun viewer"))
     return 0
 
 
 def _replay(args) -> int:
+    from mgdata.dataset import expand_inputs
+
     from mgrobot.replay.trials import load_trials, replay
 
+    expand_inputs([args.run], kind="mcap")  # a collection folder missing a part its manifest names: refused here
     _claim_rrd(args.save, [args.run], args.force)
     if args.frames:
         frames = Path(args.frames)

@@ -1,0 +1,163 @@
+"""A collection folder as one input: ``collect.json`` (the manifest) beside its shards and MCAP parts.
+
+``metagrasp collect --out D`` writes, per worker ``W``, ``D/shard-WWW.zarr`` and one MCAP part
+``D/shard-WWW.part-KKK.mcap`` per session, and ``D/collect.json``. Every reader verb takes ``D``
+itself (or a glob the shell left unexpanded) through :func:`expand_inputs`, which checks the
+manifest against the folder first, so an incomplete folder is one clear error and never a
+silently smaller dataset. The manifest lists no files: what it names follows from its worker
+count (one shard each) and from the part numbers on disk (a session's part cannot be skipped).
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+from mgdata.errors import DataError
+from mgdata.lock import LOCK_FILE
+
+__all__ = ["KINDS", "MANIFEST", "Collection", "expand_inputs", "is_collection", "iter_inputs", "read_collection"]
+
+MANIFEST = "collect.json"
+KINDS = ("zarr", "mcap", "any")
+
+_PART = re.compile(r"^shard-(\d{3})\.part-(\d{3})\.mcap$")
+_GLOB = re.compile(r"[*?[]")
+
+
+@dataclass(frozen=True)
+class Collection:
+    """What a checked manifest names: the folder's shards and MCAP parts, in order."""
+
+    path: str
+    software_version: str
+    workers: int
+    samples: int
+    sessions: int
+    shards: tuple[str, ...]
+    parts: tuple[str, ...]
+
+    def files(self, kind: str = "any") -> list[str]:
+        """The data files of one ``kind`` (``zarr``, ``mcap`` or ``any``: both, by name)."""
+        if kind not in KINDS:
+            raise ValueError(f"kind {kind!r} is not one of {', '.join(KINDS)}")
+        chosen = {"zarr": self.shards, "mcap": self.parts, "any": self.shards + self.parts}[kind]
+        return sorted(chosen, key=lambda p: Path(p).name)
+
+    @property
+    def ok(self) -> bool:
+        return bool(self.shards)
+
+    def line(self) -> str:
+        """validate's line for the manifest itself (INVALID where it stands for no shard)."""
+        state = "ok" if self.ok else "INVALID"
+        return (f"{state} {os.path.join(self.path, MANIFEST)}: manifest (metagrasp {self.software_version}), "
+                f"{len(self.shards)} shards, {len(self.parts)} parts, {self.samples} samples by {self.workers} "
+                f"workers in {self.sessions} session{'s' * (self.sessions != 1)}")
+
+
+def is_collection(path: str | os.PathLike) -> bool:
+    """A local folder holding a manifest."""
+    p = os.fspath(path)
+    return "://" not in p and os.path.isfile(os.path.join(p, MANIFEST))
+
+
+def _field(doc: dict, where: str, name: str, kind: type, default=None):
+    """``doc[name]`` checked for type (and ≥ 1 for counts); ``default`` where the manifest leaves it out."""
+    if name not in doc:
+        return default
+    value = doc[name]
+    if not isinstance(value, kind) or isinstance(value, bool) or (kind is int and value < 1):
+        need = {int: "whole number ≥ 1", str: "string", dict: "JSON object", list: "JSON list"}[kind]
+        raise DataError(f"{where}: not a collection manifest ({name!r} is {value!r}, not a {need})")
+    return value
+
+
+def read_collection(folder: str | os.PathLike) -> Collection:
+    """Check ``folder``'s manifest and that every shard and part it names is there; DataError otherwise.
+
+    The manifest names no files, so what is checked is derived: ``config.workers`` shards
+    ``shard-000.zarr``…, and, once a session is recorded, each worker's parts numbered from 000
+    without a gap (its episodes were logged before they reached the shard). A manifest without a
+    worker count stands for the ``shard-*.zarr`` that are there.
+    """
+    folder = os.fspath(folder).rstrip("/") or "/"
+    where = os.path.join(folder, MANIFEST)
+    try:
+        doc = json.loads(Path(where).read_text())
+    except (OSError, ValueError) as e:
+        raise DataError(f"{where}: unreadable ({type(e).__name__}: {e})") from None
+    if not isinstance(doc, dict):
+        raise DataError(f"{where}: not a collection manifest (a JSON {type(doc).__name__}, not an object)")
+    version = _field(doc, where, "software_version", str, "?")
+    config = _field(doc, where, "config", dict, {})
+    sessions = _field(doc, where, "sessions", list, [])
+    workers = _field(config, where, "workers", int)
+    samples = _field(config, where, "samples", int, 0)
+    names = os.listdir(folder)
+    found: dict[int, dict[int, str]] = {}
+    for name in names:
+        m = _PART.match(name)
+        if m:
+            found.setdefault(int(m.group(1)), {})[int(m.group(2))] = os.path.join(folder, name)
+    if workers is None:
+        ids = sorted(int(n[6:9]) for n in names if re.fullmatch(r"shard-\d{3}\.zarr", n))
+    else:
+        ids = list(range(workers))
+    shards, parts = [], []
+    for w in ids:
+        shard = os.path.join(folder, f"shard-{w:03d}.zarr")
+        if not os.path.isfile(os.path.join(shard, "zarr.json")):
+            named = f"the manifest ({workers} workers) names" if workers else "holds"
+            state = "is no Zarr store (no zarr.json)" if os.path.lexists(shard) else "is missing"
+            raise DataError(f"{folder}: {named} {os.path.basename(shard)}, which {state}")
+        shards.append(shard)
+        numbers = found.get(w, {})
+        last = max(numbers, default=0 if sessions else -1)
+        for k in range(last + 1):
+            if k not in numbers:
+                raise DataError(f"{folder}: the manifest names shard-{w:03d}.part-{k:03d}.mcap, which is missing")
+            parts.append(numbers[k])
+    return Collection(folder, version, workers or len(shards), samples, len(sessions), tuple(shards), tuple(parts))
+
+
+def _matches(arg: str) -> list[str]:
+    if "://" in arg or os.path.lexists(arg) or not _GLOB.search(arg):
+        return [arg]
+    return sorted(glob.glob(arg)) or [arg]  # no match: the reader says the path does not exist
+
+
+def iter_inputs(paths, kind: str = "zarr"):
+    """``(collection, files)`` per input: a checked :class:`Collection` (or None) and the files it stands for.
+
+    A collection folder gives its shards (``zarr``), MCAP parts (``mcap``) or both (``any``); an
+    unexpanded glob its matches; the manifest or lock file named inside a collection (``D/*``
+    from the shell) gives the checked collection and no file; anything else itself.
+    """
+    if kind not in KINDS:
+        raise ValueError(f"kind {kind!r} is not one of {', '.join(KINDS)}")
+    for arg in map(os.fspath, paths):
+        for p in _matches(arg):
+            parent, name = os.path.split(p)
+            if is_collection(p):
+                collection = read_collection(p)
+                yield collection, collection.files(kind)
+            elif name == MANIFEST and is_collection(parent or "."):
+                yield read_collection(parent or "."), []
+            elif name == LOCK_FILE and is_collection(parent or "."):
+                continue
+            else:
+                yield None, [p]
+
+
+def expand_inputs(paths, kind: str = "zarr") -> list[str]:
+    """Each argument as concrete files (:func:`iter_inputs`), flattened in order.
+
+    The manifest and lock file are never passed on; a folder that lacks what its manifest names
+    raises :class:`DataError`.
+    """
+    return [f for _, files in iter_inputs(paths, kind) for f in files]
