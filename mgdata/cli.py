@@ -37,14 +37,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("validate", help="check MCAP files / Zarr shards against the schemas",
                        description="Check every episode of MCAP files or Zarr shards: schema name and version, "
                                    "array shapes, counts, bad rows. Exit code 0 only when all is valid.")
-    p.add_argument("paths", nargs="+", metavar="PATH", help="MCAP file, Zarr shard (path or fsspec URL) or collection folder")
+    p.add_argument("paths", nargs="+", metavar="PATH",
+                   help="MCAP file, Zarr shard (path or fsspec URL) or collection folder")
     p.set_defaults(func=_flushed(_validate))
     one_line_errors(p)
 
     p = sub.add_parser("inspect", help="dataset statistics and a contact sheet",
                        description="Totals, positives/negatives, per object, image sizes; --grid writes a contact "
                                    "sheet of random samples with the grasp drawn (green success, red failure).")
-    p.add_argument("paths", nargs="+", metavar="PATH", help="MCAP file(s), Zarr shard(s) or collection folder(s)")
+    p.add_argument("paths", nargs="+", metavar="PATH",
+                   help="MCAP file(s), Zarr shard(s) or collection folder(s)")
     p.add_argument("--grid", metavar="OUT.png", help="write a contact sheet of samples to this PNG")
     p.add_argument("-n", "--samples", type=at_least(1), default=64, help="samples on the contact sheet (default 64)")
     p.add_argument("--seed", type=int, default=0, help="which random samples go on the sheet")
@@ -56,7 +58,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("convert", help="MCAP ↔ Zarr, or several inputs into one",
                        description="Copy every episode of the inputs into one new output. The output kind comes "
                                    "from --to or its name (.mcap → MCAP, anything else → Zarr shard).")
-    p.add_argument("paths", nargs="+", metavar="SRC... DST", help="inputs (files or collection folders) then the new output")
+    p.add_argument("paths", nargs="+", metavar="SRC... DST", help="inputs (files or collection folders), then DST")
     p.add_argument("--to", choices=("mcap", "zarr"), help="output format (default: from DST's name)")
     p.add_argument("--renumber", action="store_true",
                    help="inputs whose episode ids repeat an earlier input's get their ids shifted past them (the "
@@ -83,7 +85,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "new local shard of kind 'augmented'. Written into DST.partial and renamed when "
                                    "complete; untrainable episodes and variants that would move the grasp out of "
                                    "the image are counted and listed in the shard's attributes, never written.")
-    p.add_argument("paths", nargs="+", metavar="SRC... DST", help="episode shards (paths or URLs) or collection folders, then the new output")
+    p.add_argument("paths", nargs="+", metavar="SRC... DST",
+                   help="episode shards (paths or URLs) or collection folders, then the new output")
     p.add_argument("--block", type=at_least(1), default=64, help="samples per shard file (default 64)")
     p.add_argument("--workers", type=at_least(1), help="worker processes (default: one per core)")
     p.add_argument("--codec", choices=("lz4", "zstd"), default="lz4",

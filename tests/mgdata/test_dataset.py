@@ -130,7 +130,8 @@ def test_validate_and_inspect_a_folder(real, capsys):
 def test_a_verb_on_an_incomplete_folder_refuses_in_one_line(real, tmp_path, capsys):
     shutil.rmtree(real / "shard-001.zarr")
     assert main(["validate", str(real)]) == 1
-    assert capsys.readouterr().out == f"INVALID {real}: the manifest (2 workers) names shard-001.zarr, which is missing\n"
+    expected = f"INVALID {real}: the manifest (2 workers) names shard-001.zarr, which is missing\n"
+    assert capsys.readouterr().out == expected
     assert main(["convert", str(real), str(tmp_path / "out.zarr")]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and err.endswith("names shard-001.zarr, which is missing")
