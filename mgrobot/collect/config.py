@@ -15,6 +15,7 @@ from pathlib import Path
 
 from mgdata import __version__
 from mgdata.atomic import write_json
+from mgdata.dataset import MANIFEST
 from mgdata.errors import DataError
 from mgdata.lock import LOCK_FILE
 from mgdata.recording import shard_name
@@ -26,7 +27,7 @@ from mgrobot.sim.constants import COLLECTORS, PROFILES, UNITS
 __all__ = ["COLLECT_FILE", "MAX_PILE", "CollectConfig", "check_run", "prepare_run", "shard_name", "stored_config",
            "write_record"]
 
-COLLECT_FILE = "collect.json"
+COLLECT_FILE = MANIFEST  # the collection manifest every reader expands a folder by
 MAX_PILE = 20
 
 
