@@ -2,7 +2,9 @@
 
 An episode sits at one step of the ``episode`` timeline: pre/post images, their masks as
 segmentation images, the grasp (closing line at the open fingers' span, to scale, and its centre)
-coloured by outcome as the contact sheet draws it, and the label.
+coloured by outcome as the contact sheet draws it, and the label. :func:`episode_views` lays
+those out (each stage's image with its mask and grasp in one 2D view); every recording is opened
+with its blueprint, so a saved .rrd opens on the same layout as the live viewer.
 
 A recording saved to a file is written under a temporary name in its folder and renamed once
 Rerun has flushed it (:func:`recording`), so a failure (a full disk, a folder in the way) is one
@@ -23,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import rerun as rr
+import rerun.blueprint as rrb
 
 from mgdata.atomic import atomic_path
 from mgdata.errors import DataError
@@ -31,13 +34,15 @@ from mgdata.records import Episode
 
 from mgrobot.sim.constants import MAX_OPENING
 
-__all__ = ["CENTRE_COLOUR", "OBJECT_CLASS", "close_recording", "log_episode", "open_recording", "recording"]
+__all__ = ["CENTRE_COLOUR", "OBJECT_CLASS", "close_recording", "episode_views", "grasp_line", "log_episode",
+           "mask_classes", "open_recording", "recording"]
 
 OBJECT_CLASS = 1
 CENTRE_COLOUR = (250, 220, 0)
 
 
-def _grasp_line(ep: Episode, half: float) -> np.ndarray:
+def grasp_line(ep: Episode, half: float) -> np.ndarray:
+    """The grasp's closing line in pixels: ``half`` each side of its centre along its angle."""
     g = ep.grasp
     d = np.array([math.cos(g.angle), math.sin(g.angle)]) * half
     c = np.array([g.u, g.v], float)
@@ -48,7 +53,7 @@ def log_episode(rec: rr.RecordingStream, ep: Episode, step: int, prefix: str = "
     """One episode at ``step`` of the ``episode`` timeline (2D: images, masks, grasp, label)."""
     rec.set_time("episode", sequence=step)
     color = GREEN if ep.grasp.success else RED
-    line = _grasp_line(ep, MAX_OPENING / 2 * pixels_per_metre(ep))
+    line = grasp_line(ep, MAX_OPENING / 2 * pixels_per_metre(ep))
     for stage, rgb, mask in (("pre", ep.pre_rgb, ep.pre_mask), ("post", ep.post_rgb, ep.post_mask)):
         rec.log(f"{prefix}{stage}/rgb", rr.Image(rgb))
         rec.log(f"{prefix}{stage}/rgb/mask", rr.SegmentationImage(mask.astype(np.uint8) * OBJECT_CLASS))
@@ -67,21 +72,36 @@ def log_episode(rec: rr.RecordingStream, ep: Episode, step: int, prefix: str = "
         f"width {g.width * 1000:.1f} mm"))
 
 
-def _setup(rec: rr.RecordingStream) -> None:
+def episode_views(prefix: str = "") -> rrb.Container:
+    """Pre and post side by side (each image with its mask and grasp: a 2D view's origin is the
+    stage, the overlays are the image's children), the episode's summary below."""
+    def stage(name: str) -> rrb.Spatial2DView:
+        return rrb.Spatial2DView(origin=f"{prefix}{name}", name=name,
+                                 contents=["+ $origin/rgb/**"])
+
+    return rrb.Vertical(rrb.Horizontal(stage("pre"), stage("post")),
+                        rrb.TextDocumentView(origin=f"{prefix}episode/summary", name="episode"),
+                        row_shares=[4, 1])
+
+
+def mask_classes() -> rr.AnnotationContext:
     """Mask classes: the table transparent, the object a translucent blue over the image."""
-    classes = rr.AnnotationContext([(0, "table", (0, 0, 0, 0)), (OBJECT_CLASS, "object", (60, 140, 255, 110))])
+    return rr.AnnotationContext([(0, "table", (0, 0, 0, 0)), (OBJECT_CLASS, "object", (60, 140, 255, 110))])
+
+
+def _setup(rec: rr.RecordingStream) -> None:
     for stage in ("pre", "post"):
-        rec.log(f"{stage}/rgb/mask", classes, static=True)
+        rec.log(f"{stage}/rgb/mask", mask_classes(), static=True)
 
 
-def open_recording(name: str, save: str | None) -> rr.RecordingStream:
-    """A recording that streams to ``save`` (.rrd) or to a spawned viewer."""
+def open_recording(name: str, save: str | None, blueprint: rrb.Blueprint | None = None) -> rr.RecordingStream:
+    """A recording that streams to ``save`` (.rrd) or to a spawned viewer, ``blueprint`` its default layout."""
     rec = rr.RecordingStream(f"metagrasp_{name}")
     if save:
-        rec.save(save)
+        rec.save(save, default_blueprint=blueprint)
     else:
         try:
-            rec.spawn()
+            rec.spawn(default_blueprint=blueprint)
         except Exception as e:  # no display / no viewer binary
             raise DataError(f"cannot start the Rerun viewer ({type(e).__name__}); use --save out.rrd") from None
     _setup(rec)
@@ -159,11 +179,12 @@ def _piped(path: Path) -> Iterator[str]:
 
 
 @contextmanager
-def recording(name: str, save: str | Path | None) -> Iterator[rr.RecordingStream]:
+def recording(name: str, save: str | Path | None,
+              blueprint: rrb.Blueprint | None = None) -> Iterator[rr.RecordingStream]:
     """:func:`open_recording` … :func:`close_recording` around the block; a file ``save`` appears only
     whole: a full disk is an ``OSError`` naming it, Rerun's own failure a one-line :class:`DataError`."""
     if not save:
-        rec = open_recording(name, None)
+        rec = open_recording(name, None, blueprint)
         yield rec
         close_recording(rec)
         return
@@ -171,7 +192,7 @@ def recording(name: str, save: str | Path | None) -> Iterator[rr.RecordingStream
     with atomic_path(save) as tmp:
         try:
             with _piped(tmp) as pipe:
-                rec = open_recording(name, pipe)
+                rec = open_recording(name, pipe, blueprint)
                 try:
                     yield rec
                 except BaseException:

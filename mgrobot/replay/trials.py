@@ -3,6 +3,9 @@
 A trial's 3D world lives on the ``trial_time`` timeline: table, camera, the objects' meshes (the
 embedded sets, checked against the recorded content hashes), the aimed-at object following its
 recorded pose, and the gripper's palm and fingers following the recorded trajectory and opening.
+The policy's camera image carries the episode's mask and grasp, ``opening`` is the fingers' span
+over time and ``affordance`` the policy's 16 maps. The blueprint (:func:`replay_blueprint`) gives
+each trial a tab, so one trial at a time is in 3D, beside its 2D views.
 """
 
 from __future__ import annotations
@@ -14,14 +17,20 @@ from typing import Iterable
 
 import numpy as np
 import rerun as rr
+import rerun.blueprint as rrb
 
 from mgdata.errors import DataError
+from mgdata.inspect import GREEN, RED, pixels_per_metre
 from mgdata.records import Episode
 
 from mgrobot.replay.maps import load_maps, trial_key
-from mgrobot.replay.rerun_log import log_episode, recording
+from mgrobot.replay.rerun_log import CENTRE_COLOUR, OBJECT_CLASS, grasp_line, log_episode, mask_classes, recording
+from mgrobot.sim.constants import MAX_OPENING
 
-__all__ = ["load_trials", "log_trial_3d", "object_meshes", "object_models", "replay"]
+__all__ = ["TRIAL_TABS", "load_trials", "log_trial_3d", "object_meshes", "object_models", "replay", "replay_blueprint",
+           "trial_prefix"]
+
+TRIAL_TABS = 10  # trials given a tab of their own; the rest stay in the recording's entity tree
 
 
 def _quat_xyzw(pose7: np.ndarray) -> list[float]:
@@ -55,6 +64,14 @@ def log_trial_3d(rec: rr.RecordingStream, ep: Episode, meshes: dict[str, tuple[n
     rec.log(f"{prefix}/camera/image", rr.Pinhole(image_from_camera=ep.camera.K,
                                                  resolution=[ep.camera.width, ep.camera.height]), static=True)
     rec.log(f"{prefix}/camera/image", rr.Image(ep.pre_rgb), static=True)
+    rec.log(f"{prefix}/camera/image/mask", mask_classes(), static=True)
+    rec.log(f"{prefix}/camera/image/mask", rr.SegmentationImage(ep.pre_mask.astype(np.uint8) * OBJECT_CLASS),
+            static=True)
+    g = ep.grasp
+    line = grasp_line(ep, MAX_OPENING / 2 * pixels_per_metre(ep))
+    rec.log(f"{prefix}/camera/image/grasp", rr.LineStrips2D([line], colors=[GREEN if g.success else RED], radii=1.0),
+            static=True)
+    rec.log(f"{prefix}/camera/image/centre", rr.Points2D([[g.u, g.v]], colors=[CENTRE_COLOUR], radii=2.0), static=True)
     for k, obj in enumerate(ep.objects):
         path = f"{prefix}/objects/{obj.id}"
         if obj.id in meshes:
@@ -76,6 +93,9 @@ def log_trial_3d(rec: rr.RecordingStream, ep: Episode, meshes: dict[str, tuple[n
             half_sizes=[finger, finger, palm], colors=[(220, 220, 230), (220, 220, 230), (80, 80, 85)]))
         if len(traj.object_pose):
             rec.log(target, _transform(traj.object_pose[i]))
+    if len(traj.t_ns):
+        rec.send_columns(f"{prefix}/opening", indexes=[rr.TimeColumn("trial_time", duration=traj.t_ns * 1e-9)],
+                         columns=rr.Scalars.columns(scalars=np.asarray(traj.width, float)))
     if maps is not None:
         rec.set_time("trial_time", duration=0.0)
         for k in range(len(maps)):
@@ -120,6 +140,33 @@ def load_trials(run: str | Path, limit: int) -> tuple[list[Episode], dict[str, n
     return episodes, load_maps(files)
 
 
+def trial_prefix(ep: Episode) -> str:
+    """Where a trial's 3D world is logged: ``<shard>/trial_<id>``."""
+    return f"{rr.escape_entity_path_part(ep.shard)}/trial_{ep.episode_id}"
+
+
+def _trial_tab(ep: Episode, maps: np.ndarray | None) -> rrb.Container:
+    """The trial in 3D (its own subtree only, without the 2D maps and the plotted opening that a 3D
+    view cannot place), beside the policy's view, the maps on the chosen angle and the opening."""
+    p = trial_prefix(ep)
+    side = [rrb.Spatial2DView(origin=f"{p}/camera/image", name="policy view")]
+    if maps is not None:
+        side.append(rrb.Tabs(*(rrb.Spatial2DView(origin=f"{p}/affordance/angle_{k:02d}", name=f"angle {k}")
+                               for k in range(len(maps))), active_tab=ep.grasp.angle_index))
+    side.append(rrb.TimeSeriesView(origin=f"{p}/opening", name="gripper opening (m)"))
+    outcome = "success" if ep.grasp.success else ep.grasp.reason
+    return rrb.Horizontal(
+        rrb.Spatial3DView(origin=p, name=f"{ep.shard} trial {ep.episode_id} 3D",
+                          contents=["+ $origin/**", "- $origin/affordance/**", "- $origin/opening"]),
+        rrb.Vertical(*side), column_shares=[3, 2], name=f"trial {ep.episode_id} · {outcome}")
+
+
+def replay_blueprint(episodes: list[Episode], maps: dict[str, np.ndarray] | None = None) -> rrb.Blueprint:
+    """One tab per trial (the first :data:`TRIAL_TABS`), played on ``trial_time``."""
+    return rrb.Blueprint(rrb.Tabs(*(_trial_tab(ep, (maps or {}).get(trial_key(ep))) for ep in episodes[:TRIAL_TABS])),
+                         rrb.TimePanel(timeline="trial_time"), collapse_panels=False)
+
+
 def replay(episodes: list[Episode], save: str | None = None, maps: dict[str, np.ndarray] | None = None) -> int:
     """Each trial in 3D, one after another (entity prefix ``<shard>/trial_<id>``), plus its 2D images.
 
@@ -129,9 +176,10 @@ def replay(episodes: list[Episode], save: str | None = None, maps: dict[str, np.
     if not episodes:
         raise DataError("no trials to replay")
     meshes = object_meshes(episodes)
-    with recording("replay", save) as rec:
+    with recording("replay", save, replay_blueprint(episodes, maps)) as rec:
         for step, ep in enumerate(episodes):
+            rec.reset_time()  # the episode's 2D view carries no time of the trial before it
             log_episode(rec, ep, step)
-            log_trial_3d(rec, ep, meshes, prefix=f"{rr.escape_entity_path_part(ep.shard)}/trial_{ep.episode_id}",
+            log_trial_3d(rec, ep, meshes, prefix=trial_prefix(ep),
                          maps=None if maps is None else maps.get(trial_key(ep)))
     return len(episodes)
