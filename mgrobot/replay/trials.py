@@ -145,6 +145,9 @@ def trial_prefix(ep: Episode) -> str:
     return f"{rr.escape_entity_path_part(ep.shard)}/trial_{ep.episode_id}"
 
 
+_EYE = [0.29, -0.5, 0.48]  # the oblique view of the rendered frames: 0.75 m away, 40° up, 60° round
+
+
 def _trial_tab(ep: Episode, maps: np.ndarray | None) -> rrb.Container:
     """The trial in 3D (its own subtree only, without the 2D maps and the plotted opening that a 3D
     view cannot place), beside the policy's view, the maps on the chosen angle and the opening."""
@@ -157,7 +160,8 @@ def _trial_tab(ep: Episode, maps: np.ndarray | None) -> rrb.Container:
     outcome = "success" if ep.grasp.success else ep.grasp.reason
     return rrb.Horizontal(
         rrb.Spatial3DView(origin=p, name=f"{ep.shard} trial {ep.episode_id} 3D",
-                          contents=["+ $origin/**", "- $origin/affordance/**", "- $origin/opening"]),
+                          contents=["+ $origin/**", "- $origin/affordance/**", "- $origin/opening"],
+                          eye_controls=rrb.EyeControls3D(position=_EYE, look_target=[0, 0, 0.05], eye_up=[0, 0, 1])),
         rrb.Vertical(*side), column_shares=[3, 2], name=f"trial {ep.episode_id} · {outcome}")
 
 
