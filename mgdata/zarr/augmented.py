@@ -16,7 +16,7 @@ import numpy as np
 from mgdata.errors import DataError
 from mgdata.records import TrainingSample, provenance
 from mgdata.zarr.episodes import ShardReader, ZarrShard
-from mgdata.zarr.store import KIND, StoredChunks, get_array, has_checksums, open_group, read_samples
+from mgdata.zarr.store import KIND, StoredChunks, get_array, has_checksums, open_group
 
 __all__ = ["AUGMENTED_KIND", "AUG_COLUMNS", "AUG_IMAGES", "AugmentedShard", "open_shard", "shard_kind"]
 
@@ -66,17 +66,9 @@ class AugmentedShard(ShardReader):
 
     def block(self, start: int, stop: int, fields: Sequence[str] | None = None) -> dict[str, np.ndarray]:
         """Items [start, stop) as one contiguous read per array (``fields``: which, default all)."""
-        if not 0 <= start <= stop <= self._count:
-            raise IndexError(f"{self.path}: block [{start}, {stop}) is outside [0, {self._count})")
-        names = self.fields if fields is None else tuple(fields)
-        unknown = [n for n in names if n not in self._arrays]
-        if unknown:
-            raise DataError(f"{self.path}: no array {unknown[0]!r}; the shard has {', '.join(self.fields)}")
+        names = self._block_names(start, stop, fields)
         return {name: self.column(name)[start:stop] if name in AUG_COLUMNS else self._read(name, start, stop)
                 for name in names}
-
-    def _read(self, name: str, start: int, stop: int) -> np.ndarray:
-        return read_samples(self._arrays[name], name, start, stop, self._stored)
 
     def column(self, name: str) -> np.ndarray:
         """One per-item column over [0, count), read whole once."""

@@ -268,6 +268,19 @@ class ShardReader:
     def name(self) -> str:
         return self._attrs["shard"]
 
+    def _block_names(self, start: int, stop: int, fields: Sequence[str] | None) -> tuple[str, ...]:
+        """The fields a block read asks for, once its range and names are checked."""
+        if not 0 <= start <= stop <= self._count:
+            raise IndexError(f"{self.path}: block [{start}, {stop}) is outside [0, {self._count})")
+        names = self.fields if fields is None else tuple(fields)
+        unknown = [n for n in names if n not in self.fields]
+        if unknown:
+            raise DataError(f"{self.path}: no array {unknown[0]!r}; the shard has {', '.join(self.fields)}")
+        return names
+
+    def _read(self, name: str, start: int, stop: int) -> np.ndarray:
+        return read_samples(self._arrays[name], name, start, stop, self._stored)
+
     #: Arrays whose absent chunks are zeros by design (see :class:`~mgdata.zarr.store.StoredChunks`);
     #: the episode writer has always stored every chunk.
     sparse: frozenset[str] = frozenset()
@@ -314,17 +327,9 @@ class ZarrShard(ShardReader):
         return Episode.from_meta(parse_meta(self._read(META, i, i + 1)[0], f"{self.path}[{i}]"), images,
                                  where=f"{self.path}[{i}]")
 
-    def _read(self, name: str, start: int, stop: int) -> np.ndarray:
-        return read_samples(self._arrays[name], name, start, stop, self._stored)
-
     def block(self, start: int, stop: int, fields: Sequence[str] | None = None) -> dict[str, np.ndarray]:
         """Samples [start, stop) as one contiguous read per array (``fields``: which arrays, default all)."""
-        if not 0 <= start <= stop <= self._count:
-            raise IndexError(f"{self.path}: block [{start}, {stop}) is outside [0, {self._count})")
-        names = self.fields if fields is None else tuple(fields)
-        unknown = [n for n in names if n not in self.fields]
-        if unknown:
-            raise DataError(f"{self.path}: no array {unknown[0]!r}; the shard has {', '.join(self.fields)}")
+        names = self._block_names(start, stop, fields)
         return {name: self._read(name, start, stop) if name in self._arrays else self._empty(name) for name in names}
 
     def _empty(self, name: str) -> np.ndarray:
