@@ -35,7 +35,7 @@ from mgdata.records import Episode
 from mgrobot.sim.constants import MAX_OPENING
 
 __all__ = ["CENTRE_COLOUR", "OBJECT_CLASS", "close_recording", "episode_views", "grasp_line", "log_episode",
-           "mask_classes", "open_recording", "recording"]
+           "log_episodes", "mask_classes", "open_recording", "recording"]
 
 OBJECT_CLASS = 1
 CENTRE_COLOUR = (250, 220, 0)
@@ -62,14 +62,62 @@ def log_episode(rec: rr.RecordingStream, ep: Episode, step: int, prefix: str = "
                                                            radii=2.0))
     if ep.depth is not None:
         rec.log(f"{prefix}pre/depth", rr.DepthImage(ep.depth, meter=1.0))
+    rec.log(f"{prefix}episode", rr.AnyValues(**_record(ep)))
+    rec.log(f"{prefix}episode/summary", rr.TextDocument(_summary(ep)))
+
+
+def _record(ep: Episode) -> dict:
     g = ep.grasp
-    rec.log(f"{prefix}episode", rr.AnyValues(episode_id=ep.episode_id, label=ep.label, object_id=ep.objects[0].id,
-                                              reason=g.reason, angle_index=g.angle_index, collector=ep.collector,
-                                              shard=ep.shard))
-    rec.log(f"{prefix}episode/summary", rr.TextDocument(
-        f"episode {ep.episode_id} · {ep.objects[0].id} · {'success' if g.success else g.reason} · "
-        f"pixel ({g.u}, {g.v}) · angle {math.degrees(g.angle):.1f}° (bin {g.angle_index}) · "
-        f"width {g.width * 1000:.1f} mm"))
+    return dict(episode_id=ep.episode_id, label=ep.label, object_id=ep.objects[0].id, reason=g.reason,
+                angle_index=g.angle_index, collector=ep.collector, shard=ep.shard)
+
+
+def _summary(ep: Episode) -> str:
+    g = ep.grasp
+    return (f"episode {ep.episode_id} · {ep.objects[0].id} · {'success' if g.success else g.reason} · "
+            f"pixel ({g.u}, {g.v}) · angle {math.degrees(g.angle):.1f}° (bin {g.angle_index}) · "
+            f"width {g.width * 1000:.1f} mm")
+
+
+def _image_format(image: np.ndarray) -> rr.components.ImageFormat:
+    h, w = image.shape[:2]
+    return rr.components.ImageFormat(width=w, height=h, color_model="RGB" if image.ndim == 3 else None,
+                                     channel_datatype="U8")
+
+
+def log_episodes(rec: rr.RecordingStream, episodes: list[Episode], start: int) -> None:
+    """Episodes at steps ``start``, ``start + 1``, …: what :func:`log_episode` logs, as one column
+    per entity (``rr.send_columns``), about five times faster than a row per episode. Episodes whose
+    images differ in size go row by row."""
+    n = len(episodes)
+    if not n:
+        return
+    if len({(e.pre_rgb.shape, e.post_rgb.shape) for e in episodes}) > 1:
+        for k, ep in enumerate(episodes):
+            log_episode(rec, ep, start + k)
+        return
+    index = [rr.TimeColumn("episode", sequence=np.arange(start, start + n))]
+    lines = np.stack([grasp_line(e, MAX_OPENING / 2 * pixels_per_metre(e)) for e in episodes])
+    colors = [GREEN if e.grasp.success else RED for e in episodes]
+    centres = [[e.grasp.u, e.grasp.v] for e in episodes]
+    for stage in ("pre", "post"):
+        rgb = np.stack([getattr(e, f"{stage}_rgb") for e in episodes]).astype(np.uint8)
+        mask = np.stack([getattr(e, f"{stage}_mask") for e in episodes]).astype(np.uint8) * OBJECT_CLASS
+        rec.send_columns(f"{stage}/rgb", index, rr.Image.columns(
+            buffer=rgb.reshape(n, -1), format=[_image_format(rgb[0])] * n))
+        rec.send_columns(f"{stage}/rgb/mask", index, rr.SegmentationImage.columns(
+            buffer=mask.reshape(n, -1), format=[_image_format(mask[0])] * n))
+        rec.send_columns(f"{stage}/rgb/grasp", index, rr.LineStrips2D.columns(
+            strips=lines, colors=colors, radii=[1.0] * n))
+        rec.send_columns(f"{stage}/rgb/centre", index, rr.Points2D.columns(
+            positions=centres, colors=[CENTRE_COLOUR] * n, radii=[2.0] * n))
+    for k, ep in enumerate(episodes):
+        if ep.depth is not None:
+            rec.set_time("episode", sequence=start + k)
+            rec.log("pre/depth", rr.DepthImage(ep.depth, meter=1.0))
+    records = [_record(e) for e in episodes]
+    rec.send_columns("episode", index, rr.AnyValues.columns(**{k: [r[k] for r in records] for k in records[0]}))
+    rec.send_columns("episode/summary", index, rr.TextDocument.columns(text=[_summary(e) for e in episodes]))
 
 
 def episode_views(prefix: str = "") -> rrb.Container:

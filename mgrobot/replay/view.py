@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import itertools
 from typing import Iterable
 
 import rerun.blueprint as rrb
 
 from mgdata.records import Episode
 
-from mgrobot.replay.rerun_log import episode_views, log_episode, recording
+from mgrobot.replay.rerun_log import episode_views, log_episodes, recording
 
-__all__ = ["view", "view_blueprint"]
+__all__ = ["BATCH", "view", "view_blueprint"]
+
+BATCH = 256  # episodes sent as one column per entity: few large chunks instead of a row each
 
 
 def view_blueprint() -> rrb.Blueprint:
@@ -21,10 +24,10 @@ def view_blueprint() -> rrb.Blueprint:
 def view(episodes: Iterable[Episode], save: str | None = None, limit: int | None = None) -> int:
     """Log episodes one per timeline step to ``save`` (.rrd, written whole or not at all) or a spawned
     viewer; returns how many."""
+    episodes = iter(episodes) if not limit else itertools.islice(episodes, limit)
     n = 0
     with recording("view", save, view_blueprint()) as rec:
-        for n, ep in enumerate(episodes, 1):
-            log_episode(rec, ep, n - 1)
-            if limit and n >= limit:
-                break
+        while batch := list(itertools.islice(episodes, BATCH)):
+            log_episodes(rec, batch, n)
+            n += len(batch)
     return n

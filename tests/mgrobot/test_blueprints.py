@@ -104,3 +104,36 @@ def test_cli_recordings_carry_the_blueprint_rerun_itself_reads(tmp_path):
         assert "ViewBlueprint:space_origin" in text
     assert {v[2] for v in blueprint(tmp_path / "r.rrd")["views"] if v[1] == "3D"} == \
         {"eval-cli/trial_0", "eval-cli/trial_1"}
+
+
+def logged(path) -> dict:
+    """(entity, component, episode step) → value, for everything on the ``episode`` timeline."""
+    out = {}
+    for chunk in RrdReader(str(path)).stream():
+        batch = chunk.to_record_batch()
+        if "episode" not in batch.schema.names:
+            continue
+        steps = batch.column("episode").to_pylist()
+        for name in batch.schema.names:
+            if ":" in name:
+                out.update({(chunk.entity_path, name, s): v for s, v in zip(steps, batch.column(name).to_pylist())})
+    return out
+
+
+def test_view_in_columns_logs_what_a_row_per_episode_logs(tmp_path):
+    from mgrobot.replay.rerun_log import log_episode, log_episodes, recording
+
+    eps = [synthetic_episode(i, size=32, depth=True) for i in range(5)]
+    with recording("view", tmp_path / "rows.rrd") as rec:
+        for i, e in enumerate(eps):
+            log_episode(rec, e, 10 + i)
+    with recording("view", tmp_path / "columns.rrd") as rec:
+        log_episodes(rec, eps[:2], 10)
+        log_episodes(rec, eps[2:], 12)
+    rows, columns = logged(tmp_path / "rows.rrd"), logged(tmp_path / "columns.rrd")
+    assert {(e, c) for e, c, _ in rows} >= {
+        ("/pre/rgb", "Image:buffer"), ("/post/rgb/mask", "SegmentationImage:buffer"),
+        ("/pre/rgb/grasp", "LineStrips2D:strips"), ("/pre/depth", "DepthImage:buffer"),
+        ("/episode/summary", "TextDocument:text")}
+    assert {s for _, _, s in rows} == set(range(10, 15))
+    assert columns == rows
