@@ -5,6 +5,7 @@ segmentation images, the grasp (closing line at the open fingers' span, to scale
 coloured by outcome as the contact sheet draws it, and the label. :func:`episode_views` lays
 those out (each stage's image with its mask and grasp in one 2D view); every recording is opened
 with its blueprint, so a saved .rrd opens on the same layout as the live viewer.
+:func:`log_episodes` logs a batch of episodes as columns, the same values in far fewer chunks.
 
 A recording saved to a file is written under a temporary name in its folder and renamed once
 Rerun has flushed it (:func:`recording`), so a failure (a full disk, a folder in the way) is one
