@@ -19,10 +19,13 @@ from pathlib import Path
 
 from mgdata.errors import DataError
 from mgdata.lock import LOCK_FILE
+from mgdata.schema import validate
 
-__all__ = ["KINDS", "MANIFEST", "Collection", "expand_inputs", "is_collection", "iter_inputs", "read_collection"]
+__all__ = ["COLLECTION_SCHEMA", "KINDS", "MANIFEST", "Collection", "check_manifest", "expand_inputs", "is_collection",
+           "iter_inputs", "read_collection"]
 
 MANIFEST = "collect.json"
+COLLECTION_SCHEMA = "metagrasp.collection"  # schemas/collection/1.json
 KINDS = ("zarr", "mcap", "any")
 
 _PART = re.compile(r"^shard-(\d{3})\.part-(\d{3})\.mcap$")
@@ -77,6 +80,20 @@ def _field(doc: dict, where: str, name: str, kind: type, default=None):
     return value
 
 
+def check_manifest(doc: object, where: str) -> dict:
+    """``doc``, refused unless a JSON object, and checked against its schema where it names one.
+
+    A manifest without ``schema`` was written before the manifest had one; its readers check it
+    as they always did (every field optional, the present ones type-checked): no migration hop
+    can key a record that names no schema. A newer version is refused as for every record.
+    """
+    if not isinstance(doc, dict):
+        raise DataError(f"{where}: not a collection manifest (a JSON {type(doc).__name__}, not an object)")
+    if "schema" in doc:
+        validate(COLLECTION_SCHEMA, doc, where)
+    return doc
+
+
 def read_collection(folder: str | os.PathLike) -> Collection:
     """Check ``folder``'s manifest and that every shard and part it names is there; DataError otherwise.
 
@@ -91,8 +108,7 @@ def read_collection(folder: str | os.PathLike) -> Collection:
         doc = json.loads(Path(where).read_text())
     except (OSError, ValueError) as e:
         raise DataError(f"{where}: unreadable ({type(e).__name__}: {e})") from None
-    if not isinstance(doc, dict):
-        raise DataError(f"{where}: not a collection manifest (a JSON {type(doc).__name__}, not an object)")
+    check_manifest(doc, where)
     version = _field(doc, where, "software_version", str, "?")
     config = _field(doc, where, "config", dict, {})
     sessions = _field(doc, where, "sessions", list, [])

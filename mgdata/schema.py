@@ -22,6 +22,7 @@ CURRENT = {
     "metagrasp.grasp_episode": "1.2",
     "metagrasp.dataset": "1.1",
     "metagrasp.augmented_sample": "1.0",
+    "metagrasp.collection": "1.0",
 }
 
 

@@ -15,10 +15,11 @@ from pathlib import Path
 
 from mgdata import __version__
 from mgdata.atomic import write_json
-from mgdata.dataset import MANIFEST
+from mgdata.dataset import COLLECTION_SCHEMA, MANIFEST, check_manifest
 from mgdata.errors import DataError
 from mgdata.lock import LOCK_FILE
 from mgdata.recording import shard_name
+from mgdata.schema import CURRENT
 from mgdata.zarr import DEFAULT_BLOCK
 
 from mgrobot.errors import FieldError
@@ -100,9 +101,10 @@ def _read_record(out_dir: str | os.PathLike) -> dict | None:
     if not path.is_file():
         return None
     try:
-        return json.loads(path.read_text())
+        doc = json.loads(path.read_text())
     except ValueError as e:
         raise DataError(f"{path}: unreadable ({type(e).__name__}: {e})") from None
+    return check_manifest(doc, str(path))
 
 
 def stored_config(out_dir: str | os.PathLike) -> CollectConfig | None:
@@ -118,7 +120,8 @@ def stored_config(out_dir: str | os.PathLike) -> CollectConfig | None:
 
 def write_record(config: CollectConfig, sessions: list[dict]) -> None:
     """``config.out``/collect.json, replaced atomically so a kill never leaves half of it."""
-    doc = {"software_version": __version__, "config": config.settings(), "sessions": sessions}
+    doc = {"schema": COLLECTION_SCHEMA, "schema_version": CURRENT[COLLECTION_SCHEMA], "software_version": __version__,
+           "config": config.settings(), "sessions": sessions}
     write_json(Path(config.out) / COLLECT_FILE, doc, indent=2)
 
 

@@ -11,7 +11,7 @@ import pytest
 from helpers import write_log, write_shard
 from metagrasp.cli import main
 from mgdata.dataset import Collection, expand_inputs, iter_inputs, read_collection
-from mgdata.errors import DataError
+from mgdata.errors import DataError, VersionError
 from mgdata.lock import LOCK_FILE
 from mgdata.synthetic import synthetic_episode
 
@@ -142,3 +142,43 @@ def test_an_output_inside_an_input_folder_is_refused(real, capsys):
     assert main(["convert", str(real), str(real / "all.zarr")]) == 2
     assert f"is the input {real}" in capsys.readouterr().err
     assert not (real / "all.zarr").exists()
+
+
+def collected(**over) -> dict:
+    """A manifest as ``metagrasp collect`` writes it (schema, version, the full config, a repaired session)."""
+    config = {"objects": "train", "samples": 4, "workers": 2, "collector": "cgs", "seed": 5, "confirm": True,
+              "image_size": 96, "profile": "fast", "continuous_angle": False, "block": 64, "pile": 0, "units": "auto"}
+    sessions = [{"started": "2026-01-01T00:00:00+00:00", "wall_s": 8.88, "trials": 4, "collected": 4, "recovered": 0,
+                 "episodes": 4},
+                {"started": "2026-01-01T00:01:00+00:00", "wall_s": 1.35, "trials": 0, "collected": 0, "recovered": 2,
+                 "episodes": 4, "repaired_logs": [{"part": "shard-000.part-000.mcap", "cut_bytes": 512, "episodes": 2,
+                                                   "action": "rewritten closed"}]}]
+    return {"schema": "metagrasp.collection", "schema_version": "1.0", "software_version": "0.1.0",
+            "config": config, "sessions": sessions, **over}
+
+
+def test_a_collected_manifest_validates_against_its_schema(tmp_path):
+    c = read_collection(folder(tmp_path / "d", collected()))
+    assert (c.workers, c.samples, c.sessions, c.ok, c.software_version) == (2, 4, 2, True, "0.1.0")
+
+
+def test_a_manifest_of_a_newer_major_is_refused(tmp_path):
+    d = folder(tmp_path / "d", collected(schema_version="2.0"))
+    with pytest.raises(VersionError, match=r"^" + str(d / "collect.json") + ": .*v2.0 is newer.*upgrade metagrasp$"):
+        read_collection(d)
+
+
+@pytest.mark.parametrize("bad, field", [({"config": {"workers": "2", "samples": 4}}, "config.workers"),
+                                        ({"sessions": [{"started": "x", "episodes": -1}]}, "sessions.0.episodes"),
+                                        ({"software_version": 1}, "software_version")])
+def test_a_manifest_that_claims_the_schema_but_breaks_it_names_the_field(bad, field, tmp_path):
+    d = folder(tmp_path / "d", collected(**bad))
+    with pytest.raises(DataError, match=r"^" + str(d / "collect.json") + f": field {field}: ") as e:
+        expand_inputs([d])
+    assert "\n" not in str(e.value)
+
+
+def test_a_manifest_without_schema_is_read_by_the_legacy_check(tmp_path):
+    legacy = {k: v for k, v in collected().items() if k not in ("schema", "schema_version")}
+    c = read_collection(folder(tmp_path / "d", legacy))
+    assert (c.workers, c.samples, c.sessions, c.ok) == (2, 4, 2, True)
