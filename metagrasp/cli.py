@@ -12,6 +12,7 @@ import importlib
 import logging
 import os
 import sys
+import warnings
 
 PACKAGES = ("mgdata.cli", "mgrobot.cli", "mgmodel.cli", "metagrasp.demo")
 
@@ -61,9 +62,11 @@ def _foreign_error(e: Exception) -> str | None:
 def main(argv: list[str] | None = None) -> int:
     from mgdata.errors import DataError
 
-    # zarr runs its reads on an asyncio loop; after a read error its pending tasks are collected at exit and
-    # asyncio logs "Task was destroyed but it is pending!", a second line under the one error line.
+    # zarr runs its reads on an asyncio loop; after a read error its pending tasks and never-started coroutines
+    # are collected at exit, and asyncio logs "Task was destroyed but it is pending!" or Python warns "coroutine
+    # ... was never awaited": extra lines under the one error line, about zarr's internals, not the user's data.
     logging.getLogger("asyncio").setLevel(logging.CRITICAL)
+    warnings.filterwarnings("ignore", message=r"coroutine .* was never awaited", category=RuntimeWarning)
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
