@@ -15,7 +15,7 @@ reading) and sees the rest in the same order; the model, optimizer, scheduler, s
 RNG (per rank) come back from the checkpoint; data loaders get their own seeded generators, so
 neither loading nor evaluation draws from the global RNG. On the CPU, with the same thread
 count, S steps straight and S/2 + S/2 resumed give the same losses bit for bit
-(``tests/mgmodel/test_trainer.py``). Lines that a killed run logged after its last checkpoint are dropped
+(``tests/mgmodel_tests/test_trainer.py``). Lines that a killed run logged after its last checkpoint are dropped
 from ``metrics.jsonl`` when it resumes. Resuming with another ``--workers`` is allowed but changes
 the order of the remaining batches (a warning says so). Ctrl-C is held back while a step trains
 and logs, so the ``last.pt`` it writes (:class:`TrainingInterrupted`) is a step boundary and
