@@ -12,12 +12,12 @@ import os
 from dataclasses import asdict, dataclass, replace
 
 from mgdata.errors import DataError
+from mgdata.machine import cpu_count
 from mgdata.splits import SPLITS
 
 from mgmodel.choices import AMP_MODES, ARCHS, AUGMENT_CHOICES, DEVICES, PRESETS, REDUCTIONS
 
-__all__ = ["DEFAULTS", "MAX_EPOCHS", "MAX_STEPS", "PER_CPU", "RUN_FIELDS", "SESSION_FIELDS", "TrainConfig",
-           "cpu_count"]
+__all__ = ["DEFAULTS", "MAX_EPOCHS", "MAX_STEPS", "PER_CPU", "RUN_FIELDS", "SESSION_FIELDS", "TrainConfig"]
 
 #: What decides a run's results; on ``resume`` these come from the checkpoint, and a different
 #: explicit value is refused.
@@ -153,14 +153,6 @@ class TrainConfig:
         d = asdict(self)
         d["data"] = list(d["data"]) if d["data"] is not None else None
         return d
-
-
-def cpu_count() -> int:
-    """The CPUs this process may run on (its affinity mask where the OS has one)."""
-    try:
-        return len(os.sched_getaffinity(0)) or 1
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
 
 
 def _show(value) -> str:

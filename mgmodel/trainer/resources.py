@@ -20,6 +20,7 @@ import sys
 import torch
 
 from mgdata.errors import DataError
+from mgdata.machine import available_memory
 
 from mgmodel.nets import ModelConfig
 
@@ -67,13 +68,7 @@ def memory_limits(device: torch.device) -> tuple[int | None, int | None]:
         total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     except (ValueError, OSError, AttributeError):
         pass
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    available = int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
+    available = available_memory()
     for name in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
         try:
             with open(name) as f:

@@ -22,6 +22,8 @@ import os
 import shutil
 from pathlib import Path
 
+from mgdata.machine import available_memory, cpu_count
+
 from mgrobot.collect.config import CollectConfig
 from mgrobot.errors import FieldError
 from mgrobot.sim.constants import WORKERS_PER_CPU
@@ -41,26 +43,6 @@ def worker_bytes(image_size: int) -> int:
 def episode_bytes(image_size: int) -> int:
     """Estimated disk bytes of one episode (shard + log), twice the measured size."""
     return int(2 * (12_000 + 0.052 * image_size * image_size))
-
-
-def cpu_count() -> int:
-    """CPUs this process may run on (its affinity mask, e.g. a container's share), at least 1."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):
-        return max(1, os.cpu_count() or 1)
-
-
-def available_memory() -> int | None:
-    """Bytes the kernel could give new processes without swapping (MemAvailable), or None where unknown."""
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    return None
 
 
 def _size(n: float) -> str:
