@@ -17,9 +17,9 @@ from mgdata import __version__
 from mgdata.errors import DataError
 from mgdata.schema import CURRENT, validate
 
-__all__ = ["ANGLE_STEP", "AUGMENTED_SCHEMA", "EPISODE_SCHEMA", "IMAGE_FIELDS", "N_ANGLES", "REASONS", "Camera",
-           "Episode", "Grasp", "SceneObject", "TrainingSample", "Trajectory", "angle_of_index", "episodes_equal",
-           "index_of_angle", "provenance"]
+__all__ = ["ANGLE_STEP", "AUGMENTED_SCHEMA", "EPISODE_SCHEMA", "IMAGE_FIELDS", "NO_RANDOMIZATION", "N_ANGLES",
+           "REASONS", "Camera", "Episode", "Grasp", "SceneObject", "TrainingSample", "Trajectory", "angle_of_index",
+           "episodes_equal", "index_of_angle", "provenance"]
 
 EPISODE_SCHEMA = "metagrasp.grasp_episode"
 #: The record of where one augmented training sample came from (``schemas/augmented_sample/1.json``).
@@ -28,6 +28,8 @@ N_ANGLES = 16
 ANGLE_STEP = math.pi / 8  # the paper's 16 bins k·π/8 over [0, 2π)
 IMAGE_FIELDS = ("pre_rgb", "pre_mask", "post_rgb", "post_mask")
 REASONS = ("ok", "blocked", "empty", "slipped", "unconfirmed", "too_wide", "collision")
+#: ``scene.randomization`` of an episode rendered as its scene was configured (and of every one before v1.3).
+NO_RANDOMIZATION = {"profile": "none"}
 
 
 def _finite(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
@@ -46,6 +48,7 @@ class SceneObject:
     mesh_hash: str
     scale: float
     pose: np.ndarray  # x y z qw qx qy qz in the world frame
+    source: str = ""  # where the mesh came from: "procedural:<family>" or its file path ("" before v1.3)
 
     def __post_init__(self):
         if not self.id:
@@ -145,6 +148,8 @@ class Episode:
     texture_id: str = "grey"
     lighting_id: str = "default"
     stamp_ns: int = 0
+    #: The domain randomization values of this trial (mgrobot.sim.randomize); {"profile": "none"}: none.
+    randomization: dict = field(default_factory=lambda: dict(NO_RANDOMIZATION))
 
     def __post_init__(self):
         h, w = self.camera.height, self.camera.width
@@ -204,10 +209,11 @@ class Episode:
             "stamp_ns": int(self.stamp_ns),
             "scene": {
                 "objects": [{"id": o.id, "set": o.set, "mesh_hash": o.mesh_hash, "scale": float(o.scale),
-                             "pose": o.pose.tolist()} for o in self.objects],
+                             "pose": o.pose.tolist(), "source": o.source} for o in self.objects],
                 "workspace_size": float(self.workspace_size),
                 "texture_id": self.texture_id,
                 "lighting_id": self.lighting_id,
+                "randomization": self.randomization,
             },
             "camera": {"K": c.K.tolist(), "world_T_camera": c.world_T_camera.tolist(),
                        "width": int(c.width), "height": int(c.height)},
@@ -230,9 +236,10 @@ class Episode:
             return cls(
                 episode_id=meta["episode_id"], shard=meta["shard"], seed=meta["seed"], collector=meta["collector"],
                 stamp_ns=meta["stamp_ns"],
-                objects=[SceneObject(o["id"], o["set"], o["mesh_hash"], o["scale"], np.array(o["pose"]))
+                objects=[SceneObject(o["id"], o["set"], o["mesh_hash"], o["scale"], np.array(o["pose"]), o["source"])
                          for o in s["objects"]],
                 workspace_size=s["workspace_size"], texture_id=s["texture_id"], lighting_id=s["lighting_id"],
+                randomization=s["randomization"],
                 camera=Camera(np.array(c["K"]), np.array(c["world_T_camera"]), c["width"], c["height"]),
                 grasp=Grasp(g["u"], g["v"], g["angle_index"], g["angle"], np.array(g["world_point"]),
                             g["approach_height"], g["width"], g["success"], g["reason"]),

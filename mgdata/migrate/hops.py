@@ -14,8 +14,8 @@ from typing import Callable
 from mgdata.errors import VersionError
 from mgdata.schema import CURRENT, parse_version
 
-__all__ = ["HOPS", "Hop", "chain", "dataset_v1_0_to_v1_1", "episode_v1_0_to_v1_1", "episode_v1_1_to_v1_2", "hop",
-           "upgrade"]
+__all__ = ["HOPS", "Hop", "chain", "dataset_v1_0_to_v1_1", "episode_v1_0_to_v1_1", "episode_v1_1_to_v1_2",
+           "episode_v1_2_to_v1_3", "hop", "upgrade"]
 
 
 @dataclass(frozen=True)
@@ -51,6 +51,15 @@ def episode_v1_0_to_v1_1(doc: dict) -> dict:
 @hop("metagrasp.grasp_episode", "1.1", "1.2", "trajectory gained object_pose (3D replay of the grasped object)")
 def episode_v1_1_to_v1_2(doc: dict) -> dict:
     return {**doc, "trajectory": {**doc["trajectory"], "object_pose": []}, "schema_version": "1.2"}
+
+
+@hop("metagrasp.grasp_episode", "1.2", "1.3",
+     "scene gained randomization (domain randomization values) and objects[].source (where each mesh came from)")
+def episode_v1_2_to_v1_3(doc: dict) -> dict:
+    scene = dict(doc["scene"])
+    scene.setdefault("randomization", {"profile": "none"})  # every episode before 1.3 was rendered unrandomized
+    scene["objects"] = [{"source": "", **o} for o in scene["objects"]]
+    return {**doc, "scene": scene, "schema_version": "1.3"}
 
 
 @hop("metagrasp.dataset", "1.0", "1.1", "root gained next_episode_id (resume) and episode_schema_version")
