@@ -24,12 +24,12 @@ __all__ = ["DEFAULTS", "MAX_EPOCHS", "MAX_STEPS", "PER_CPU", "RUN_FIELDS", "SESS
 RUN_FIELDS = ("data", "arch", "preset", "input_noise", "batch", "balanced", "augment", "lr", "momentum", "decay",
               "decay_steps", "reduction", "clip", "val_fraction", "split", "seed", "image_size")
 #: How this session runs and reports; on ``resume`` left-out ones come from the checkpoint, given ones win.
-SESSION_FIELDS = ("threads", "workers", "device", "amp", "eval_every", "save_every", "checkpoint_minutes",
+SESSION_FIELDS = ("threads", "workers", "device", "amp", "eval_every", "save_every", "checkpoint_minutes", "log_every",
                   "predict_episodes", "radius")
 DEFAULTS = dict(arch="metagrasp", preset="small", input_noise=0.0, batch=8, balanced=False, augment="none", lr=1e-3,
                 momentum=0.0, decay=0.77, decay_steps=200_000, reduction="official", clip=True, val_fraction=0.15,
                 split="scene", seed=0, workers=0, device="auto", amp="auto", eval_every=0, save_every=500,
-                checkpoint_minutes=10.0, predict_episodes=16, radius=3)
+                checkpoint_minutes=10.0, log_every=50, predict_episodes=16, radius=3)
 #: Per CPU, the most ``workers`` or ``threads`` a run may ask for: past it, processes or threads only
 #: contend (and thousands of workers exhaust the machine), so a larger count is taken for a typo.
 PER_CPU = 4
@@ -70,6 +70,7 @@ class TrainConfig:
     eval_every: int | None = None
     save_every: int | None = None
     checkpoint_minutes: float | None = None  # also write last.pt when this long has passed since the last one (0: off)
+    log_every: int | None = None  # steps between progress lines when the output is not a terminal
     predict_episodes: int | None = None
     radius: int | None = None
     resume: bool = False
@@ -140,6 +141,7 @@ class TrainConfig:
             (self.amp in AMP_MODES, f"amp: {self.amp!r} is not one of {', '.join(AMP_MODES)}"),
             (self.eval_every >= 0, f"eval_every: {self.eval_every} must be 0 (each epoch) or more"),
             (self.save_every >= 1, f"save_every: {self.save_every} must be at least 1"),
+            (self.log_every >= 1, f"log_every: {self.log_every} must be at least 1"),
             (0 <= self.checkpoint_minutes < math.inf,
              f"checkpoint_minutes: {self.checkpoint_minutes} must be 0 (off) or a positive number"),
             (self.predict_episodes >= 0, f"predict_episodes: {self.predict_episodes} must be 0 or more"),

@@ -61,6 +61,7 @@ from mgmodel.trainer.curves import write_curves
 from mgmodel.trainer.distributed import (DistEnv, agree, amp_dtype, average, gather, pick_device, process_group,
                                          seeded_generator)
 from mgmodel.trainer.evaluation import better, evaluate, run_loss
+from mgmodel.trainer.progress import StepProgress
 from mgmodel.trainer.resources import check_memory
 
 __all__ = ["Trainer", "TrainingInterrupted", "resume_command", "train"]
@@ -241,15 +242,12 @@ class Trainer:
 
     def fit(self) -> dict:
         """Train to the step or epoch count, evaluating each epoch (or every ``eval_every`` steps) and at the end."""
-        from tqdm import tqdm
-
         cfg = self.cfg
         if self.env.main:
             self.out.mkdir(parents=True, exist_ok=True)
         self._open_log()
-        show = self.env.main and cfg.progress is not False
-        bar = tqdm(total=self.expected_steps(), initial=self.step, desc=f"train {cfg.arch}", unit="step",
-                   disable=None if show else True, dynamic_ncols=True, file=sys.stderr)
+        bar = StepProgress(self.expected_steps(), self.step, f"train {cfg.arch}",
+                           enabled=self.env.main and cfg.progress is not False, every=cfg.log_every)
         last_eval = -1
         tick, done_since = time.perf_counter(), 0
         try:
@@ -267,8 +265,7 @@ class Trainer:
                         rate = done_since * cfg.batch / max(time.perf_counter() - tick, 1e-9)
                         self.log({"kind": "train", "step": self.step, "epoch": self.epoch, "loss": loss,
                                   "lr": self.scheduler.get_last_lr()[0], "samples_per_s": round(rate, 2)})
-                    bar.update(1)
-                    bar.set_postfix(loss=f"{loss:.4f}", epoch=self.epoch, refresh=False)
+                    bar.update(loss, rate, self.epoch)
                     if self.epochs is None and self.finished():
                         break
                     if cfg.eval_every and self.step % cfg.eval_every == 0:

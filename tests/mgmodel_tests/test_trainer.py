@@ -286,3 +286,19 @@ def test_mgmodel_cli_imports_no_torch_and_mgmodel_no_mgrobot():
             "bad = [m for m in sys.modules if m.startswith('mgrobot')]; assert not bad, bad")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr[-1000:]
+
+
+def test_train_prints_progress_lines_when_its_output_is_a_log_file(shards, tmp_path):
+    """A logged run (stderr not a terminal) is not silent: a line every --log-every steps and one at the end."""
+    from helpers import cli
+
+    proc = cli("train", "--data", *shards, "--out", str(tmp_path / "r"), "--batch", "4", "--predict-episodes", "1",
+               "--steps", "5", "--log-every", "2", "--threads", "1", check=0)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("train metagrasp: step")]
+    assert [ln.split(",")[0] for ln in lines] == [f"train metagrasp: step {s}" for s in
+                                                  ("2/5 (40 %)", "4/5 (80 %)", "5/5 (100 %)")], proc.stderr
+    assert "samples/s" in lines[0] and "loss " in lines[0] and "eta " in lines[0]
+    assert "\r" not in proc.stderr  # no tqdm bar in a log file
+    quiet = cli("train", "--data", *shards, "--out", str(tmp_path / "q"), "--batch", "4", "--predict-episodes", "1",
+                "--steps", "2", "--log-every", "1", "--threads", "1", "--no-progress", check=0)
+    assert "step 1" not in quiet.stderr
