@@ -80,7 +80,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="held-out positives checked with full 16-rotation inference at each evaluation (default 16)")
     p.add_argument("--radius", type=_nonneg, help="pixel tolerance of the grasp-point checks (default 3)")
     p.add_argument("--resume", action="store_true", help="continue the run in RUN from RUN/last.pt")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--log-every", type=_positive, metavar="STEPS",
+                   help="when the output is not a terminal (a log file, a pipe), print a progress line every STEPS "
+                        "(default 50; a terminal gets a bar)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar or lines")
     p.set_defaults(func=_train)
 
     p = sub.add_parser(
@@ -136,7 +139,7 @@ def _train(args) -> int:
             args.interrupted_hint = f"; continue from the run's last checkpoint with `{resume_command(args.out)}`"
         raise
     m = result["metrics"] or {}
-    if m:
+    if m and os.environ.get("RANK", "0") == "0":  # under torchrun the summary is rank 0's alone
         rot = next((k for k in m if k.startswith("rot_precision_r")), None)
         print(f"step {result['step']}: val_loss {m['val_loss']:.4f}, grasp-point precision "
               f"{m['grasp_point_precision']:.3f} (aligned), {m.get(rot, float('nan')):.3f} "
