@@ -12,10 +12,12 @@ from __future__ import annotations
 import os
 import re
 import warnings
+from collections.abc import Mapping
 from pathlib import Path
 
 from mgdata.errors import DataError
 from mgdata.mcap import McapReader, McapWriter, TruncatedMcapWarning
+from mgdata.meshes import Mesh
 from mgdata.records import Episode
 from mgdata.zarr import DEFAULT_BLOCK, ZarrShard, ZarrWriter
 
@@ -40,11 +42,13 @@ class ShardSink:
     ``ids`` are the episode ids the worker owns, in order. Opening the sink recovers: the shard
     keeps its committed samples, and the episodes the MCAP parts hold beyond them are appended, so
     :attr:`done` episodes of ``ids`` are in the shard. ``attrs`` go into a new shard's root attributes.
+    ``meshes`` (content hash → :class:`~mgdata.meshes.Mesh`): every part then carries the meshes of
+    its own episodes (each part is readable alone), see :class:`~mgdata.mcap.McapWriter`.
     """
 
     def __init__(self, out_dir: str | os.PathLike, worker: int, ids: range, *, image_size: int,
-                 block: int = DEFAULT_BLOCK, attrs: dict | None = None):
-        self.dir, self.worker, self.ids = Path(out_dir), worker, ids
+                 block: int = DEFAULT_BLOCK, attrs: dict | None = None, meshes: Mapping[str, Mesh] | None = None):
+        self.dir, self.worker, self.ids, self.meshes = Path(out_dir), worker, ids, meshes
         self.name = shard_name(worker)
         self.path = self.dir / f"{self.name}.zarr"
         self.zarr = ZarrWriter(self.path, block=block, attrs=attrs, image_size=(image_size, image_size))
@@ -99,7 +103,7 @@ class ShardSink:
         parts = self.parts()
         k = int(_PART.match(parts[-1].name).group(2)) + 1 if parts else 0
         self.mcap_path = self.dir / part_name(self.worker, k)
-        self.mcap = McapWriter(self.mcap_path)
+        self.mcap = McapWriter(self.mcap_path, meshes=self.meshes)
         return self.mcap_path
 
     def write(self, episode: Episode) -> None:

@@ -6,8 +6,9 @@ and pass its crc32c where the shard carries them, and the per-sample columns tha
 the augmenter read instead of the JSON must agree with it. An augmented shard is checked as
 what it is: its columns against its own attributes. An MCAP file's log times are checked against
 the writer's time model (:class:`mgdata.mcap.TimeOrder`); an older file that breaks it reads the
-same, so that is a remark, not INVALID. validate never raises: whatever the bytes, the report is
-one line.
+same, so that is a remark, not INVALID. An MCAP file that carries its meshes has each checked
+(:func:`mgdata.mcap.read_meshes`), and every object of its episodes must find its mesh there.
+validate never raises: whatever the bytes, the report is one line.
 """
 
 from __future__ import annotations
@@ -85,16 +86,37 @@ def validate_path(path: str) -> Report:
 
 
 def _validate_mcap(path: str, report: Report) -> None:
-    from mgdata.mcap import McapReader, TruncatedMcapWarning
+    from mgdata.mcap import McapReader, TruncatedMcapWarning, read_meshes
 
     reader = McapReader(path)
     ids: set[int] = set()
+    try:
+        meshes = read_meshes(path)
+    except DataError as e:  # a damaged mesh: said first, whatever else the episode read finds
+        if " mesh" not in str(e):
+            raise
+        report.damaged.append(str(e).removeprefix(f"{path}: "))
+        meshes = None
+    missing: list[str] = []
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", TruncatedMcapWarning)
-        for n, ep in enumerate(reader.episodes()):
-            report.episodes += 1
-            _count(report, ep.episode_id, ep.label, ids)
-            _check_angle(report, f"#{n}", ep)
+        try:
+            for n, ep in enumerate(reader.episodes()):
+                report.episodes += 1
+                _count(report, ep.episode_id, ep.label, ids)
+                _check_angle(report, f"#{n}", ep)
+                if meshes is not None and meshes.declared:
+                    missing += [f"#{n} {o.id} ({o.mesh_hash[:16]})" for o in ep.objects
+                                if o.mesh_hash not in meshes.meshes]
+        except DataError as e:
+            if not report.damaged:
+                raise
+            raise DataError("; ".join([*report.damaged, str(e).removeprefix(f"{path}: ")])) from None
+    if missing:
+        report.notes.append(f"{len(missing)} objects name a mesh the file does not attach although it carries its "
+                            f"meshes: {_listed(missing)}")
+    elif meshes is not None and meshes.declared:
+        report.remarks.append(f"{len(meshes.meshes)} meshes attached ({meshes.payload_bytes / 1024:.1f} KiB)")
     for w in caught:
         if issubclass(w.category, TruncatedMcapWarning):
             report.notes.append(str(w.message))

@@ -25,14 +25,16 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from mgdata.errors import DataError
-from mgdata.mcap.topics import EPISODE_TOPIC, IMAGE_TOPICS, MAGIC
+from mgdata.mcap.topics import EPISODE_TOPIC, IMAGE_TOPICS, MAGIC, MESHES_ATTACHED
+from mgdata.meshes import ATTACHMENT_PREFIX, MEDIA_TYPE, Mesh, decode_mesh
 from mgdata.records import Episode
 
-__all__ = ["McapReader", "Scan", "TimeOrder", "TruncatedMcapWarning", "mcap_summary", "read_mcap"]
+__all__ = ["McapReader", "MeshAttachments", "Scan", "TimeOrder", "TruncatedMcapWarning", "mcap_summary", "read_mcap",
+           "read_meshes"]
 
 # What the mcap stream reader raises on bytes that stop mid-record or do not decode.
 _READ_ERRORS = (McapError, struct.error, zstandard.ZstdError, ValueError, EOFError, RuntimeError)
@@ -317,3 +319,51 @@ def mcap_summary(path: str | os.PathLike) -> dict:
     info["episodes"] = info["topics"].get(EPISODE_TOPIC, {}).get("messages", 0)
     info["path"] = str(path)
     return info
+
+
+@dataclass
+class MeshAttachments:
+    """The meshes an MCAP file carries (content hash → :class:`~mgdata.meshes.Mesh`), and whether the
+    file says it carries every mesh its episodes name (``declared``; files written before, or without
+    meshes, carry none)."""
+
+    path: Path
+    declared: bool
+    meshes: dict[str, Mesh]
+    payload_bytes: int = 0
+
+
+def read_meshes(path: str | os.PathLike) -> MeshAttachments:
+    """Every mesh attachment of ``path``, decoded and checked (:func:`mgdata.meshes.decode_mesh`).
+
+    A closed file is read by its summary's attachment index (only the attachments are read); a file
+    without an intact footer is scanned. A corrupt payload is one :class:`DataError` naming the mesh.
+    """
+    path = Path(path)
+    McapReader(path)  # the same one-line errors for a missing or foreign file
+    records = _indexed_attachments(path)
+    if records is None:
+        records = [r for r in Scan(path) if isinstance(r, (Attachment, Metadata))]
+    declared, meshes, size = False, {}, 0
+    for record in records:
+        if isinstance(record, Metadata):
+            declared |= record.name == "metagrasp" and record.metadata.get("meshes") == MESHES_ATTACHED
+        elif record.media_type == MEDIA_TYPE and record.name.startswith(ATTACHMENT_PREFIX):
+            key = record.name[len(ATTACHMENT_PREFIX):]
+            if key in meshes:
+                raise DataError(f"{path}: mesh {key[:16]} is attached twice")
+            meshes[key] = decode_mesh(record.data, key, str(path))
+            size += len(record.data)
+    return MeshAttachments(path, declared, meshes, size)
+
+
+def _indexed_attachments(path: Path) -> list | None:
+    """The metadata and attachment records of a closed file, by its summary; ``None`` without one."""
+    if _summary_from_footer(path) is None:
+        return None
+    with open(path, "rb") as f:
+        try:
+            reader = SeekingReader(f)
+            return [*reader.iter_metadata(), *reader.iter_attachments()]
+        except _READ_ERRORS as e:
+            raise DataError(f"{path}: damaged MCAP attachment or metadata ({e})") from None

@@ -15,10 +15,14 @@ Layout of one episode, contiguous in the file and finished as one chunk of its o
   seen this message, and a file cut anywhere yields exactly the episodes committed before the cut.
   Files written before the time model hold the post images right after the pre images; the reader
   takes the images of an episode in any order.
+
+Before an episode's chunk, outside any chunk, come the mesh attachments (``mesh/<mesh_hash>``,
+:mod:`mgdata.meshes`) of the objects it is the first to name, in a file whose ``metagrasp``
+metadata says ``meshes: attached``.
 """
 
 __all__ = ["ANNOTATION_TOPIC", "CALIBRATION_TOPIC", "CAMERA_FRAME", "EPISODE_TOPIC", "GRIPPER_FRAME", "IMAGE_TOPICS",
-           "MAGIC", "TF_TOPIC", "WORLD_FRAME"]
+           "MAGIC", "MESHES_ATTACHED", "TF_TOPIC", "WORLD_FRAME"]
 
 EPISODE_TOPIC = "/episode"
 #: Episode image field → topic.
@@ -30,3 +34,6 @@ ANNOTATION_TOPIC = "/pre/annotations"
 WORLD_FRAME, CAMERA_FRAME, GRIPPER_FRAME = "world", "camera", "gripper"
 #: The first (and last) bytes of every MCAP file.
 MAGIC = b"\x89MCAP0\r\n"
+#: The ``meshes`` value of a file's ``metagrasp`` metadata when it carries its objects' meshes
+#: (attachments ``mesh/<hash>``, :mod:`mgdata.meshes`); files without it carry none.
+MESHES_ATTACHED = "attached"

@@ -11,6 +11,7 @@ import json
 import math
 import os
 from collections import Counter
+from collections.abc import Mapping
 from pathlib import Path
 
 import cv2
@@ -34,7 +35,8 @@ from mcap_protobuf.schema import register_schema
 from mgdata import __version__
 from mgdata.errors import DataError
 from mgdata.mcap.topics import (ANNOTATION_TOPIC, CALIBRATION_TOPIC, CAMERA_FRAME, EPISODE_TOPIC, GRIPPER_FRAME,
-                                IMAGE_TOPICS, TF_TOPIC, WORLD_FRAME)
+                                IMAGE_TOPICS, MESHES_ATTACHED, TF_TOPIC, WORLD_FRAME)
+from mgdata.meshes import MEDIA_TYPE, Mesh, attachment_name, encode_mesh
 from mgdata.records import EPISODE_SCHEMA, Episode
 from mgdata.schema import CURRENT, load, parse_version
 
@@ -116,9 +118,16 @@ class McapWriter:
     another. The wall clock stays in the record's ``stamp_ns``; the timeline runs ahead of it only
     where simulated trajectories outlast the wall time between trials. The same episodes in the same
     order get the same times in any file, so a repaired or converted log keeps its timeline.
+
+    Meshes: given ``meshes`` (content hash → :class:`~mgdata.meshes.Mesh`), the file carries the
+    meshes of its episodes' objects: each distinct one once, as an attachment written just before the
+    chunk of the first episode that names it, logged at that episode's start (so a file cut after an
+    episode holds its meshes too). The file says so in its ``metagrasp`` metadata (``meshes:
+    attached``); an episode naming a hash that ``meshes`` lacks is refused before anything is written.
     """
 
-    def __init__(self, path: str | os.PathLike, *, image_encoding: str = "raw", compression: str = "zstd"):
+    def __init__(self, path: str | os.PathLike, *, image_encoding: str = "raw", compression: str = "zstd",
+                 meshes: Mapping[str, Mesh] | None = None):
         if image_encoding not in ("raw", "png"):
             raise DataError(f"image_encoding: {image_encoding!r} is not 'raw' or 'png'")
         if compression not in COMPRESSION:
@@ -131,8 +140,12 @@ class McapWriter:
         self._writer = Writer(self._file, chunk_size=CHUNK_SIZE, compression=COMPRESSION[compression],
                               enable_crcs=True, enable_data_crcs=True)
         self._writer.start(profile="", library=f"metagrasp/{__version__} {LIBRARY_IDENTIFIER}")
-        self._writer.add_metadata("metagrasp", {"schema": EPISODE_SCHEMA, "schema_version": CURRENT[EPISODE_SCHEMA],
-                                                "software_version": __version__, "image_encoding": image_encoding})
+        meta = {"schema": EPISODE_SCHEMA, "schema_version": CURRENT[EPISODE_SCHEMA],
+                "software_version": __version__, "image_encoding": image_encoding}
+        self._writer.add_metadata("metagrasp", meta if meshes is None else {**meta, "meshes": MESHES_ATTACHED})
+        self._meshes = meshes
+        self._attached: set[str] = set()
+        self.mesh_bytes = 0  # attachment payload bytes written, for the size overhead
         self._channels: dict[str, int] = {}
         self._sequence: Counter[str] = Counter()
         self._free_ns = 0  # the earliest time the next episode's interval may start
@@ -166,7 +179,13 @@ class McapWriter:
             raise DataError(f"{self.path}: writer is closed")
         t0 = max(int(episode.stamp_ns), self._free_ns)
         # Encode and serialize everything before the first add: a failure leaves nothing half-written.
+        attachments = self._new_meshes(episode)
         messages = [(topic, ns, msg, _serialize(msg)) for topic, ns, msg in self._messages(episode, t0)]
+        for key, data in attachments:
+            self._writer.add_attachment(create_time=t0, log_time=t0, name=attachment_name(key), media_type=MEDIA_TYPE,
+                                        data=data)
+            self._attached.add(key)
+            self.mesh_bytes += len(data)
         for topic, ns, msg, data in messages:
             self._writer.add_message(self._channel(topic, msg), log_time=ns, publish_time=ns, data=data,
                                      sequence=self._sequence[topic])
@@ -174,6 +193,22 @@ class McapWriter:
         self._writer.flush()  # ends the chunk, writes its message index and flushes the file
         self._free_ns = messages[-1][1] + EPISODE_GAP_NS
         self.written += 1
+
+    def _new_meshes(self, episode: Episode) -> list[tuple[str, bytes]]:
+        """(hash, payload) of the meshes ``episode`` names that the file does not hold yet."""
+        if self._meshes is None:
+            return []
+        out = []
+        for obj in episode.objects:
+            key = obj.mesh_hash
+            if key in self._attached or any(k == key for k, _ in out):
+                continue
+            mesh = self._meshes.get(key)
+            if mesh is None:
+                raise DataError(f"{self.path}: episode {episode.episode_id} object {obj.id!r} has mesh {key[:16]}, "
+                                "which the writer was not given; this file carries its meshes")
+            out.append((key, encode_mesh(mesh)))
+        return out
 
     def _messages(self, ep: Episode, t0: int) -> list[tuple[str, int, object]]:
         """(topic, log time, message) in file order, which is time order, for the interval starting at ``t0``."""
