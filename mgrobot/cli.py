@@ -18,17 +18,23 @@ from mgrobot.errors import FieldError
 from mgrobot.evaluation.policies import NETWORK_POLICIES, POLICIES
 from mgrobot.evaluation.report import PLOT_NAME, RESULTS_NAME
 from mgrobot.evaluation.scenarios import SCENARIOS, UNSEEN_TEXTURES
-from mgrobot.sim.constants import (AUTO_METRES_MAX, AUTO_MM_MIN, COLLECTORS, PROFILES, SET_NAMES, UNITS,
+from mgrobot.sim.constants import (AUTO_METRES_MAX, AUTO_MM_MIN, COLLECTORS, COLLISIONS, PROFILES, SET_NAMES, UNITS,
                                    WORKERS_PER_CPU)
 
 __all__ = ["register", "register_evaluate"]
 
 #: Flags that shape the dataset; with --resume they default to what the folder was collected with.
 _CONFIG_FLAGS = ("objects", "samples", "workers", "collector", "seed", "confirm", "image_size", "profile",
-                 "continuous_angle", "block", "pile", "units")
+                 "continuous_angle", "block", "pile", "units", "collision")
 #: What ``--units`` says in every verb that reads mesh folders.
 _UNITS_HELP = (f"length unit of mesh files: m, mm, or auto (default): at most {AUTO_METRES_MAX:g} unit across is "
                f"metres, more than {AUTO_MM_MIN:g} millimetres (with a warning), in between refused as ambiguous")
+#: What ``--collision`` says in every verb that reads mesh folders.
+_COLLISION_HELP = ("how a mesh file's object collides: auto (default): the file's convex pieces where it holds several "
+                   "(an OBJ with several o/g groups, as V-HACD writes), else coacd; coacd: CoACD convex decomposition "
+                   "(seconds per mesh, cached on disk under $METAGRASP_CACHE or ~/.cache/metagrasp); parts: the "
+                   "file's pieces; hull: one convex hull (fast, but it fills concavities: a fork's gap, a mug's "
+                   "inside). The embedded sets keep their exact convex parts")
 #: ScenarioConfig fields that ``metagrasp evaluate`` sets from a flag of the same name.
 _SCENARIO_FLAGS = ("grasps", "rounds", "textures", "image_size", "profile", "seed")
 
@@ -73,6 +79,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="drop a fresh pile of 2..N objects for every trial and grasp a random pixel of any of "
                         "them (clutter data; default 0: one object per trial, as in the paper)")
     p.add_argument("--units", choices=UNITS, help=_UNITS_HELP)
+    p.add_argument("--collision", choices=COLLISIONS, help=_COLLISION_HELP)
     p.add_argument("--resume", action="store_true",
                    help="continue the collection in DIR (recovering episodes a killed run logged, and "
                         "rewriting its cut MCAP parts closed), with the settings it was started with")
@@ -146,6 +153,7 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
                    help="physics and motion profile (default: default)")
     p.add_argument("--seed", type=at_least(0), default=0, metavar="S", help="seed of scenes and policies (default 0)")
     p.add_argument("--units", choices=UNITS, default="auto", help=_UNITS_HELP)
+    p.add_argument("--collision", choices=COLLISIONS, default="auto", help=_COLLISION_HELP)
     p.add_argument("--out", metavar="DIR",
                    help=f"write {RESULTS_NAME} and the plot here (made if missing; results already there are "
                         "replaced only with --force)")
@@ -233,7 +241,7 @@ def _evaluate(args) -> int:
     paths = _checkpoints(args.policy, args.checkpoint)
     _claim_evaluation_outputs(args, [*paths.values(), *(s for s in args.objects if s not in SET_NAMES)])
     models = {name: load_model(path) for name, path in paths.items()}
-    sets = resolve_sets(args.objects, skip_bad=True, units=args.units)
+    sets = resolve_sets(args.objects, skip_bad=True, units=args.units, collision=args.collision)
     trained_at = {name: m.config.input_size for name, m in models.items() if hasattr(m, "config")}
     image_size = args.image_size or next(iter(trained_at.values()), 224)
     for name, size in trained_at.items():

@@ -23,7 +23,7 @@ from mgdata.schema import CURRENT
 from mgdata.zarr import DEFAULT_BLOCK
 
 from mgrobot.errors import FieldError
-from mgrobot.sim.constants import COLLECTORS, PROFILES, UNITS
+from mgrobot.sim.constants import COLLECTORS, COLLISIONS, PROFILES, UNITS
 
 __all__ = ["COLLECT_FILE", "MAX_PILE", "CollectConfig", "check_run", "prepare_run", "shard_name", "stored_config",
            "write_record"]
@@ -48,6 +48,7 @@ class CollectConfig:
     block: int = DEFAULT_BLOCK
     pile: int = 0  # 0: one object per trial (the paper); N ≥ 2: a fresh pile of 2..N objects per trial
     units: str = "auto"  # length unit of a mesh folder's files (mgrobot.sim.objects.load_mesh)
+    collision: str = "auto"  # how a mesh folder's objects collide (mgrobot.sim.collision)
     out: str = ""
 
     def __post_init__(self):
@@ -64,6 +65,7 @@ class CollectConfig:
             (self.pile == 0 or 2 <= self.pile <= MAX_PILE, "pile",
              f"{self.pile} must be 0 (one object) or 2..{MAX_PILE}"),
             (self.units in UNITS, "units", f"{self.units!r} is not one of {', '.join(UNITS)}"),
+            (self.collision in COLLISIONS, "collision", f"{self.collision!r} is not one of {', '.join(COLLISIONS)}"),
         ]
         for ok, name, problem in checks:
             if not ok:
@@ -78,7 +80,7 @@ class CollectConfig:
         unknown = sorted(set(data) - known)
         if unknown:
             raise DataError(f"collect config: unknown keys {', '.join(unknown)} (written by a newer metagrasp?)")
-        return cls(**data)
+        return cls(**{"collision": "hull", **data})  # collected before --collision: meshes collided as hulls
 
     def settings(self) -> dict:
         """The fields that decide the contents: all but ``out`` (a collection may move)."""

@@ -146,7 +146,8 @@ def collect(config: CollectConfig, resume: bool = False, show_progress: bool = T
     check_run(config, resume)  # refusals that need no lock touch nothing, not even the lock file
     for note in check_resources(config, resume):
         (warn or (lambda text: warnings.warn(text, stacklevel=3)))(note)
-    resolve_objects(config.objects, units=config.units)  # a bad set or mesh fails here, once, not in every worker
+    # a bad set or mesh fails here, once, not in every worker; CoACD's cache misses are decomposed here, in parallel
+    resolve_objects(config.objects, units=config.units, collision=config.collision)
     with FolderLock(config.out) as lock:
         sessions = prepare_run(config, resume)
         repaired = repair_cut_logs(config.out) if resume else []

@@ -50,7 +50,7 @@ class Collector:
         from mgrobot.sim.objects import resolve_objects
 
         self.config, self.shard = config, shard
-        _, self.models = resolve_objects(config.objects, units=config.units)
+        _, self.models = resolve_objects(config.objects, units=config.units, collision=config.collision)
         self.scene, self.gripper = build_workspace(config.image_size, config.profile)
         self._base = replace(self.scene.stats)
 

@@ -3,11 +3,15 @@ before any simulator starts, and every module that checks a setting checks it ag
 
 from __future__ import annotations
 
-__all__ = ["AUTO_METRES_MAX", "AUTO_MM_MIN", "COLLECTORS", "MAX_OPENING", "PROFILES", "SET_NAMES", "TEXTURES",
-           "UNITS", "WORKERS_PER_CPU"]
+__all__ = ["AUTO_METRES_MAX", "AUTO_MM_MIN", "COLLECTORS", "COLLISIONS", "MAX_OPENING", "PROFILES", "SET_NAMES",
+           "TEXTURES", "UNITS", "WORKERS_PER_CPU"]
 
 #: Collection rules: the corrective grasp strategy, and the random rule (the No-CGS ablation).
 COLLECTORS = ("cgs", "random")
+#: How a mesh file's object collides (``--collision``, :mod:`mgrobot.sim.collision`): auto (the file's convex
+#: pieces where it holds several, else CoACD), coacd (convex decomposition, cached), parts (the file's
+#: pieces), hull (one convex hull: fast, but it fills every concavity).
+COLLISIONS = ("auto", "coacd", "parts", "hull")
 #: Physics and motion profiles of :func:`mgrobot.sim.gripper.build_workspace`.
 PROFILES = ("default", "fast")
 #: The embedded object sets of :func:`mgrobot.sim.objects.object_set`.

@@ -22,6 +22,7 @@ from scipy.spatial.transform import Rotation
 
 from mgdata.errors import DataError
 
+from mgrobot.sim.collision import check_collision, clean_parts, decompose, decompose_many, file_pieces, is_convex
 from mgrobot.sim.constants import AUTO_METRES_MAX, AUTO_MM_MIN, SET_NAMES, UNITS
 
 MESH_SUFFIXES = (".obj", ".stl", ".glb")
@@ -372,17 +373,27 @@ def _rest_quat(points: np.ndarray) -> tuple[float, float, float, float]:
     return tuple(np.roll(Rotation.from_matrix(basis.T).as_quat(), 1).tolist())
 
 
-def _collision_parts(mesh: trimesh.Trimesh, collision: str) -> tuple[np.ndarray, ...]:
-    if collision == "decompose":
-        try:
-            pieces = trimesh.decomposition.convex_decomposition(mesh)
-            pieces = pieces if isinstance(pieces, list) else [pieces]
-            return tuple(np.asarray(p["vertices"] if isinstance(p, dict) else p.vertices) for p in pieces)
-        except (ImportError, ValueError, RuntimeError) as e:
-            warnings.warn(f"convex decomposition unavailable ({e}); using the convex hull", stacklevel=3)
-    elif collision != "hull":
-        raise DataError(f"collision={collision!r}: expected 'hull' or 'decompose'")
-    return (mesh.convex_hull.vertices,)
+def _collision_parts(path: Path, mesh: trimesh.Trimesh, collision: str) -> tuple[np.ndarray, ...] | None:
+    """The convex parts (file units) that ``collision`` gives without CoACD; None where CoACD must decompose.
+
+    hull: the convex hull. parts: each piece of the file (refused for a file of one piece). auto:
+    the file's pieces where it holds several and each is convex. auto and coacd: a convex mesh
+    (:func:`~mgrobot.sim.collision.is_convex`) is its own hull; anything else is CoACD's.
+    """
+    if collision == "hull":
+        return (mesh.convex_hull.vertices,)
+    if collision in ("auto", "parts"):
+        pieces = file_pieces(path)
+        if collision == "parts":
+            if len(pieces) < 2:
+                raise DataError(f"{path}: --collision parts needs a file of several convex pieces (OBJ o/g groups "
+                                "or GLB geometries), this one holds one mesh; use --collision auto or coacd")
+            return tuple(p.vertices for p in pieces)
+        if len(pieces) >= 2 and all(is_convex(p) for p in pieces):
+            return tuple(p.vertices for p in pieces)
+    if is_convex(mesh):
+        return (mesh.convex_hull.vertices,)
+    return None
 
 
 def _scale_for(path: Path, size: float, units: str) -> float:
@@ -405,20 +416,8 @@ def _scale_for(path: Path, size: float, units: str) -> float:
                     "or rescale the file (centimetres are neither)")
 
 
-def load_mesh(path: str | Path, set_name: str | None = None, units: str = "auto", collision: str = "hull",
-              density: float = 500.0, skip_bad: bool = False) -> ObjectModel | None:
-    """Read one .obj/.stl/.glb file into an :class:`ObjectModel` (metres).
-
-    ``units`` (the CLI's ``--units``): ``"m"`` trusts the file, ``"mm"`` scales by 0.001, ``"auto"``
-    follows :func:`_scale_for`'s rule and refuses the sizes it cannot tell apart, even with
-    ``skip_bad`` (that is a question for the user, not a broken file). A broken, empty or
-    degenerate mesh, or one with a NaN/inf vertex (checked on the file's own vertex array, before
-    trimesh's cleaning would drop it with its faces), raises a one-line :class:`DataError` naming
-    the file, or is skipped with a warning when ``skip_bad``.
-    """
-    path = Path(path)
-    if units not in UNITS:
-        raise DataError(f"--units {units!r}: expected one of {', '.join(UNITS)}")
+def _read_mesh(path: Path, units: str, skip_bad: bool) -> tuple[trimesh.Trimesh, float, trimesh.Trimesh] | None:
+    """(mesh in file units, scale to metres, its convex hull) of one file, checked as :func:`load_mesh` says."""
     try:
         mesh = trimesh.load(path, force="mesh", process=False)
     except Exception as e:  # trimesh raises anything from IndexError to UnicodeDecodeError on junk
@@ -446,28 +445,74 @@ def load_mesh(path: str | Path, set_name: str | None = None, units: str = "auto"
         return _fail(path, f"degenerate mesh (no convex hull: {type(e).__name__})", skip_bad)
     if hull.volume * scale ** 3 < 1e-8:
         return _fail(path, "degenerate mesh (zero volume)", skip_bad)
+    return mesh, scale, hull
+
+
+def _mesh_model(path: Path, read: tuple[trimesh.Trimesh, float, trimesh.Trimesh], parts: tuple[np.ndarray, ...],
+                set_name: str | None, density: float) -> ObjectModel:
+    """The model of a file read by :func:`_read_mesh`, colliding as ``parts`` (file units)."""
+    mesh, scale, hull = read
     vertices = mesh.vertices * scale
     volume = (mesh.volume if mesh.is_watertight and mesh.volume > 0 else hull.volume) * scale ** 3
-    parts = tuple(p * scale for p in _collision_parts(mesh, collision))
     digest = hashlib.sha256(path.name.encode()).digest()
     hue, sat = digest[0] / 255, 0.5 + digest[1] / 255 * 0.4
     color = (*_hsv_to_rgb(hue, sat, 0.85), 1.0)
-    return ObjectModel(path.stem, set_name or path.parent.name, vertices, mesh.faces, parts,
+    return ObjectModel(path.stem, set_name or path.parent.name, vertices, mesh.faces,
+                       clean_parts([p * scale for p in parts], hull.vertices * scale),
                        float(np.clip(density * volume, MIN_MASS, MAX_MASS)), color, scale=scale, smooth=True,
                        source=str(path), rest_quat=_rest_quat(hull.vertices),
                        mesh_hash=mesh_digest(mesh.vertices, mesh.faces))
 
 
-def load_mesh_folder(path: str | Path, skip_bad: bool = False, **kwargs) -> list[ObjectModel]:
-    """Every .obj/.stl/.glb file of a folder (sorted by name) as object models; see :func:`load_mesh`."""
+def _check_options(units: str, collision: str) -> None:
+    if units not in UNITS:
+        raise DataError(f"--units {units!r}: expected one of {', '.join(UNITS)}")
+    check_collision(collision)
+
+
+def load_mesh(path: str | Path, set_name: str | None = None, units: str = "auto", collision: str = "auto",
+              density: float = 500.0, skip_bad: bool = False) -> ObjectModel | None:
+    """Read one .obj/.stl/.glb file into an :class:`ObjectModel` (metres).
+
+    ``units`` (the CLI's ``--units``): ``"m"`` trusts the file, ``"mm"`` scales by 0.001, ``"auto"``
+    follows :func:`_scale_for`'s rule and refuses the sizes it cannot tell apart, even with
+    ``skip_bad`` (that is a question for the user, not a broken file). A broken, empty or
+    degenerate mesh, or one with a NaN/inf vertex (checked on the file's own vertex array, before
+    trimesh's cleaning would drop it with its faces), raises a one-line :class:`DataError` naming
+    the file, or is skipped with a warning when ``skip_bad``. ``collision`` (``--collision``): one
+    of :data:`~mgrobot.sim.constants.COLLISIONS`, see :mod:`mgrobot.sim.collision`.
+    """
+    path = Path(path)
+    _check_options(units, collision)
+    read = _read_mesh(path, units, skip_bad)
+    if read is None:
+        return None
+    parts = _collision_parts(path, read[0], collision)
+    if parts is None:
+        parts = decompose(read[0].vertices, read[0].faces)
+    return _mesh_model(path, read, parts, set_name, density)
+
+
+def load_mesh_folder(path: str | Path, skip_bad: bool = False, set_name: str | None = None, units: str = "auto",
+                     collision: str = "auto", density: float = 500.0) -> list[ObjectModel]:
+    """Every .obj/.stl/.glb file of a folder (sorted by name) as object models; see :func:`load_mesh`.
+
+    The meshes CoACD must decompose and the cache does not hold yet are decomposed in parallel
+    processes (:func:`mgrobot.sim.collision.decompose_many`).
+    """
     folder = Path(path)
+    _check_options(units, collision)
     if not folder.is_dir():
         raise DataError(f"{folder}: not a folder of meshes")
     files = sorted(p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
     if not files:
         raise DataError(f"{folder}: no {'/'.join(MESH_SUFFIXES)} files")
-    models = [load_mesh(f, skip_bad=skip_bad, **kwargs) for f in files]
-    return [m for m in models if m is not None]
+    reads = [(f, r) for f in files if (r := _read_mesh(f, units, skip_bad)) is not None]
+    parts = [_collision_parts(f, r[0], collision) for f, r in reads]
+    todo = [i for i, p in enumerate(parts) if p is None]
+    for i, found in zip(todo, decompose_many([(reads[i][1][0].vertices, reads[i][1][0].faces) for i in todo])):
+        parts[i] = found
+    return [_mesh_model(f, r, p, set_name, density) for (f, r), p in zip(reads, parts)]
 
 
 def folder_label(spec: str) -> str:
@@ -478,26 +523,28 @@ def folder_label(spec: str) -> str:
 
 
 def resolve_objects(spec: str, skip_bad: bool = False, units: str = "auto",
-                    label: str | None = None) -> tuple[str, list[ObjectModel]]:
+                    label: str | None = None, collision: str = "auto") -> tuple[str, list[ObjectModel]]:
     """(set name, models) for an embedded set name or a folder of meshes (named by :func:`folder_label`,
     or ``label``).
 
     ``skip_bad`` skips unreadable mesh files with a warning instead of failing on the first one;
-    ``units`` is :func:`load_mesh`'s (embedded sets are in metres).
+    ``units`` and ``collision`` are :func:`load_mesh`'s (embedded sets are in metres and keep their
+    analytic convex parts).
     """
     if spec in SET_NAMES:
         return spec, object_set(spec)
     path = Path(spec)
     if path.is_dir():
         label = label or folder_label(spec)
-        models = load_mesh_folder(path, skip_bad=skip_bad, units=units, set_name=label)
+        models = load_mesh_folder(path, skip_bad=skip_bad, units=units, set_name=label, collision=collision)
         if not models:
             raise DataError(f"{path}: no readable meshes")
         return label, models
     raise DataError(f"objects {spec!r}: not a set ({', '.join(SET_NAMES)}) nor a folder of meshes")
 
 
-def resolve_sets(specs: list[str], skip_bad: bool = False, units: str = "auto") -> list[tuple[str, list[ObjectModel]]]:
+def resolve_sets(specs: list[str], skip_bad: bool = False, units: str = "auto",
+                 collision: str = "auto") -> list[tuple[str, list[ObjectModel]]]:
     """:func:`resolve_objects` of each spec, a set given twice once, and every set's name unique in the run:
     folders that share a name (``a/meshes b/meshes``) are named by their paths as given, so the table,
     the plot and results.json keep them apart."""
@@ -510,4 +557,5 @@ def resolve_sets(specs: list[str], skip_bad: bool = False, units: str = "auto") 
     for spec, label in labels.items():
         if counts[label] > 1 and spec not in SET_NAMES:
             labels[spec] = spec.rstrip("/") or spec
-    return [resolve_objects(spec, skip_bad=skip_bad, units=units, label=labels[spec]) for spec in chosen.values()]
+    return [resolve_objects(spec, skip_bad=skip_bad, units=units, label=labels[spec], collision=collision)
+            for spec in chosen.values()]
