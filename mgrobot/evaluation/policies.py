@@ -345,10 +345,13 @@ class NetworkPolicy(Policy):
 
 def load_model(path: str | Path):
     """The trained network of a checkpoint written by ``metagrasp train`` (:mod:`mgmodel.checkpoint`)."""
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(f"checkpoint {path}: no such file (train one with `metagrasp train`)")
     from mgmodel.checkpoint import load_model as load_checkpoint_model
+    from mgmodel.pretrained import resolve
+
+    path = resolve(path)
+    if not path.is_file():
+        raise DataError(f"checkpoint {path}: no such file (train one with `metagrasp train`, or pass "
+                        "--checkpoint pretrained)")
 
     model, _ = load_checkpoint_model(path)
     return model

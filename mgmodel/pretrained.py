@@ -1,0 +1,68 @@
+"""The shipped network: ``--checkpoint pretrained`` anywhere a checkpoint is read, and the export
+that makes one from a training run.
+
+A shipped file is a checkpoint (:mod:`mgmodel.checkpoint`) reduced to what inference needs —
+model config, weights, the data record (trained image size, held-out objects), training
+configuration, metrics and code version — plus ``provenance``: the command that produced it,
+its data seed and the commit. Optimizer, scheduler and RNG states are dropped (a shipped network
+is not resumed), which makes it a third of the size of ``last.pt``.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from mgdata.errors import DataError
+
+from mgmodel.checkpoint import FORMAT, code_version, load_checkpoint, save_checkpoint
+
+__all__ = ["PRETRAINED", "REQUIRED_PROVENANCE", "current_commit", "export_weights", "pretrained_path", "provenance",
+           "resolve"]
+
+PRETRAINED = "pretrained"  # the --checkpoint word for the shipped network
+REQUIRED_PROVENANCE = ("command", "data_seed", "commit", "software_version", "created")
+_WEIGHTS = Path(__file__).resolve().parent / "weights" / "metagrasp.pt"
+_KEEP = ("format", "format_version", "code", "model_config", "model_state", "step", "epoch", "train_config",
+         "data", "best", "metrics")
+
+
+def pretrained_path() -> Path:
+    """Where the shipped network lives (package data); ``METAGRASP_PRETRAINED`` points elsewhere."""
+    return Path(os.environ.get("METAGRASP_PRETRAINED") or _WEIGHTS)
+
+
+def resolve(checkpoint: str | os.PathLike) -> Path:
+    """The file ``checkpoint`` names: the shipped network for ``pretrained``, else the path itself."""
+    if os.fspath(checkpoint) != PRETRAINED:
+        return Path(checkpoint)
+    path = pretrained_path()
+    if not path.is_file():
+        raise DataError(f"--checkpoint pretrained: this installation ships no network ({path} is missing); "
+                        "train one with `metagrasp recipe` or pass a checkpoint file")
+    return path
+
+
+def export_weights(src: str | os.PathLike, dest: str | os.PathLike, provenance: dict) -> Path:
+    """Write the inference part of checkpoint ``src`` with ``provenance`` to ``dest`` (atomically)."""
+    missing = [k for k in REQUIRED_PROVENANCE if provenance.get(k) in (None, "")]
+    if missing:
+        raise DataError(f"export: provenance lacks {', '.join(missing)}")
+    ckpt = load_checkpoint(src)
+    out = {k: ckpt[k] for k in _KEEP if k in ckpt}
+    out["model_config"] = ckpt["model_config"].to_dict()
+    out["provenance"] = dict(provenance)
+    return save_checkpoint(dest, out)
+
+
+def provenance(path: str | os.PathLike = PRETRAINED) -> dict:
+    """The provenance record of a shipped (or exported) network; a training checkpoint has none."""
+    ckpt = load_checkpoint(resolve(path))
+    if ckpt.get("format") != FORMAT or "provenance" not in ckpt:
+        raise DataError(f"{path}: a training checkpoint, not an exported network (no provenance)")
+    return ckpt["provenance"]
+
+
+def current_commit() -> str:
+    """The commit of this checkout (``git describe``), or the package version outside one."""
+    return code_version()["git"] or f"metagrasp {code_version()['mgdata']}"
