@@ -95,7 +95,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "unless --size-mismatch says to resize it (the grasp is mapped back to the original pixels) or "
                     "to run at its own size (the network is fully convolutional; right only at the same mm/px).")
     p.add_argument("image", metavar="IMAGE", help="RGB image file (PNG or JPEG)")
-    p.add_argument("--checkpoint", required=True, metavar="CKPT", help="RUN/best.pt or RUN/last.pt, or 'pretrained' (the shipped network)")
+    p.add_argument("--checkpoint", required=True, metavar="CKPT",
+                   help="RUN/best.pt or RUN/last.pt, or 'pretrained' (the shipped network)")
     p.add_argument("--out", required=True, metavar="MAPS.png",
                    help="output picture (.png or .jpg, in an existing folder; never the input image; an existing "
                         "file only with --force; written to a temporary name and renamed)")
