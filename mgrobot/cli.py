@@ -1,4 +1,4 @@
-"""The verbs mgrobot owns: collect, evaluate, view, replay — argument parsing and printing only.
+"""The verbs mgrobot owns: collect, evaluate, view, replay, objects — argument parsing and printing only.
 
 The work is done by :mod:`mgrobot.collect`, :mod:`mgrobot.evaluation` and :mod:`mgrobot.replay`,
 imported by each handler, so defining the verbs starts no simulator.
@@ -18,14 +18,18 @@ from mgrobot.errors import FieldError
 from mgrobot.evaluation.policies import NETWORK_POLICIES, POLICIES
 from mgrobot.evaluation.report import PLOT_NAME, RESULTS_NAME
 from mgrobot.evaluation.scenarios import SCENARIOS, UNSEEN_TEXTURES
-from mgrobot.sim.constants import (AUTO_METRES_MAX, AUTO_MM_MIN, COLLECTORS, COLLISIONS, PROFILES, SET_NAMES, UNITS,
-                                   WORKERS_PER_CPU)
+from mgrobot.sim.constants import (AUTO_METRES_MAX, AUTO_MM_MIN, COLLECTORS, COLLISIONS, PROCEDURAL, PROCEDURAL_SIZE,
+                                   PROFILES, SET_NAMES, UNITS, WORKERS_PER_CPU)
 
 __all__ = ["register", "register_evaluate"]
 
 #: Flags that shape the dataset; with --resume they default to what the folder was collected with.
 _CONFIG_FLAGS = ("objects", "samples", "workers", "collector", "seed", "confirm", "image_size", "profile",
                  "continuous_angle", "block", "pile", "units", "collision")
+#: What ``--objects`` says of the generated set (mgrobot.sim.procedural).
+_PROCEDURAL_HELP = (f"{PROCEDURAL}[:N[:SEED]] (generated: N objects, default {PROCEDURAL_SIZE}, seed 0 — mugs, pans, "
+                    "tools, rings, hooks, flat and soft-looking shapes, random unions of convex parts, a few too wide "
+                    "or flat to grasp; `metagrasp objects procedural --sheet FILE.png` shows them)")
 #: What ``--units`` says in every verb that reads mesh folders.
 _UNITS_HELP = (f"length unit of mesh files: m, mm, or auto (default): at most {AUTO_METRES_MAX:g} unit across is "
                f"metres, more than {AUTO_MM_MIN:g} millimetres (with a warning), in between refused as ambiguous")
@@ -56,7 +60,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "DIR/.metagrasp.lock, and a second one is refused with the first's pid.")
     p.add_argument("--out", required=True, metavar="DIR", help="folder of the collection (new, or with --resume)")
     p.add_argument("--objects", metavar="SET|DIR",
-                   help=f"object set ({', '.join(SET_NAMES)}) or a folder of .obj/.stl/.glb meshes (default train)")
+                   help=f"object set ({', '.join(SET_NAMES)}), {_PROCEDURAL_HELP}, or a folder of .obj/.stl/.glb "
+                        "meshes (default train)")
     p.add_argument("--samples", type=at_least(1), metavar="N",
                    help="episodes to collect (default 6370, the paper's); refused when the estimated size "
                         "(≈ 30 kB per episode at 224²) exceeds the free disk space")
@@ -116,6 +121,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_replay)
     one_line_errors(p)
 
+    _register_objects(sub)
+
 
 _SAVE_HELP = ("write a recording file instead of opening the viewer (a new .rrd name, or an existing one with "
               "--force; never an input; written whole or not at all)")
@@ -139,8 +146,8 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", nargs="+", default=["singular"], choices=SCENARIOS, metavar="SCENARIO",
                    help=f"one or more of {', '.join(SCENARIOS)} (default singular)")
     p.add_argument("--objects", nargs="+", default=["household"], metavar="SET|DIR",
-                   help=f"embedded object sets ({', '.join(SET_NAMES)}) or folders of .obj/.stl/.glb meshes "
-                        "(default household)")
+                   help=f"embedded object sets ({', '.join(SET_NAMES)}), {_PROCEDURAL_HELP}, or folders of "
+                        ".obj/.stl/.glb meshes (default household)")
     p.add_argument("--grasps", type=at_least(1), default=20, metavar="N",
                    help="singular/texture: attempts per object (default 20, the paper's)")
     p.add_argument("--rounds", type=at_least(1), default=10, metavar="N",
@@ -313,4 +320,40 @@ def _replay(args) -> int:
     if args.save or not args.frames:
         n = replay(episodes, save=args.save, maps=maps)
         print(f"replayed {n} trials" + (f" to {args.save}" if args.save else " in the Rerun viewer"))
+    return 0
+
+def _register_objects(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("objects", help="list an object set (and draw it)",
+                       description="List the objects of SPEC — one line each: id, size in its rest pose (cm), mass, "
+                                   "convex collision parts — and with --sheet render them with SAPIEN into a grid "
+                                   "picture (one scene, an oblique camera framed to each object, its id and size "
+                                   "under it).")
+    p.add_argument("spec", metavar="SPEC",
+                   help=f"an embedded set ({', '.join(SET_NAMES)}), {PROCEDURAL}[:N[:SEED]], or a mesh folder")
+    p.add_argument("--sheet", metavar="OUT.png", help="also write the picture here (whole or not at all)")
+    p.add_argument("--limit", type=at_least(1), metavar="N", help="only the first N objects (listed and drawn)")
+    p.add_argument("--force", action="store_true", help="replace an existing --sheet file")
+    p.add_argument("--units", choices=UNITS, default="auto", help=_UNITS_HELP)
+    p.add_argument("--collision", choices=COLLISIONS, default="auto", help=_COLLISION_HELP)
+    p.set_defaults(func=_objects)
+    one_line_errors(p)
+
+
+def _objects(args) -> int:
+    from mgrobot.sim.objects import resolve_objects
+
+    if args.sheet:
+        claim_output(args.sheet, [args.spec], force=args.force)
+    name, models = resolve_objects(args.spec, skip_bad=True, units=args.units, collision=args.collision)
+    chosen = models[:args.limit] if args.limit else models
+    print(f"{'id':<34} {'size (cm)':>18} {'mass (g)':>9} {'parts':>6}")
+    for m in chosen:
+        e = m.extents * 100
+        print(f"{m.id:<34} {f'{e[0]:.1f} x {e[1]:.1f} x {e[2]:.1f}':>18} {m.mass * 1000:>9.0f} {len(m.parts):>6}")
+    print(f"{len(chosen)} of {len(models)} objects of {name}", file=sys.stderr)
+    if args.sheet:
+        from mgrobot.sim.gallery import write_gallery
+
+        write_gallery(args.sheet, chosen)
+        print(f"picture of {len(chosen)} objects: {args.sheet}", file=sys.stderr)
     return 0

@@ -3,8 +3,8 @@ before any simulator starts, and every module that checks a setting checks it ag
 
 from __future__ import annotations
 
-__all__ = ["AUTO_METRES_MAX", "AUTO_MM_MIN", "COLLECTORS", "COLLISIONS", "MAX_OPENING", "PROFILES", "SET_NAMES",
-           "TEXTURES", "UNITS", "WORKERS_PER_CPU"]
+__all__ = ["AUTO_METRES_MAX", "AUTO_MM_MIN", "COLLECTORS", "COLLISIONS", "MAX_OPENING", "PROCEDURAL",
+           "PROCEDURAL_SIZE", "PROFILES", "SET_NAMES", "TEXTURES", "UNITS", "WORKERS_PER_CPU"]
 
 #: Collection rules: the corrective grasp strategy, and the random rule (the No-CGS ablation).
 COLLECTORS = ("cgs", "random")
@@ -16,6 +16,10 @@ COLLISIONS = ("auto", "coacd", "parts", "hull")
 PROFILES = ("default", "fast")
 #: The embedded object sets of :func:`mgrobot.sim.objects.object_set`.
 SET_NAMES = ("train", "household", "adversarial", "blocks")
+#: The generated set of :mod:`mgrobot.sim.procedural`: ``procedural``, ``procedural:N``, ``procedural:N:SEED``.
+PROCEDURAL = "procedural"
+#: Objects in ``procedural`` without an N (distinct objects, so a 6,370-sample collection rarely repeats one).
+PROCEDURAL_SIZE = 2000
 #: Workspace textures of :class:`mgrobot.sim.scene.GraspScene`; "grey" is the paper's plain workspace.
 TEXTURES = ("grey", "checker", "wood", "speckle", "cloth")
 #: m: the RG2-like gripper's widest opening (85 mm in the authors' release).

@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 from mgdata.errors import DataError
 
 from mgrobot.sim.collision import check_collision, clean_parts, decompose, decompose_many, file_pieces, is_convex
-from mgrobot.sim.constants import AUTO_METRES_MAX, AUTO_MM_MIN, SET_NAMES, UNITS
+from mgrobot.sim.constants import AUTO_METRES_MAX, AUTO_MM_MIN, PROCEDURAL, SET_NAMES, UNITS
 
 MESH_SUFFIXES = (".obj", ".stl", ".glb")
 MIN_MASS = 0.02  # kg; lighter objects get kicked away by the fingers (docs/DESIGN.md §5)
@@ -84,49 +84,54 @@ def mesh_digest(vertices: np.ndarray, faces: np.ndarray) -> str:
 # ---------------------------------------------------------------- convex part primitives
 
 
-def _box(sx, sy, sz, at=(0.0, 0.0, 0.0)) -> np.ndarray:
+def box(sx, sy, sz, at=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """The 8 corners of an axis-aligned box of size (sx, sy, sz) centred at ``at``."""
     c = np.array([[x, y, z] for x in (-.5, .5) for y in (-.5, .5) for z in (-.5, .5)])
     return c * [sx, sy, sz] + at
 
 
-def _prism(poly: np.ndarray, height: float, z0: float = 0.0) -> np.ndarray:
+def prism(poly: np.ndarray, height: float, z0: float = 0.0) -> np.ndarray:
     """Extrude a convex 2-D polygon (N×2) along z from z0 to z0 + height."""
     poly = np.asarray(poly, float)
     n = len(poly)
     return np.vstack([np.c_[poly, np.full(n, z0)], np.c_[poly, np.full(n, z0 + height)]])
 
 
-def _ngon(r: float, n: int, phase: float = 0.0) -> np.ndarray:
+def ngon(r: float, n: int, phase: float = 0.0) -> np.ndarray:
+    """A regular n-gon of circumradius r (N×2), first corner at angle ``phase``."""
     a = phase + np.arange(n) * 2 * math.pi / n
     return np.c_[np.cos(a), np.sin(a)] * r
 
 
-def _frustum(r0: float, r1: float, h: float, z0: float = 0.0, n: int = 24) -> np.ndarray:
-    return np.vstack([np.c_[_ngon(r0, n), np.full(n, z0)], np.c_[_ngon(r1, n), np.full(n, z0 + h)]])
+def frustum(r0: float, r1: float, h: float, z0: float = 0.0, n: int = 24) -> np.ndarray:
+    """An upright (truncated) cone: radius r0 at z0, r1 at z0 + h."""
+    return np.vstack([np.c_[ngon(r0, n), np.full(n, z0)], np.c_[ngon(r1, n), np.full(n, z0 + h)]])
 
 
-def _lying_cylinder(r: float, length: float, n: int = 24) -> np.ndarray:
+def lying_cylinder(r: float, length: float, n: int = 24) -> np.ndarray:
     """Axis along x, resting on its side."""
-    ring = _ngon(r, n)
-    return np.vstack([np.c_[np.full(n, -length / 2), ring], np.c_[np.full(n, length / 2), ring]])
+    circle = ngon(r, n)
+    return np.vstack([np.c_[np.full(n, -length / 2), circle], np.c_[np.full(n, length / 2), circle]])
 
 
-def _ellipsoid(a: float, b: float, c: float) -> np.ndarray:
+def ellipsoid(a: float, b: float, c: float) -> np.ndarray:
+    """Points of an ellipsoid with semi-axes (a, b, c) (a 162-vertex icosphere, scaled)."""
     return trimesh.creation.icosphere(subdivisions=2).vertices * [a, b, c]
 
 
-def _capsule(r: float, length: float) -> np.ndarray:
+def capsule(r: float, length: float) -> np.ndarray:
+    """A capsule along x: two spheres of radius r ``length`` apart (its hull is the capsule)."""
     s = trimesh.creation.icosphere(subdivisions=2).vertices * r
     return np.vstack([s + [-length / 2, 0, 0], s + [length / 2, 0, 0]])
 
 
 def _rounded_box(sx, sy, sz, r) -> np.ndarray:
     s = trimesh.creation.icosphere(subdivisions=1).vertices * r
-    corners = _box(sx - 2 * r, sy - 2 * r, sz - 2 * r)
+    corners = box(sx - 2 * r, sy - 2 * r, sz - 2 * r)
     return np.vstack([s + c for c in corners])
 
 
-def _ring(r_in: float, r_out: float, h: float, z0: float = 0.0, segments: int = 12,
+def ring(r_in: float, r_out: float, h: float, z0: float = 0.0, segments: int = 12,
           gap: tuple[float, float] | None = None) -> list[np.ndarray]:
     """A hollow ring (mug wall, tape roll) as ``segments`` convex wedges; ``gap`` = (start, end) rad left open."""
     parts = []
@@ -136,17 +141,17 @@ def _ring(r_in: float, r_out: float, h: float, z0: float = 0.0, segments: int = 
         if gap and gap[0] <= mid <= gap[1]:
             continue
         pts = [[r * math.cos(a), r * math.sin(a)] for a in (a0, a1) for r in (r_in, r_out)]
-        parts.append(_prism(np.array(pts), h, z0))
+        parts.append(prism(np.array(pts), h, z0))
     return parts
 
 
 def _star(n: int, r_out: float, r_in: float, h: float) -> list[np.ndarray]:
     """An n-pointed star prism: a central n-gon and one convex triangle prism per point."""
-    inner = _ngon(r_in, n, phase=math.pi / n)
-    parts = [_prism(inner, h)]
+    inner = ngon(r_in, n, phase=math.pi / n)
+    parts = [prism(inner, h)]
     for k in range(n):
         tip = r_out * np.array([math.cos(2 * math.pi * k / n), math.sin(2 * math.pi * k / n)])
-        parts.append(_prism(np.array([inner[k - 1], inner[k], tip]), h))
+        parts.append(prism(np.array([inner[k - 1], inner[k], tip]), h))
     return parts
 
 
@@ -156,7 +161,7 @@ def _arc(radius: float, sweep: float, thick: tuple[float, float], n: int) -> lis
     for k in range(n):
         a = -sweep / 2 + sweep * k / (n - 1)
         taper = 1.0 - 0.45 * abs(2 * k / (n - 1) - 1)
-        seg = _ellipsoid(radius * sweep / n * 0.75, thick[0] * taper, thick[1] * taper)
+        seg = ellipsoid(radius * sweep / n * 0.75, thick[0] * taper, thick[1] * taper)
         rot = Rotation.from_euler("z", a).apply(seg)
         parts.append(rot + [radius * math.sin(a), radius * (1 - math.cos(a)), 0.0])
     return parts
@@ -188,12 +193,13 @@ def _model(obj_id: str, set_name: str, family: str, parts: list[np.ndarray], den
     volume = sum(h.volume for h in hulls)
     mass = float(np.clip(density * volume, MIN_MASS, MAX_MASS))
     hue = rng.uniform(0, 1)
-    rgb = np.array(_hsv_to_rgb(hue, rng.uniform(0.55, 0.9), rng.uniform(0.55, 0.95)))
+    rgb = np.array(hsv_to_rgb(hue, rng.uniform(0.55, 0.9), rng.uniform(0.55, 0.95)))
     return ObjectModel(obj_id, set_name, np.vstack(verts), np.vstack(faces), tuple(h.vertices for h in hulls),
                        mass, (*rgb.tolist(), 1.0), source=f"procedural:{family}")
 
 
-def _hsv_to_rgb(h: float, s: float, v: float) -> tuple[float, float, float]:
+def hsv_to_rgb(h: float, s: float, v: float) -> tuple[float, float, float]:
+    """HSV in [0, 1] to RGB in [0, 1]: the object colours of every set."""
     i = int(h * 6) % 6
     f = h * 6 - int(h * 6)
     p, q, t = v * (1 - s), v * (1 - f * s), v * (1 - (1 - f) * s)
@@ -207,15 +213,15 @@ def _u(rng, lo, hi):
 def _train_family(name: str, rng: np.random.Generator) -> list[np.ndarray]:
     """Convex primitives, 3DNet-like in size: the training objects."""
     if name == "box":
-        return [_box(_u(rng, .025, .065), _u(rng, .03, .10), _u(rng, .02, .07))]
+        return [box(_u(rng, .025, .065), _u(rng, .03, .10), _u(rng, .02, .07))]
     if name == "cylinder":
         r = _u(rng, .015, .04)
-        return [_frustum(r, r, _u(rng, .03, .10))]
+        return [frustum(r, r, _u(rng, .03, .10))]
     if name == "lying_cylinder":
-        return [_lying_cylinder(_u(rng, .012, .03), _u(rng, .06, .12))]
+        return [lying_cylinder(_u(rng, .012, .03), _u(rng, .06, .12))]
     if name in ("tri_prism", "pent_prism", "hex_prism", "oct_prism"):
         n = {"tri_prism": 3, "pent_prism": 5, "hex_prism": 6, "oct_prism": 8}[name]
-        return [_prism(_ngon(_u(rng, .018, .04), n, _u(rng, 0, math.pi)), _u(rng, .025, .07))]
+        return [prism(ngon(_u(rng, .018, .04), n, _u(rng, 0, math.pi)), _u(rng, .025, .07))]
     if name == "wedge":
         w, length, h = _u(rng, .03, .07), _u(rng, .05, .11), _u(rng, .02, .05)
         tri = np.array([[-w / 2, 0], [w / 2, 0], [_u(rng, -w / 3, w / 3), h]])
@@ -223,14 +229,14 @@ def _train_family(name: str, rng: np.random.Generator) -> list[np.ndarray]:
                            np.c_[tri[:, 0], np.full(3, length / 2), tri[:, 1]]])]
     if name == "frustum":
         r0 = _u(rng, .02, .038)
-        return [_frustum(r0, r0 * _u(rng, .4, .8), _u(rng, .03, .08))]
+        return [frustum(r0, r0 * _u(rng, .4, .8), _u(rng, .03, .08))]
     if name == "ellipsoid":
-        return [_ellipsoid(_u(rng, .02, .035), _u(rng, .025, .055), _u(rng, .015, .03))]
+        return [ellipsoid(_u(rng, .02, .035), _u(rng, .025, .055), _u(rng, .015, .03))]
     if name == "capsule":
-        return [_capsule(_u(rng, .012, .025), _u(rng, .03, .07))]
+        return [capsule(_u(rng, .012, .025), _u(rng, .03, .07))]
     if name == "sphere":
         r = _u(rng, .022, .035)
-        return [_ellipsoid(r, r, r)]
+        return [ellipsoid(r, r, r)]
     raise KeyError(name)
 
 
@@ -244,34 +250,34 @@ def _household_family(name: str, rng: np.random.Generator) -> list[np.ndarray]:
     if name == "bottle":
         r, h = _u(rng, .028, .038), _u(rng, .10, .15)
         neck = r * _u(rng, .35, .5)
-        return [_frustum(r, r, h * .65), _frustum(r, neck, h * .2, h * .65), _frustum(neck, neck, h * .15, h * .85)]
+        return [frustum(r, r, h * .65), frustum(r, neck, h * .2, h * .65), frustum(neck, neck, h * .15, h * .85)]
     if name == "mug":
         r, h = _u(rng, .032, .042), _u(rng, .07, .10)
-        return (_ring(r - .005, r, h, 0.0, segments=14) + [_frustum(r - .002, r - .002, .006)]
-                + [_box(.012, .008, h * .7, (r + .01, 0, h / 2))])
+        return (ring(r - .005, r, h, 0.0, segments=14) + [frustum(r - .002, r - .002, .006)]
+                + [box(.012, .008, h * .7, (r + .01, 0, h / 2))])
     if name == "bowl":
         r = _u(rng, .05, .06)
-        return _ring(r - .006, r, .045, .0, segments=16) + [_frustum(r * .55, r * .55, .008)]
+        return ring(r - .006, r, .045, .0, segments=16) + [frustum(r * .55, r * .55, .008)]
     if name == "banana":
         return _arc(_u(rng, .09, .12), _u(rng, 1.0, 1.3), (_u(rng, .016, .02), _u(rng, .016, .02)), 6)
     if name == "spatula":
         length, w = _u(rng, .16, .2), _u(rng, .045, .06)
-        return [_box(length * .6, .014, .012, (-length * .2, 0, .006)),
-                _box(length * .4, w, .008, (length * .3, 0, .004))]
+        return [box(length * .6, .014, .012, (-length * .2, 0, .006)),
+                box(length * .4, w, .008, (length * .3, 0, .004))]
     if name == "remote":
         return [_rounded_box(_u(rng, .14, .18), _u(rng, .04, .05), _u(rng, .018, .025), .008)]
     if name == "tape":
         r = _u(rng, .04, .048)
-        return _ring(r - .015, r, .025, segments=14)
+        return ring(r - .015, r, .025, segments=14)
     if name == "hammer":
-        return [_lying_cylinder(.013, .17) + [.02, 0, 0], _box(.025, .09, .025, (-.07, 0, 0))]
+        return [lying_cylinder(.013, .17) + [.02, 0, 0], box(.025, .09, .025, (-.07, 0, 0))]
     if name == "soap":
         return [_rounded_box(_u(rng, .08, .095), _u(rng, .05, .06), _u(rng, .025, .032), .012)]
     if name == "pear":
         r = _u(rng, .03, .036)
-        return [np.vstack([_ellipsoid(r, r, r), _ellipsoid(r * .6, r * .6, r * .6) + [0, 0, r * 1.2]])]
+        return [np.vstack([ellipsoid(r, r, r), ellipsoid(r * .6, r * .6, r * .6) + [0, 0, r * 1.2]])]
     if name == "flashlight":
-        return [_lying_cylinder(.014, .12) + [.02, 0, 0], _lying_cylinder(.022, .05) + [-.06, 0, 0]]
+        return [lying_cylinder(.014, .12) + [.02, 0, 0], lying_cylinder(.022, .05) + [-.06, 0, 0]]
     raise KeyError(name)
 
 
@@ -288,21 +294,21 @@ def _adversarial_family(name: str, rng: np.random.Generator) -> list[np.ndarray]
         return _star(4, _u(rng, .05, .06), _u(rng, .013, .016), h)
     a, t = _u(rng, .08, .1), _u(rng, .022, .03)
     if name == "L":
-        return [_box(t, a, h, (0, 0, 0)), _box(a * .7, t, h, (a * .35 + t / 2, -a / 2 + t / 2, 0))]
+        return [box(t, a, h, (0, 0, 0)), box(a * .7, t, h, (a * .35 + t / 2, -a / 2 + t / 2, 0))]
     if name == "T":
-        return [_box(a, t, h, (0, a / 2, 0)), _box(t, a - t, h, (0, -t / 2, 0))]
+        return [box(a, t, h, (0, a / 2, 0)), box(t, a - t, h, (0, -t / 2, 0))]
     if name == "cross":
         arm = (a - t) / 2
-        return [_box(a, t, h), _box(t, arm, h, (0, (a + t) / 4, 0)), _box(t, arm, h, (0, -(a + t) / 4, 0))]
+        return [box(a, t, h), box(t, arm, h, (0, (a + t) / 4, 0)), box(t, arm, h, (0, -(a + t) / 4, 0))]
     if name == "U":
-        return [_box(a, t, h, (0, -a / 2, 0)), _box(t, a * .8, h, (-a / 2 + t / 2, -a / 2 + t / 2 + a * .4, 0)),
-                _box(t, a * .8, h, (a / 2 - t / 2, -a / 2 + t / 2 + a * .4, 0))]
+        return [box(a, t, h, (0, -a / 2, 0)), box(t, a * .8, h, (-a / 2 + t / 2, -a / 2 + t / 2 + a * .4, 0)),
+                box(t, a * .8, h, (a / 2 - t / 2, -a / 2 + t / 2 + a * .4, 0))]
     if name == "Z":
-        return [_box(a * .6, t, h, (-a * .2, a / 2, 0)), _box(t, a - t, h),
-                _box(a * .6, t, h, (a * .2, -a / 2, 0))]
+        return [box(a * .6, t, h, (-a * .2, a / 2, 0)), box(t, a - t, h),
+                box(a * .6, t, h, (a * .2, -a / 2, 0))]
     if name == "dumbbell":
-        disc = _frustum(.026, .026, h)
-        return [disc, disc + [.09, 0, 0], _box(.07, .012, h * .5, (.045, 0, h * .25))]
+        disc = frustum(.026, .026, h)
+        return [disc, disc + [.09, 0, 0], box(.07, .012, h * .5, (.045, 0, h * .25))]
     raise KeyError(name)
 
 
@@ -312,11 +318,11 @@ _ADVERSARIAL = ["star5", "star4", "L", "T", "cross", "U", "Z", "dumbbell"]
 def _block_family(name: str, rng: np.random.Generator) -> list[np.ndarray]:
     """Toy building blocks: exact primitives at fixed sizes."""
     table = {
-        "cube3": [_box(.03, .03, .03)], "cube4": [_box(.04, .04, .04)], "cube5": [_box(.05, .05, .05)],
-        "beam": [_box(.025, .075, .025)], "plank": [_box(.035, .09, .018)],
-        "pillar": [_frustum(.016, .016, .05)], "roof": [_prism(_ngon(.028, 3, math.pi / 2), .04)],
-        "arch": [_box(.02, .03, .03, (-.03, 0, .015)), _box(.02, .03, .03, (.03, 0, .015)),
-                 _box(.08, .03, .015, (0, 0, .0375))],
+        "cube3": [box(.03, .03, .03)], "cube4": [box(.04, .04, .04)], "cube5": [box(.05, .05, .05)],
+        "beam": [box(.025, .075, .025)], "plank": [box(.035, .09, .018)],
+        "pillar": [frustum(.016, .016, .05)], "roof": [prism(ngon(.028, 3, math.pi / 2), .04)],
+        "arch": [box(.02, .03, .03, (-.03, 0, .015)), box(.02, .03, .03, (.03, 0, .015)),
+                 box(.08, .03, .015, (0, 0, .0375))],
     }
     return table[name]
 
@@ -350,7 +356,7 @@ def make_box(size: tuple[float, float, float], obj_id: str | None = None, set_na
     sx, sy, sz = (float(x) for x in size)
     obj_id = obj_id or f"box-{sx * 1000:.0f}x{sy * 1000:.0f}x{sz * 1000:.0f}mm"
     rng = np.random.default_rng([int(round(x * 1e4)) for x in (sx, sy, sz)])
-    return _model(obj_id, set_name, "box", [_box(sx, sy, sz)], density, rng)
+    return _model(obj_id, set_name, "box", [box(sx, sy, sz)], density, rng)
 
 
 # ---------------------------------------------------------------- mesh files
@@ -456,7 +462,7 @@ def _mesh_model(path: Path, read: tuple[trimesh.Trimesh, float, trimesh.Trimesh]
     volume = (mesh.volume if mesh.is_watertight and mesh.volume > 0 else hull.volume) * scale ** 3
     digest = hashlib.sha256(path.name.encode()).digest()
     hue, sat = digest[0] / 255, 0.5 + digest[1] / 255 * 0.4
-    color = (*_hsv_to_rgb(hue, sat, 0.85), 1.0)
+    color = (*hsv_to_rgb(hue, sat, 0.85), 1.0)
     return ObjectModel(path.stem, set_name or path.parent.name, vertices, mesh.faces,
                        clean_parts([p * scale for p in parts], hull.vertices * scale),
                        float(np.clip(density * volume, MIN_MASS, MAX_MASS)), color, scale=scale, smooth=True,
@@ -529,8 +535,14 @@ def resolve_objects(spec: str, skip_bad: bool = False, units: str = "auto",
 
     ``skip_bad`` skips unreadable mesh files with a warning instead of failing on the first one;
     ``units`` and ``collision`` are :func:`load_mesh`'s (embedded sets are in metres and keep their
-    analytic convex parts).
+    analytic convex parts). ``procedural[:N[:SEED]]`` is the lazy generated set of
+    :mod:`mgrobot.sim.procedural` (named ``procedural``, or ``label``).
     """
+    from mgrobot.sim.procedural import ProceduralSet, parse_spec
+
+    generated = parse_spec(spec)
+    if generated is not None:
+        return label or PROCEDURAL, ProceduralSet(*generated)
     if spec in SET_NAMES:
         return spec, object_set(spec)
     path = Path(spec)
@@ -540,19 +552,25 @@ def resolve_objects(spec: str, skip_bad: bool = False, units: str = "auto",
         if not models:
             raise DataError(f"{path}: no readable meshes")
         return label, models
-    raise DataError(f"objects {spec!r}: not a set ({', '.join(SET_NAMES)}) nor a folder of meshes")
+    raise DataError(f"objects {spec!r}: not a set ({', '.join(SET_NAMES)}, {PROCEDURAL}[:N[:SEED]]) "
+                    "nor a folder of meshes")
 
 
 def resolve_sets(specs: list[str], skip_bad: bool = False, units: str = "auto",
                  collision: str = "auto") -> list[tuple[str, list[ObjectModel]]]:
     """:func:`resolve_objects` of each spec, a set given twice once, and every set's name unique in the run:
     folders that share a name (``a/meshes b/meshes``) are named by their paths as given, so the table,
-    the plot and results.json keep them apart."""
-    chosen: dict[str, str] = {}  # what the spec names (a set, or a folder's real path) → the spec
+    the plot and results.json keep them apart (two generated sets, ``procedural procedural:50``, likewise)."""
+    from mgrobot.sim.procedural import parse_spec
+
+    chosen: dict[str, str] = {}  # what the spec names (a set, a generated set, a folder's real path) → the spec
+    generated = {spec: parse_spec(spec) for spec in specs}
     for spec in specs:
-        key = spec if spec in SET_NAMES else str(Path(spec).resolve())
+        key = (spec if spec in SET_NAMES else f"{PROCEDURAL}:{generated[spec]}" if generated[spec]
+               else str(Path(spec).resolve()))
         chosen.setdefault(key, spec)
-    labels = {spec: spec if spec in SET_NAMES else folder_label(spec) for spec in chosen.values()}
+    labels = {spec: spec if spec in SET_NAMES else PROCEDURAL if generated[spec] else folder_label(spec)
+              for spec in chosen.values()}
     counts = Counter(labels.values())
     for spec, label in labels.items():
         if counts[label] > 1 and spec not in SET_NAMES:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import time
 import zlib
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,6 +32,7 @@ from mgrobot.sim.constants import TEXTURES
 from mgrobot.sim.objects import ObjectModel
 
 TABLE_HALF = 0.6  # the table is larger than the view so nothing is ever seen falling off an edge
+BODY_CACHE = 256  # object bodies a scene keeps built for reuse (≈ 3 ms each to rebuild; a few MB for 256)
 
 
 @dataclass(frozen=True)
@@ -173,7 +175,7 @@ class GraspScene:
         self._build_light()
         self._build_camera()
         self.objects: list[PlacedObject] = []
-        self._cache: dict[str, PlacedObject] = {}
+        self._cache: OrderedDict[str, PlacedObject] = OrderedDict()  # least recently added first
         self._version = 0
         self._observed: tuple[int, Observation] | None = None
         self.stats = SimStats()
@@ -246,10 +248,15 @@ class GraspScene:
         return PlacedObject(model, entity, body)
 
     def add_object(self, model: ObjectModel) -> PlacedObject:
-        """Put ``model`` into the scene, parked out of view until placed; bodies are built once per model."""
+        """Put ``model`` into the scene, parked out of view until placed; bodies are built once per model and
+        the :data:`BODY_CACHE` most recently added are kept (a generated set has thousands of models)."""
         obj = self._cache.get(model.id)
         if obj is None or obj.model is not model:
             obj = self._cache[model.id] = self._build_object(model)
+            stale = [k for k, o in self._cache.items() if o not in self.objects and o is not obj]
+            for key in stale[:max(0, len(self._cache) - BODY_CACHE)]:
+                del self._cache[key]
+        self._cache.move_to_end(model.id)
         if obj not in self.objects:
             self.sim.add_entity(obj.entity)
             obj.seg_id = obj.entity.per_scene_id
