@@ -33,6 +33,7 @@ from mgrobot.sim.objects import ObjectModel
 
 TABLE_HALF = 0.6  # the table is larger than the view so nothing is ever seen falling off an edge
 BODY_CACHE = 256  # object bodies a scene keeps built for reuse (≈ 3 ms each to rebuild; a few MB for 256)
+_Q_TOP_DOWN = [0.5, -0.5, 0.5, 0.5]  # (w, x, y, z): a SAPIEN camera looking straight down, image-up = world +y
 
 
 @dataclass(frozen=True)
@@ -101,11 +102,13 @@ class PlacedObject:
 
     @property
     def pose7(self) -> np.ndarray:
+        self.material: render.RenderMaterial | None = None  # its render material, recoloured by randomization
         p = self.entity.pose
         return np.concatenate([p.p, p.q]).astype(np.float64)
 
     def record(self) -> SceneObject:
-        return SceneObject(self.model.id, self.model.set, self.model.mesh_hash, self.model.scale, self.pose7)
+        return SceneObject(self.model.id, self.model.set, self.model.mesh_hash, self.model.scale, self.pose7,
+                           source=self.model.source)
 
     def __repr__(self) -> str:
         return f"PlacedObject({self.model.id!r}, pose={np.round(self.pose7, 3).tolist()})"
@@ -177,6 +180,9 @@ class GraspScene:
         self.objects: list[PlacedObject] = []
         self._cache: OrderedDict[str, PlacedObject] = OrderedDict()  # least recently added first
         self._version = 0
+        self.randomization: dict = {"profile": "none"}  # what mgrobot.sim.randomize last applied
+        self._randomized = False
+        self._noise: tuple[float, np.random.Generator] | None = None
         self._observed: tuple[int, Observation] | None = None
         self.stats = SimStats()
 
@@ -193,8 +199,11 @@ class GraspScene:
         colour = [0.5, 0.5, 0.5, 1.0] if tex is None else [1.0, 1.0, 1.0, 1.0]
         material = render.RenderMaterial(base_color=colour, roughness=0.9)
         if tex is not None:
-            material.set_base_color_texture(render.RenderTexture2D(tex, "R8G8B8A8Unorm"))
+            base_texture = render.RenderTexture2D(tex, "R8G8B8A8Unorm")
+            material.set_base_color_texture(base_texture)
+        self._table_material, self._table_base = material, (base_texture, colour)
         h = c.workspace / 2
+        base_texture = None
         quad = render.RenderShapeTriangleMesh(
             np.array([[-h, -h, 0], [h, -h, 0], [h, h, 0], [-h, h, 0]], np.float32),
             np.array([[0, 1, 2], [0, 2, 3]], np.uint32), np.tile(np.float32([0, 0, 1]), (4, 1)),
@@ -206,13 +215,14 @@ class GraspScene:
     def _build_light(self):
         ambient, direction, colour = LIGHTS[self.config.lighting_id]
         self.sim.set_ambient_light(ambient)
-        self.sim.add_directional_light(direction, colour, shadow=False)
+        self._light = self.sim.add_directional_light(direction, colour, shadow=False)
+        self._light_base = (ambient, self._light.entity_pose, list(colour))
 
     def _build_camera(self):
         c = self.config
         self.camera = self.sim.add_camera("top", c.image_size, c.image_size, math.radians(c.fovy_deg), 0.05, 2.0)
         # a SAPIEN camera looks along its +x with +z up; this turns it to look down with image-up = world +y
-        self.camera.entity.set_pose(sapien.Pose([0, 0, c.camera_height], [0.5, -0.5, 0.5, 0.5]))
+        self.camera.entity.set_pose(sapien.Pose([0, 0, c.camera_height], _Q_TOP_DOWN))
         self.sim.update_render()
         K = np.array(self.camera.get_intrinsic_matrix(), np.float64)
         K[0, 2] -= 0.5  # SAPIEN counts pixel corners; integer pixel indices should be pixel centres
@@ -222,6 +232,85 @@ class GraspScene:
         extr[:3] = self.camera.get_extrinsic_matrix()
         self.world_T_camera = np.linalg.inv(extr)
         self._K_inv = np.linalg.inv(K)
+        self._read_extrinsics(c.camera_height)
+
+    def _read_extrinsics(self, height: float):
+        self._camera_height = height
+        self._ray_z = None  # per-pixel world-z of the unit-depth ray; None: exactly top-down
+
+    # ------------------------------------------------------------------ randomization (mgrobot.sim.randomize)
+
+    def set_table(self, texture: np.ndarray | None, tint) -> None:
+        """Swap the workspace's texture (RGBA uint8) and tint: one texture upload, no rebuild; None: as configured."""
+        if texture is None:
+            base_texture, colour = self._table_base
+            self._table_material.set_base_color_texture(base_texture)
+            self._table_material.base_color = colour
+        else:
+            self._table_material.set_base_color_texture(render.RenderTexture2D(texture, "R8G8B8A8Unorm"))
+            self._table_material.base_color = [*map(float, tint), 1.0]
+        self._randomized = True
+        self.touch()
+
+    def set_object_colour(self, obj: PlacedObject, rgb) -> None:
+        """Recolour ``obj`` (rgb in [0, 1]); None restores its model's colour."""
+        if obj.material is None:
+            obj.material = obj.entity.find_component_by_type(render.RenderBodyComponent).render_shapes[0].material
+        obj.material.base_color = list(obj.model.color) if rgb is None else [*map(float, rgb), 1.0]
+        self._randomized = True
+        self.touch()
+
+    def set_light(self, direction, colour, ambient: float) -> None:
+        """Point the directional light along ``direction`` (world, downward) with ``colour``; set the ambient level."""
+        d = np.asarray(direction, float) / np.linalg.norm(direction)
+        rot, _ = Rotation.align_vectors([d], [[1.0, 0.0, 0.0]])  # a SAPIEN light shines along its +x
+        self._light.entity.set_pose(sapien.Pose([0, 0, 0], np.roll(rot.as_quat(), 1)))
+        self._light.color = [float(x) for x in colour]
+        self.sim.set_ambient_light([float(ambient)] * 3)
+        self._randomized = True
+        self.touch()
+
+    def set_camera(self, height_offset: float, tilt_deg: float, tilt_axis_deg: float) -> None:
+        """Raise the camera by ``height_offset`` m and tilt it ``tilt_deg`` about the horizontal axis at
+        ``tilt_axis_deg``; K stays, world_T_camera and every pixel↔world mapping follow."""
+        height = self.config.camera_height + float(height_offset)
+        a = math.radians(tilt_axis_deg)
+        tilt = Rotation.from_rotvec(math.radians(tilt_deg) * np.array([math.cos(a), math.sin(a), 0.0]))
+        q = tilt * Rotation.from_quat(np.roll(_Q_TOP_DOWN, -1))
+        self.camera.entity.set_pose(sapien.Pose([0, 0, height], np.roll(q.as_quat(), 1)))
+        self._read_extrinsics(height)
+        if tilt_deg:
+            h, w = self.config.image_size, self.config.image_size
+            v, u = np.mgrid[0:h, 0:w]
+            rays = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3) @ (self.world_T_camera[:3, :3] @ self._K_inv).T
+            self._ray_z = rays[:, 2].reshape(h, w)
+        self._randomized = True
+        self.touch()
+
+    def set_noise(self, sigma: float, seed: int) -> None:
+        """Add Gaussian noise of ``sigma`` (of 255) to every rgb rendered from now on, drawn from ``seed``."""
+        self._noise = (float(sigma), np.random.default_rng(seed)) if sigma > 0 else None
+        self._randomized = True
+        self.touch()
+
+    def reset_randomization(self) -> None:
+        """Back to the configured table, light, camera and colours (nothing is touched if nothing was changed)."""
+        if not self._randomized:
+            return
+        self.set_table(None, None)
+        for obj in self._cache.values():
+            if obj.material is not None:
+                self.set_object_colour(obj, None)
+        ambient, pose, colour = self._light_base
+        self._light.entity.set_pose(pose)
+        self._light.color = colour
+        self.sim.set_ambient_light(ambient)
+        self.camera.entity.set_pose(sapien.Pose([0, 0, self.config.camera_height], _Q_TOP_DOWN))
+        self._read_extrinsics(self.config.camera_height)
+        self._noise = None
+        self.randomization = {"profile": "none"}
+        self._randomized = False
+        self.touch()
 
     # ------------------------------------------------------------------ objects
 
@@ -397,12 +486,18 @@ class GraspScene:
     @property
     def metres_per_pixel(self) -> float:
         """Size of one pixel on the table plane."""
-        return self.config.camera_height / self.K[0, 0]
+        return self._camera_height / self.K[0, 0]
 
     def height_map(self, depth: np.ndarray) -> np.ndarray:
-        """Height above the table (m) of what each pixel sees (exact for the top-down camera)."""
-        return (self.config.camera_height - depth).astype(np.float32)
+        """Height above the table (m) of what each pixel sees (exact for a top-down or tilted camera)."""
+        if self._ray_z is None:
+            return (self._camera_height - depth).astype(np.float32)
+        return (self.world_T_camera[2, 3] + depth * self._ray_z).astype(np.float32)
 
+        if self._noise is not None:
+            sigma, noise_rng = self._noise
+            noisy = rgb + sigma * noise_rng.standard_normal(rgb.shape, dtype=np.float32)
+            rgb = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
 
 def _hull_volume(points: np.ndarray) -> float:
     return float(ConvexHull(points).volume)

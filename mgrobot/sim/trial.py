@@ -51,7 +51,7 @@ def grasp_episode(scene: GraspScene, outcome: GraspOutcome, u: int, v: int, angl
 
     ``objects`` are the records taken before the grasp; ``outcome`` is what the gripper felt, and
     ``success``, ``reason`` and ``trajectory`` override it (a CGS positive that did not hold again).
-    Camera, workspace, texture and lighting come from the scene.
+    Camera, workspace, texture, lighting and the randomization values in force come from the scene.
     """
     return Episode(
         episode_id=episode_id, shard=shard, seed=seed, collector=collector,
@@ -61,7 +61,7 @@ def grasp_episode(scene: GraspScene, outcome: GraspOutcome, u: int, v: int, angl
         pre_rgb=pre_rgb, pre_mask=pre_mask, post_rgb=post_rgb, post_mask=post_mask, depth=depth,
         trajectory=outcome.trajectory if trajectory is None else trajectory,
         workspace_size=scene.config.workspace, texture_id=scene.config.texture_id,
-        lighting_id=scene.config.lighting_id,
+        lighting_id=scene.config.lighting_id, randomization=dict(scene.randomization),
     )
 
 
