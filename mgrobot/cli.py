@@ -19,13 +19,13 @@ from mgrobot.evaluation.policies import NETWORK_POLICIES, POLICIES
 from mgrobot.evaluation.report import PLOT_NAME, RESULTS_NAME
 from mgrobot.evaluation.scenarios import SCENARIOS, UNSEEN_TEXTURES
 from mgrobot.sim.constants import (AUTO_METRES_MAX, AUTO_MM_MIN, COLLECTORS, COLLISIONS, PROCEDURAL, PROCEDURAL_SIZE,
-                                   PROFILES, SET_NAMES, UNITS, WORKERS_PER_CPU)
+                                   PROFILES, RESTS, SET_NAMES, UNITS, WORKERS_PER_CPU)
 
 __all__ = ["register", "register_evaluate"]
 
 #: Flags that shape the dataset; with --resume they default to what the folder was collected with.
 _CONFIG_FLAGS = ("objects", "samples", "workers", "collector", "seed", "confirm", "image_size", "profile",
-                 "continuous_angle", "block", "pile", "units", "collision")
+                 "continuous_angle", "block", "pile", "units", "collision", "rest")
 #: What ``--objects`` says of the generated set (mgrobot.sim.procedural).
 _PROCEDURAL_HELP = (f"{PROCEDURAL}[:N[:SEED]] (generated: N objects, default {PROCEDURAL_SIZE}, seed 0 — mugs, pans, "
                     "tools, rings, hooks, flat and soft-looking shapes, random unions of convex parts, a few too wide "
@@ -39,8 +39,13 @@ _COLLISION_HELP = ("how a mesh file's object collides: auto (default): the file'
                    "(seconds per mesh, cached on disk under $METAGRASP_CACHE or ~/.cache/metagrasp); parts: the "
                    "file's pieces; hull: one convex hull (fast, but it fills concavities: a fork's gap, a mug's "
                    "inside). The embedded sets keep their exact convex parts")
+#: What ``--rest`` says in collect and evaluate.
+_REST_HELP = ("how each object comes to lie on the table: random (default; the paper's \"random pose\"): dropped "
+              "from a uniformly random 3-D orientation and left to settle (≤ 0.75 s simulated), re-placed broadest "
+              "side down where it keeps rolling or leaves the workspace; broadest: broadest side down with a random "
+              "yaw. Clutter piles are dropped in random orientations either way")
 #: ScenarioConfig fields that ``metagrasp evaluate`` sets from a flag of the same name.
-_SCENARIO_FLAGS = ("grasps", "rounds", "textures", "image_size", "profile", "seed")
+_SCENARIO_FLAGS = ("grasps", "rounds", "textures", "image_size", "profile", "seed", "rest")
 
 
 def _as_flag(error: FieldError, flags: tuple[str, ...]) -> DataError:
@@ -85,6 +90,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "them (clutter data; default 0: one object per trial, as in the paper)")
     p.add_argument("--units", choices=UNITS, help=_UNITS_HELP)
     p.add_argument("--collision", choices=COLLISIONS, help=_COLLISION_HELP)
+    p.add_argument("--rest", choices=RESTS, help=_REST_HELP)
     p.add_argument("--resume", action="store_true",
                    help="continue the collection in DIR (recovering episodes a killed run logged, and "
                         "rewriting its cut MCAP parts closed), with the settings it was started with")
@@ -161,6 +167,7 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=at_least(0), default=0, metavar="S", help="seed of scenes and policies (default 0)")
     p.add_argument("--units", choices=UNITS, default="auto", help=_UNITS_HELP)
     p.add_argument("--collision", choices=COLLISIONS, default="auto", help=_COLLISION_HELP)
+    p.add_argument("--rest", choices=RESTS, default="random", help=_REST_HELP)
     p.add_argument("--out", metavar="DIR",
                    help=f"write {RESULTS_NAME} and the plot here (made if missing; results already there are "
                         "replaced only with --force)")
@@ -257,7 +264,7 @@ def _evaluate(args) -> int:
                   file=sys.stderr)
     try:
         config = ScenarioConfig(grasps=args.grasps, rounds=args.rounds, textures=tuple(args.textures),
-                                image_size=image_size, profile=args.profile, seed=args.seed)
+                                image_size=image_size, profile=args.profile, seed=args.seed, rest=args.rest)
     except FieldError as e:
         raise _as_flag(e, _SCENARIO_FLAGS) from None
     with TrialRecorder(args.record, args.record_maps) if args.record else nullcontext() as recorder:

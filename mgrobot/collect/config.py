@@ -23,7 +23,7 @@ from mgdata.schema import CURRENT
 from mgdata.zarr import DEFAULT_BLOCK
 
 from mgrobot.errors import FieldError
-from mgrobot.sim.constants import COLLECTORS, COLLISIONS, PROFILES, UNITS
+from mgrobot.sim.constants import COLLECTORS, COLLISIONS, PROFILES, RESTS, UNITS
 
 __all__ = ["COLLECT_FILE", "MAX_PILE", "CollectConfig", "check_run", "prepare_run", "shard_name", "stored_config",
            "write_record"]
@@ -49,6 +49,7 @@ class CollectConfig:
     pile: int = 0  # 0: one object per trial (the paper); N ≥ 2: a fresh pile of 2..N objects per trial
     units: str = "auto"  # length unit of a mesh folder's files (mgrobot.sim.objects.load_mesh)
     collision: str = "auto"  # how a mesh folder's objects collide (mgrobot.sim.collision)
+    rest: str = "random"  # dropped from a random orientation and settled, or "broadest" side down
     out: str = ""
 
     def __post_init__(self):
@@ -66,6 +67,7 @@ class CollectConfig:
              f"{self.pile} must be 0 (one object) or 2..{MAX_PILE}"),
             (self.units in UNITS, "units", f"{self.units!r} is not one of {', '.join(UNITS)}"),
             (self.collision in COLLISIONS, "collision", f"{self.collision!r} is not one of {', '.join(COLLISIONS)}"),
+            (self.rest in RESTS, "rest", f"{self.rest!r} is not one of {', '.join(RESTS)}"),
         ]
         for ok, name, problem in checks:
             if not ok:
@@ -80,7 +82,8 @@ class CollectConfig:
         unknown = sorted(set(data) - known)
         if unknown:
             raise DataError(f"collect config: unknown keys {', '.join(unknown)} (written by a newer metagrasp?)")
-        return cls(**{"collision": "hull", **data})  # collected before --collision: meshes collided as hulls
+        # collected before --collision and --rest: meshes collided as hulls, objects lay broadest side down
+        return cls(**{"collision": "hull", "rest": "broadest", **data})
 
     def settings(self) -> dict:
         """The fields that decide the contents: all but ``out`` (a collection may move)."""

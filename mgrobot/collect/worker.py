@@ -51,7 +51,7 @@ class Collector:
 
         self.config, self.shard = config, shard
         _, self.models = resolve_objects(config.objects, units=config.units, collision=config.collision)
-        self.scene, self.gripper = build_workspace(config.image_size, config.profile)
+        self.scene, self.gripper = build_workspace(config.image_size, config.profile, rest=config.rest)
         self._base = replace(self.scene.stats)
 
     def warm_up(self) -> float:
@@ -62,10 +62,12 @@ class Collector:
         return time.perf_counter() - t
 
     def sim_totals(self) -> dict:
-        """Physics and render time and counts since :meth:`warm_up`."""
+        """Physics and render time and counts since :meth:`warm_up`, and the random-rest drops that
+        fell back to broadest side down."""
         now, base = self.scene.stats, self._base
         return {"physics_s": now.step_s - base.step_s, "render_s": now.render_s - base.render_s,
-                "steps": now.steps - base.steps, "renders": now.renders - base.renders}
+                "steps": now.steps - base.steps, "renders": now.renders - base.renders,
+                "drops": now.drops - base.drops, "rest_fallbacks": now.rest_fallbacks - base.rest_fallbacks}
 
     def trial(self, episode_id: int, attempt: int = 0):
         """Attempt ``attempt`` at episode ``episode_id``: pick an object (or a pile), drop it afresh, run one trial."""

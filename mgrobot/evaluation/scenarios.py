@@ -14,6 +14,10 @@
 - ``texture``: ``singular`` once per workspace texture of ``textures`` (none seen in training,
   which is all on the plain grey workspace).
 
+``rest`` says how singular and isolated objects come to lie (:meth:`mgrobot.sim.scene.GraspScene.place_object`):
+dropped from a random 3-D orientation and settled (the default, the paper's "random pose"), or
+broadest side down; clutter piles are dropped in random orientations either way.
+
 Sets smaller than a round's object count are drawn with repeats; a repeated model gets the
 instance id ``<id>#2`` in the scene, and its attempts count under the model's id. Every attempt
 yields an :class:`Attempt` record and, when asked for, an :class:`mgdata.records.Episode`
@@ -41,7 +45,7 @@ from mgdata.records import Episode
 
 from mgrobot.errors import FieldError
 from mgrobot.evaluation.policies import GraspPlan, Policy, PolicyObservation
-from mgrobot.sim.constants import PROFILES, TEXTURES
+from mgrobot.sim.constants import PROFILES, RESTS, TEXTURES
 from mgrobot.sim.layouts import base_id, clear, drop_pile, instances, keep_in_view, place_apart, remove_lost
 from mgrobot.sim.trial import grasp_episode
 
@@ -69,6 +73,7 @@ class ScenarioConfig:
     image_size: int = 224
     profile: str = "default"
     seed: int = 0
+    rest: str = "random"  # objects dropped from a random orientation and settled, or "broadest" side down
 
     def __post_init__(self):
         object.__setattr__(self, "textures", tuple(self.textures))
@@ -82,6 +87,8 @@ class ScenarioConfig:
             raise FieldError("profile", f"{self.profile!r} is not one of {', '.join(PROFILES)}")
         if self.seed < 0:
             raise FieldError("seed", f"must be ≥ 0, got {self.seed}")
+        if self.rest not in RESTS:
+            raise FieldError("rest", f"{self.rest!r} is not one of {', '.join(RESTS)}")
         bad = [t for t in self.textures if t not in TEXTURES]
         if bad or not self.textures:
             raise FieldError("textures", f"{bad or 'none'} not among {', '.join(TEXTURES)}")
@@ -150,7 +157,7 @@ class Workspace:
         from mgrobot.sim.gripper import build_workspace
 
         self.texture = texture
-        self.scene, self.gripper = build_workspace(config.image_size, config.profile, texture)
+        self.scene, self.gripper = build_workspace(config.image_size, config.profile, texture, config.rest)
         self.scene.observe()  # the first render compiles shaders: keep it out of the timed attempts
 
     def in_play(self) -> list:
@@ -197,6 +204,7 @@ class ScenarioRun:
         self.attempts: list[Attempt] = []
         self.rounds: list[Round] = []
         self.replaced_lost = 0  # singular: re-placements because the object left the workspace
+        self.drops = self.rest_fallbacks = 0  # rest "random": drops, and those re-placed broadest side down
         self.setup_s = 0.0  # scene building, outside the timed attempts
         self.run_s = 0.0
         self._set_key = zlib.crc32(set_name.encode())
@@ -213,6 +221,8 @@ class ScenarioRun:
                 for r in range(self.config.rounds):
                     self._round(ws, r)
             self.run_s += time.perf_counter() - start
+            self.drops += ws.scene.stats.drops
+            self.rest_fallbacks += ws.scene.stats.rest_fallbacks
         return self
 
     def _workspace(self, texture: str) -> Workspace:

@@ -4,7 +4,7 @@ before any simulator starts, and every module that checks a setting checks it ag
 from __future__ import annotations
 
 __all__ = ["AUTO_METRES_MAX", "AUTO_MM_MIN", "COLLECTORS", "COLLISIONS", "MAX_OPENING", "PROCEDURAL",
-           "PROCEDURAL_SIZE", "PROFILES", "SET_NAMES", "TEXTURES", "UNITS", "WORKERS_PER_CPU"]
+           "PROCEDURAL_SIZE", "PROFILES", "RESTS", "SET_NAMES", "TEXTURES", "UNITS", "WORKERS_PER_CPU"]
 
 #: Collection rules: the corrective grasp strategy, and the random rule (the No-CGS ablation).
 COLLECTORS = ("cgs", "random")
@@ -14,6 +14,9 @@ COLLECTORS = ("cgs", "random")
 COLLISIONS = ("auto", "coacd", "parts", "hull")
 #: Physics and motion profiles of :func:`mgrobot.sim.gripper.build_workspace`.
 PROFILES = ("default", "fast")
+#: How objects come to lie on the table: dropped from a random 3-D orientation and settled (the paper's
+#: "placed in a random pose"), or broadest side down with a random yaw.
+RESTS = ("random", "broadest")
 #: The embedded object sets of :func:`mgrobot.sim.objects.object_set`.
 SET_NAMES = ("train", "household", "adversarial", "blocks")
 #: The generated set of :mod:`mgrobot.sim.procedural`: ``procedural``, ``procedural:N``, ``procedural:N:SEED``.

@@ -63,16 +63,17 @@ class GripperConfig:
 
 
 def build_workspace(image_size: int, profile: str = "default",
-                    texture_id: str = "grey") -> tuple[GraspScene, "Gripper"]:
+                    texture_id: str = "grey", rest: str = "broadest") -> tuple[GraspScene, "Gripper"]:
     """A scene and its gripper for a physics and motion profile: "default", or "fast" (fewer
-    solver iterations and :meth:`GripperConfig.fast` motions, docs/DESIGN.md §5)."""
+    solver iterations and :meth:`GripperConfig.fast` motions, docs/DESIGN.md §5); ``rest`` is how
+    :meth:`GraspScene.place_object` lays objects down (:data:`mgrobot.sim.constants.RESTS`)."""
     from mgrobot.sim.scene import PhysicsConfig, SceneConfig
 
     if profile == "fast":
         physics = PhysicsConfig(position_iterations=12, velocity_iterations=1)
-        scene = GraspScene(SceneConfig(image_size, texture_id=texture_id, physics=physics))
+        scene = GraspScene(SceneConfig(image_size, texture_id=texture_id, physics=physics, rest=rest))
         return scene, Gripper(scene, GripperConfig.fast())
-    scene = GraspScene(SceneConfig(image_size, texture_id=texture_id))
+    scene = GraspScene(SceneConfig(image_size, texture_id=texture_id, rest=rest))
     return scene, Gripper(scene, GripperConfig())
 
 

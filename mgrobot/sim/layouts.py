@@ -84,16 +84,29 @@ def place_apart(scene: GraspScene, models: list[ObjectModel], rng: np.random.Gen
 
     Footprints are the convex hulls of the rotated meshes, rasterised at ``res``; the gap shrinks
     towards 0 while a model does not fit, and a model that never fits is placed anyway.
+
+    With the scene's rest "random", each model is first dropped alone at a random orientation and
+    left to settle (:meth:`GraspScene.place_object`, its fallback included), and the orientation it
+    came to rest in replaces the broadest-side-down one: footprints are then those of poses already
+    at rest, which stay at rest when moved and turned about the vertical, so the objects are still
+    apart after the final settle (a footprint guessed from the drop orientation would not be).
     """
     cfg = scene.config
     half = cfg.workspace / 2 - cfg.place_margin
     cells = int(round(cfg.workspace / res))
     occupied = np.zeros((cells, cells), np.uint8)
     order = sorted(models, key=lambda m: -float(np.prod(m.extents[:2])))
+    rests = {m.id: m.rest_quat for m in order}
+    if cfg.rest == "random":
+        for model in order:
+            obj = scene.add_object(model)
+            scene.place_object(obj, rng)
+            rests[model.id] = tuple(obj.pose7[3:])
+            scene.remove_object(obj)
     tries = 200
     for model in order:
         obj = scene.add_object(model)
-        rest = Rotation.from_quat(np.roll(model.rest_quat, -1))
+        rest = Rotation.from_quat(np.roll(rests[model.id], -1))
         for k in range(tries):
             yaw = float(rng.uniform(-math.pi, math.pi))
             pts, centre = _rotated(model, Rotation.from_euler("z", yaw) * rest)
@@ -108,7 +121,7 @@ def place_apart(scene: GraspScene, models: list[ObjectModel], rng: np.random.Gen
             if not (grown & occupied).any():
                 break
         occupied |= shape
-        scene.place_object(obj, rng, xy=tuple(xy), yaw=yaw, settle=False)
+        scene.place_object(obj, rng, xy=tuple(xy), yaw=yaw, quat=rests[model.id], settle=False)
     scene.settle()
 
 

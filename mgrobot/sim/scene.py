@@ -28,7 +28,7 @@ from scipy.spatial.transform import Rotation
 from mgdata.errors import DataError
 from mgdata.records import Camera, SceneObject
 
-from mgrobot.sim.constants import TEXTURES
+from mgrobot.sim.constants import RESTS, TEXTURES
 from mgrobot.sim.objects import ObjectModel
 
 TABLE_HALF = 0.6  # the table is larger than the view so nothing is ever seen falling off an edge
@@ -64,6 +64,7 @@ class SceneConfig:
     place_margin: float = 0.02  # keep placed objects this far inside the workspace edge
     settle_max_s: float = 1.0
     settle_speed: float = 0.01  # m/s and rad/s·(0.05 m) below which an object counts as at rest
+    rest: str = "broadest"  # place_object: "broadest" side down, or "random" (dropped from any 3-D orientation)
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
 
 
@@ -75,6 +76,8 @@ class SimStats:
     renders: int = 0
     step_s: float = 0.0
     render_s: float = 0.0
+    drops: int = 0  # random-orientation drops of place_object (rest "random")
+    rest_fallbacks: int = 0  # drops that did not come to rest in the workspace and were re-placed broadest side down
 
 
 @dataclass
@@ -99,10 +102,10 @@ class PlacedObject:
     def __init__(self, model: ObjectModel, entity: sapien.Entity, body: physx.PhysxRigidDynamicComponent):
         self.model, self.entity, self.body = model, entity, body
         self.seg_id = -1  # the entity's per_scene_id, which SAPIEN reassigns on every add
+        self.material: render.RenderMaterial | None = None  # its render material, recoloured by randomization
 
     @property
     def pose7(self) -> np.ndarray:
-        self.material: render.RenderMaterial | None = None  # its render material, recoloured by randomization
         p = self.entity.pose
         return np.concatenate([p.p, p.q]).astype(np.float64)
 
@@ -177,12 +180,12 @@ class GraspScene:
         self._build_table(tex)
         self._build_light()
         self._build_camera()
-        self.objects: list[PlacedObject] = []
-        self._cache: OrderedDict[str, PlacedObject] = OrderedDict()  # least recently added first
-        self._version = 0
         self.randomization: dict = {"profile": "none"}  # what mgrobot.sim.randomize last applied
         self._randomized = False
         self._noise: tuple[float, np.random.Generator] | None = None
+        self.objects: list[PlacedObject] = []
+        self._cache: OrderedDict[str, PlacedObject] = OrderedDict()  # least recently added first
+        self._version = 0
         self._observed: tuple[int, Observation] | None = None
         self.stats = SimStats()
 
@@ -198,12 +201,12 @@ class GraspScene:
         self.table = b.build_static("table")
         colour = [0.5, 0.5, 0.5, 1.0] if tex is None else [1.0, 1.0, 1.0, 1.0]
         material = render.RenderMaterial(base_color=colour, roughness=0.9)
+        base_texture = None
         if tex is not None:
             base_texture = render.RenderTexture2D(tex, "R8G8B8A8Unorm")
             material.set_base_color_texture(base_texture)
         self._table_material, self._table_base = material, (base_texture, colour)
         h = c.workspace / 2
-        base_texture = None
         quad = render.RenderShapeTriangleMesh(
             np.array([[-h, -h, 0], [h, -h, 0], [h, h, 0], [-h, h, 0]], np.float32),
             np.array([[0, 1, 2], [0, 2, 3]], np.uint32), np.tile(np.float32([0, 0, 1]), (4, 1)),
@@ -228,13 +231,13 @@ class GraspScene:
         K[0, 2] -= 0.5  # SAPIEN counts pixel corners; integer pixel indices should be pixel centres
         K[1, 2] -= 0.5
         self.K = K
-        extr = np.eye(4)
-        extr[:3] = self.camera.get_extrinsic_matrix()
-        self.world_T_camera = np.linalg.inv(extr)
         self._K_inv = np.linalg.inv(K)
         self._read_extrinsics(c.camera_height)
 
     def _read_extrinsics(self, height: float):
+        extr = np.eye(4)
+        extr[:3] = self.camera.get_extrinsic_matrix()
+        self.world_T_camera = np.linalg.inv(extr)
         self._camera_height = height
         self._ray_z = None  # per-pixel world-z of the unit-depth ray; None: exactly top-down
 
@@ -383,38 +386,81 @@ class GraspScene:
         self.touch()
 
     def place_object(self, obj: PlacedObject, rng: np.random.Generator, xy: tuple[float, float] | None = None,
-                     yaw: float | None = None, settle: bool = True) -> PlacedObject:
-        """Drop ``obj`` in its rest orientation at a random (or given) xy and yaw inside the workspace."""
+                     yaw: float | None = None, settle: bool = True, quat=None, drop_s: float = 0.75,
+                     drop_damping: tuple[float, float] = (2.0, 20.0)) -> PlacedObject:
+        """Put ``obj`` on the table at a random (or given) xy inside the workspace.
+
+        Rest "broadest", or a given ``yaw`` or ``quat`` (w, x, y, z): broadest side down (``quat``,
+        default the model's ``rest_quat``) turned by a random (or given) yaw, 1 mm above the table.
+        Rest "random" (the paper's "placed in a random pose"): dropped from a uniformly random 3-D
+        orientation, lowest point 5 mm up, and left to settle for at most ``drop_s`` under extra
+        ``drop_damping`` (linear, angular, 1/s: PhysX has no rolling resistance, and without it a ball
+        or a cylinder on its side rocks or rolls for seconds); an object still moving then, or not
+        wholly inside the workspace, is re-placed broadest side down and counted in
+        ``stats.rest_fallbacks``. Without ``settle`` the caller settles, undamped and unchecked.
+        """
+        if self.config.rest not in RESTS:
+            raise DataError(f"rest {self.config.rest!r}: choose one of {', '.join(RESTS)}")
         model = obj.model
-        if yaw is None:
-            yaw = float(rng.uniform(-math.pi, math.pi))
-        rot = Rotation.from_euler("z", yaw) * Rotation.from_quat(np.roll(model.rest_quat, -1))
+        drop = self.config.rest == "random" and yaw is None and quat is None
+        if drop:
+            q = rng.normal(size=4)  # normalised: uniform on SO(3)
+            rot = Rotation.from_quat(np.roll(q / np.linalg.norm(q), -1))
+            lift = 0.005
+        else:
+            if yaw is None:
+                yaw = float(rng.uniform(-math.pi, math.pi))
+            rest = model.rest_quat if quat is None else quat
+            rot = Rotation.from_euler("z", yaw) * Rotation.from_quat(np.roll(rest, -1))
+            lift = 0.001
         pts = rot.apply(model.vertices)
         lo, hi = pts.min(0), pts.max(0)
         centre = (lo + hi) / 2
+        given_xy = xy
         if xy is None:
             room = self.config.workspace / 2 - self.config.place_margin - (hi - lo)[:2] / 2
             room = np.maximum(room, 0.0)
             xy = rng.uniform(-room, room)
-        pos = np.array([xy[0] - centre[0], xy[1] - centre[1], 0.001 - lo[2]])
+        pos = np.array([xy[0] - centre[0], xy[1] - centre[1], lift - lo[2]])
         obj.body.kinematic = False
         obj.entity.set_pose(sapien.Pose(pos, np.roll(rot.as_quat(), 1)))
         obj.body.set_linear_velocity([0, 0, 0])
         obj.body.set_angular_velocity([0, 0, 0])
         self.touch()
-        if settle:
+        if not settle:
+            return obj
+        if not drop:
             self.settle()
-        return obj
+            return obj
+        self.stats.drops += 1
+        damping = obj.body.linear_damping, obj.body.angular_damping
+        obj.body.set_linear_damping(drop_damping[0])
+        obj.body.set_angular_damping(drop_damping[1])
+        # 8 still steps in a row: a body tipping over an edge passes the speed test for a step or two
+        rested = self.settle(drop_s, hold=8) < int(drop_s / self.config.physics.timestep)
+        obj.body.set_linear_damping(damping[0])
+        obj.body.set_angular_damping(damping[1])
+        if rested:
+            p = obj.entity.pose
+            world = Rotation.from_quat(np.roll(p.q, -1)).apply(model.vertices) + p.p
+            if np.abs(world[:, :2]).max() <= self.config.workspace / 2 and world[:, 2].min() > -0.01:
+                return obj
+        self.stats.rest_fallbacks += 1
+        return self.place_object(obj, rng, xy=given_xy, quat=model.rest_quat)
 
-    def settle(self, max_s: float | None = None) -> int:
-        """Step until every placed object is at rest (or ``max_s`` passes); returns the steps taken."""
+    def settle(self, max_s: float | None = None, hold: int = 1) -> int:
+        """Step until every placed object has been at rest for ``hold`` steps in a row (or ``max_s``
+        passes); returns the steps taken, all of ``max_s`` when something may still move."""
         max_steps = int((self.config.settle_max_s if max_s is None else max_s) / self.config.physics.timestep)
         v = self.config.settle_speed
+        still = 0
         for k in range(1, max_steps + 1):
             self.step()
-            if k >= 4 and all(o.body.kinematic or (np.linalg.norm(o.body.linear_velocity) < v
-                                                   and np.linalg.norm(o.body.angular_velocity) * 0.05 < v)
-                              for o in self.objects):
+            at_rest = k >= 4 and all(o.body.kinematic or (np.linalg.norm(o.body.linear_velocity) < v
+                                                          and np.linalg.norm(o.body.angular_velocity) * 0.05 < v)
+                                     for o in self.objects)
+            still = still + 1 if at_rest else 0
+            if still >= hold:
                 return k
         return max_steps
 
@@ -446,6 +492,10 @@ class GraspScene:
         self.sim.update_render()
         self.camera.take_picture()
         rgb = (np.clip(self.camera.get_picture("Color")[..., :3], 0, 1) * 255 + 0.5).astype(np.uint8)
+        if self._noise is not None:
+            sigma, noise_rng = self._noise
+            noisy = rgb + sigma * noise_rng.standard_normal(rgb.shape, dtype=np.float32)
+            rgb = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
         if self.config.shader == "minimal":
             ps = self.camera.get_picture("PositionSegmentation")
             depth = (-ps[..., 2]).astype(np.float32) / 1000.0
@@ -494,10 +544,6 @@ class GraspScene:
             return (self._camera_height - depth).astype(np.float32)
         return (self.world_T_camera[2, 3] + depth * self._ray_z).astype(np.float32)
 
-        if self._noise is not None:
-            sigma, noise_rng = self._noise
-            noisy = rgb + sigma * noise_rng.standard_normal(rgb.shape, dtype=np.float32)
-            rgb = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
 
 def _hull_volume(points: np.ndarray) -> float:
     return float(ConvexHull(points).volume)
