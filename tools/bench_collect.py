@@ -9,6 +9,13 @@ across rounds as in a real session. Worker processes that a worker count leaves 
 
     .venv/bin/python tools/bench_collect.py                 # 1 and 2 workers, 224 px
     .venv/bin/python tools/bench_collect.py --workers 2 --trials 96 --rounds 4
+    .venv/bin/python tools/bench_collect.py --engine ray   # whole collections: Ray tasks against the local pool
+
+``--engine ray`` compares engines instead: whole collections (``collect`` and ``collect_ray`` on
+one local Ray runtime started once, as a cluster would be), alternated round by round on the same
+seed, so both run the very same trials. "steady" is trials over the slowest worker's collecting
+time (after its scene is built and its first frame rendered), the throughput a long run sees;
+"end to end" adds process start, scene build and shader compile.
 """
 
 from __future__ import annotations
@@ -88,8 +95,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--objects", default="train")
     ap.add_argument("--collector", choices=("cgs", "random"), default="cgs")
     ap.add_argument("--block", type=int, default=CollectConfig.block)
+    ap.add_argument("--engine", choices=("pool", "ray"), default="pool",
+                    help="pool: bare loop against full collector (default); ray: Ray tasks against the local pool")
     args = ap.parse_args(argv)
     counts = sorted({int(x) for x in args.workers.split(",")})
+    if args.engine == "ray":
+        return _engines(args, counts)
     config = CollectConfig(objects=args.objects, samples=10**9, workers=max(counts), collector=args.collector,
                            image_size=args.image_size, profile=args.profile, block=args.block).to_dict()
 
@@ -147,6 +158,64 @@ def main(argv: list[str] | None = None) -> int:
           "MCAP + Zarr writes in the loop. wall + / cpu +: what recording adds to the bare loop's wall time / "
           "CPU time over the same trials, median over the rounds (CPU time is the steadier figure on a shared "
           "machine)")
+    print(f"load average {load1[0]:.2f} at the end (1 min), {load1[1]:.2f} (5 min)")
+    return 0
+
+
+def _engines(args, counts: list[int]) -> int:
+    """Whole collections with the local pool and as Ray tasks, alternated, per worker count; ratios and scaling."""
+    import logging
+
+    from mgrobot.collect import collect, collect_ray
+    from mgrobot.collect.engine_ray import import_ray
+
+    ray = import_ray()
+    t = time.perf_counter()
+    ray.init(address="local", _node_ip_address="127.0.0.1", num_cpus=max(counts), include_dashboard=False,
+             logging_level=logging.WARNING, log_to_driver=False)
+    ray_start_s = time.perf_counter() - t
+    load0 = os.getloadavg()
+    print(f"{os.cpu_count()} cores, load average {load0[0]:.2f} at start; image {args.image_size} px, profile "
+          f"{args.profile}, {args.trials} episodes per worker per collection; local Ray runtime started in "
+          f"{ray_start_s:.1f} s (once, not counted)")
+    root = Path(tempfile.mkdtemp(prefix="bench-engines-"))
+    rows = {}
+    try:
+        for n in counts:
+            for r in range(args.rounds):
+                for engine in (("local", "ray") if r % 2 == 0 else ("ray", "local")):
+                    cfg = CollectConfig(objects=args.objects, samples=args.trials * n, workers=n,
+                                        collector=args.collector, image_size=args.image_size, profile=args.profile,
+                                        block=args.block, seed=r, out=str(root / f"{engine}-{n}-{r}"))
+                    run = collect_ray if engine == "ray" else collect
+                    s = run(cfg, show_progress=False, warn=lambda text: None)
+                    steady = max(w["collect_s"] for w in s.workers)
+                    rows.setdefault((n, engine), []).append((s.total("trials"), steady, s.wall_s))
+                    shutil.rmtree(cfg.out, ignore_errors=True)
+    finally:
+        ray.shutdown()
+        shutil.rmtree(root, ignore_errors=True)
+
+    def rate(n: int, engine: str, k: int) -> float:
+        runs = rows[(n, engine)]
+        return sum(x[0] for x in runs) / sum(x[k] for x in runs)
+
+    head = f"{'workers':>7} {'engine':>6} {'trials':>6} {'steady/s':>8} {'end-to-end/s':>12} {'ray/local steady':>16}"
+    print(head)
+    print("-" * len(head))
+    for n in counts:
+        for engine in ("local", "ray"):
+            ratio = ""
+            if engine == "ray":
+                per_round = [a[0] / a[1] / (b[0] / b[1]) for a, b in zip(rows[(n, "ray")], rows[(n, "local")])]
+                ratio = f"{rate(n, 'ray', 1) / rate(n, 'local', 1):.2f}x (median {statistics.median(per_round):.2f})"
+            print(f"{n:>7} {engine:>6} {sum(x[0] for x in rows[(n, engine)]):>6} {rate(n, engine, 1):>8.1f} "
+                  f"{rate(n, engine, 2):>12.1f} {ratio:>16}")
+    if len(counts) > 1:
+        lo, hi = counts[0], counts[-1]
+        print("scaling " + ", ".join(f"{engine} {lo} -> {hi} workers: {rate(hi, engine, 1) / rate(lo, engine, 1):.2f}x"
+                                     for engine in ("local", "ray")) + " (steady)")
+    load1 = os.getloadavg()
     print(f"load average {load1[0]:.2f} at the end (1 min), {load1[1]:.2f} (5 min)")
     return 0
 

@@ -31,7 +31,7 @@ from mgrobot.collect.repair import repair_cut_logs
 from mgrobot.collect.resources import check_resources
 from mgrobot.collect.worker import collect_worker
 
-__all__ = ["CollectSummary", "collect"]
+__all__ = ["CollectSummary", "ProgressBar", "collect", "now", "run_collection"]
 
 
 def _die_with_parent(parent_pid: int) -> None:
@@ -89,6 +89,7 @@ class CollectSummary:
     wall_s: float
     repaired: list[dict] = field(default_factory=list)  # the cut logs this session closed before it started
     started: str = ""  # UTC time the workers were started (ISO 8601)
+    engine: dict = field(default_factory=dict)  # what another engine than the local pool adds to the session line
 
     def total(self, key: str) -> int:
         return sum(w[key] for w in self.workers)
@@ -101,7 +102,7 @@ class CollectSummary:
         """This session's line in collect.json."""
         t = self.total
         line = {"started": started, "wall_s": round(self.wall_s, 2), "trials": t("trials"),
-                "collected": t("collected"), "recovered": t("recovered"), "episodes": t("episodes")}
+                "collected": t("collected"), "recovered": t("recovered"), "episodes": t("episodes"), **self.engine}
         return {**line, "repaired_logs": self.repaired} if self.repaired else line
 
     def report(self) -> str:
@@ -127,7 +128,8 @@ class CollectSummary:
         return "\n".join(lines)
 
 
-def _now() -> str:
+def now() -> str:
+    """UTC now, ISO 8601 to the second: a session's ``started``."""
     return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
 
@@ -141,29 +143,83 @@ def collect(config: CollectConfig, resume: bool = False, show_progress: bool = T
     (:func:`~mgrobot.collect.resources.check_resources`); its warnings go to ``warn`` (default
     :func:`warnings.warn`).
     """
+    return run_collection(config, resume, lambda lock: _run_workers(config, _HeldLock(lock.fileno()), show_progress),
+                          warn=warn)
+
+
+def run_collection(config: CollectConfig, resume: bool, run: Callable[[FolderLock], CollectSummary],
+                   warn: Callable[[str], None] | None = None, local: bool = True) -> CollectSummary:
+    """What every engine does around its workers: check, lock, record, repair; ``run(lock)`` runs them.
+
+    ``local``: the workers run on this machine, so its CPUs and memory are checked too (a cluster's
+    are its scheduler's to place). The record naming the session is written last, after ``run``.
+    """
     from mgrobot.sim.objects import resolve_objects
 
     check_run(config, resume)  # refusals that need no lock touch nothing, not even the lock file
-    for note in check_resources(config, resume):
-        (warn or (lambda text: warnings.warn(text, stacklevel=3)))(note)
+    if local:
+        for note in check_resources(config, resume):
+            (warn or (lambda text: warnings.warn(text, stacklevel=4)))(note)
     # a bad set or mesh fails here, once, not in every worker; CoACD's cache misses are decomposed here, in parallel
     resolve_objects(config.objects, units=config.units, collision=config.collision)
     with FolderLock(config.out) as lock:
         sessions = prepare_run(config, resume)
         repaired = repair_cut_logs(config.out) if resume else []
         if repaired:  # on record at once: this session may be killed too
-            write_record(config, sessions + [{"started": _now(), "repaired_logs": repaired, "finished": False}])
-        summary = _run_workers(config, _HeldLock(lock.fileno()), show_progress)
-        summary.repaired = repaired
+            write_record(config, sessions + [{"started": now(), "repaired_logs": repaired, "finished": False}])
+        summary = run(lock)
+        summary.repaired = repaired + summary.repaired
         write_record(config, sessions + [summary.session(summary.started)])
     return summary
 
 
+class ProgressBar:
+    """The one bar of a run, fed the workers' events: episodes done, trials/s, positives, negatives, dropped.
+
+    A worker's ``start`` event sets its share afresh, so a retried worker (Ray) is not counted twice.
+    """
+
+    def __init__(self, config: CollectConfig, show: bool, t0: float | None = None):
+        from tqdm import tqdm
+
+        self.t0 = time.perf_counter() if t0 is None else t0
+        self.bar = tqdm(total=config.samples, desc="collecting", unit="ep", disable=None if show else True,
+                        smoothing=0.05)
+        self.share: dict[int, Counter] = {}
+        self.counts = Counter()
+
+    def event(self, event: dict) -> None:
+        """Take one ``start`` or ``trial`` event of worker ``event['worker']``; others are ignored."""
+        kind, share = event["event"], self.share.setdefault(event["worker"], Counter())
+        if kind == "start":
+            new = Counter(done=event["done"], positives=event["positives"], negatives=event["negatives"])
+            self.counts.update(new)
+            self.counts.subtract(share)
+            self.bar.update(new["done"] - share["done"])
+            self.share[event["worker"]] = new
+        elif kind == "trial":
+            self.counts["trials"] += 1
+            if event["label"] is None:
+                self.counts["dropped"] += 1
+            else:
+                key = "positives" if event["label"] else "negatives"
+                share.update({key: 1, "done": 1})
+                self.counts[key] += 1
+                self.bar.update(1)
+        else:
+            return
+        c = self.counts
+        rate = c["trials"] / max(time.perf_counter() - self.t0, 1e-9)
+        self.bar.set_postfix_str(f"{rate:.1f} trials/s, +{c['positives']} -{c['negatives']}, "
+                                 f"{c['dropped']} dropped", refresh=False)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
 def _run_workers(config: CollectConfig, lock: _HeldLock, show_progress: bool) -> CollectSummary:
     """Start the workers, follow their events on one bar, wait for all; stop them all on any failure."""
-    from tqdm import tqdm
-
-    started_at = _now()
+    started_at = now()
     ctx = mp.get_context("spawn")  # SAPIEN's Vulkan and PhysX state does not survive a fork
     events = ctx.Queue()
     procs = {w: ctx.Process(target=_process_main, name=f"metagrasp-collect-{w}", daemon=True,
@@ -176,10 +232,8 @@ def _run_workers(config: CollectConfig, lock: _HeldLock, show_progress: bool) ->
     except BaseException:
         _stop(procs, graceful=False)
         raise
-    bar = tqdm(total=config.samples, desc="collecting", unit="ep", disable=None if show_progress else True,
-               smoothing=0.05)
+    bar = ProgressBar(config, show_progress, t0)
     results: dict[int, dict] = {}
-    counts = Counter()
     try:
         while len(results) < len(procs):
             event = _next_event(events, procs, results)
@@ -189,19 +243,7 @@ def _run_workers(config: CollectConfig, lock: _HeldLock, show_progress: bool) ->
             if kind == "done":
                 results[w] = event["result"]
                 continue
-            if kind == "start":
-                bar.update(event["done"])
-                counts.update(positives=event["positives"], negatives=event["negatives"])
-            elif kind == "trial":
-                counts["trials"] += 1
-                if event["label"] is None:
-                    counts["dropped"] += 1
-                else:
-                    counts["positives" if event["label"] else "negatives"] += 1
-                    bar.update(1)
-            rate = counts["trials"] / max(time.perf_counter() - t0, 1e-9)
-            bar.set_postfix_str(f"{rate:.1f} trials/s, +{counts['positives']} -{counts['negatives']}, "
-                                f"{counts['dropped']} dropped", refresh=False)
+            bar.event(event)
     except KeyboardInterrupt:
         _stop(procs, graceful=True)
         raise

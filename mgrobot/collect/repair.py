@@ -24,10 +24,12 @@ __all__ = ["PART_GLOB", "repair_cut_logs"]
 PART_GLOB = "shard-[0-9][0-9][0-9].part-[0-9][0-9][0-9].mcap"
 
 
-def repair_cut_logs(out: str | os.PathLike) -> list[dict]:
-    """Close every cut MCAP part in ``out``; returns one record per part repaired or removed."""
+def repair_cut_logs(out: str | os.PathLike, worker: int | None = None) -> list[dict]:
+    """Close every cut MCAP part in ``out`` (only worker ``worker``'s where given: a retried Ray task
+    repairs its own while the other workers write theirs); returns one record per part repaired or removed."""
     done = []
-    for part in sorted(Path(out).glob(PART_GLOB)):
+    pattern = PART_GLOB if worker is None else f"shard-{worker:03d}.part-[0-9][0-9][0-9].mcap"
+    for part in sorted(Path(out).glob(pattern)):
         summary = mcap_summary(part)
         if not summary["truncated"]:
             continue

@@ -1,0 +1,200 @@
+"""The Ray engine: each worker's id range as one Ray task, on any node of a cluster.
+
+The same workers as the local pool (:func:`~mgrobot.collect.worker.collect_worker`, one shard and
+its MCAP parts per worker, so never two writers in one Zarr shard), the same checks, lock,
+progress bar and record (:func:`~mgrobot.collect.pool.run_collection`): only where the workers run
+differs. A task whose process or node dies is retried by Ray (``max_retries``); the new attempt
+first closes the MCAP part the dead one left cut (its own worker's parts only: the others are being
+written), then resumes from what the shard committed and the logs hold. Every episode's randomness
+comes from (seed, id), so the retry rewrites the same episodes: no duplicates, no gaps. The
+manifest is written last, when every task has returned.
+
+One task per range, not an actor: either builds one SAPIEN scene per range, and a task is what
+Ray retries on its own. A task asks for one CPU and the memory a worker takes
+(:func:`~mgrobot.collect.resources.worker_bytes`), so Ray's scheduler never packs a node with
+more workers than it holds. Every node must see ``--out`` at the same path (one machine, or a
+shared file system) and have this package installed. The driver holds the folder's lock; when
+the driver dies, Ray ends the job's tasks.
+
+Without an address a Ray runtime is started for the run, bound to 127.0.0.1, with as many CPUs as
+workers; Ray's token authentication stays as Ray sets it (on by default since Ray 2.61).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from collections import Counter
+from typing import Callable
+
+from mgdata.errors import DataError
+
+from mgrobot.collect.config import CollectConfig
+from mgrobot.collect.pool import CollectSummary, ProgressBar, now, run_collection
+from mgrobot.collect.repair import repair_cut_logs
+from mgrobot.collect.resources import worker_bytes
+from mgrobot.collect.worker import collect_worker
+
+__all__ = ["INSTALL_HINT", "MAX_RETRIES", "TASK_NAME", "collect_ray", "import_ray", "parse_address"]
+
+INSTALL_HINT = "pip install 'metagrasp[ray]'"
+MAX_RETRIES = 3  # per worker task: a process or node lost this many times more ends the run (--resume continues)
+TASK_NAME = "metagrasp-collect"  # a running task's process title is "ray::metagrasp-collect-WWW"
+_FLUSH_S = 0.25  # a task sends its progress events in batches at most this often
+
+
+def import_ray():
+    """The ``ray`` module, or a one-line :class:`DataError` that says how to install it."""
+    try:
+        import ray
+    except ImportError:
+        raise DataError(f"--engine ray needs the ray package, which is not installed: {INSTALL_HINT}") from None
+    return ray
+
+
+def parse_address(address: str | None) -> str | None:
+    """``--address``: None (start a local runtime), ``auto`` (the cluster this machine is in) or ``HOST:PORT``."""
+    if address is None or address == "auto":
+        return address
+    host, sep, port = address.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise DataError(f"--address {address}: give auto or HOST:PORT (the head node's GCS port, e.g. 127.0.0.1:6379)")
+    return address
+
+
+class _Events:
+    """The tasks' progress events, held until the driver takes them (a Ray actor)."""
+
+    def __init__(self):
+        self.items: list[dict] = []
+
+    def put(self, batch: list[dict]) -> None:
+        self.items.extend(batch)
+
+    def take(self) -> list[dict]:
+        items, self.items = self.items, []
+        return items
+
+
+def _collect_range(config: dict, worker: int, ids: range, out_dir: str, events) -> dict:
+    """One Ray task: close what an earlier attempt of this worker left cut, then :func:`collect_worker`."""
+    repaired = repair_cut_logs(out_dir, worker=worker)
+    batch: list[dict] = []
+    last = [time.monotonic()]
+
+    def flush() -> None:
+        if batch:
+            events.put.remote(list(batch))
+            batch.clear()
+        last[0] = time.monotonic()
+
+    def progress(event: dict) -> None:
+        batch.append({**event, "worker": worker})
+        if event["event"] == "start" or time.monotonic() - last[0] > _FLUSH_S:
+            flush()
+
+    result = collect_worker(config, worker, ids, out_dir, progress)
+    flush()
+    import ray
+
+    return {**result, "repaired": repaired, "node": ray.get_runtime_context().get_node_id(), "pid": os.getpid()}
+
+
+def _init(ray, address: str | None, workers: int) -> bool:
+    """Connect to ``address`` or start a local runtime; True when this call started Ray (and must stop it)."""
+    if ray.is_initialized():  # a caller that runs several collections on one runtime (tools/bench_collect.py)
+        return False
+    quiet = {"logging_level": logging.WARNING, "log_to_driver": False}
+    try:
+        if address is None:
+            ray.init(address="local", _node_ip_address="127.0.0.1", num_cpus=workers, include_dashboard=False,
+                     **quiet)
+        else:
+            ray.init(address=address, **quiet)
+    except Exception as e:  # ConnectionError, an authentication failure, a bad address: one line
+        first = (str(e).strip().splitlines() or [""])[0]
+        where = f"--address {address}" if address else "a local Ray runtime"
+        raise DataError(f"{where}: Ray did not start ({type(e).__name__}: {first})") from None
+    return True
+
+
+def collect_ray(config: CollectConfig, resume: bool = False, address: str | None = None, show_progress: bool = True,
+                warn: Callable[[str], None] | None = None, max_retries: int = MAX_RETRIES) -> CollectSummary:
+    """:func:`mgrobot.collect.collect` with every worker a Ray task, on a local runtime or the cluster at ``address``.
+
+    A local runtime checks this machine's CPUs and memory as the local pool does; a cluster's are
+    its scheduler's to place.
+    """
+    ray = import_ray()
+    address = parse_address(address)
+    return run_collection(config, resume, lambda lock: _run_tasks(ray, config, address, show_progress, max_retries),
+                          warn=warn, local=address is None)
+
+
+def _run_tasks(ray, config: CollectConfig, address: str | None, show_progress: bool,
+               max_retries: int) -> CollectSummary:
+    started_at, t0 = now(), time.perf_counter()
+    owned = _init(ray, address, config.workers)
+    try:
+        events = ray.remote(num_cpus=0)(_Events).remote()
+        task = ray.remote(_collect_range)
+        pending = {}
+        for w in range(config.workers):
+            ref = task.options(name=f"{TASK_NAME}-{w:03d}", num_cpus=1, memory=worker_bytes(config.image_size),
+                               max_retries=max_retries, retry_exceptions=False).remote(
+                config.to_dict(), w, config.worker_ids(w), config.out, events)
+            pending[ref] = w
+        results, starts = _follow(ray, config, pending, events, show_progress, t0)
+    finally:
+        if owned:
+            ray.shutdown()
+    workers = [results[w] for w in sorted(results)]
+    summary = CollectSummary(config, workers, time.perf_counter() - t0, started=started_at)
+    summary.repaired = [r for w in workers for r in w["repaired"]]
+    retried = {str(w): n - 1 for w, n in sorted(starts.items()) if n > 1}
+    summary.engine = {"engine": "ray", "nodes": len({w["node"] for w in workers}), "retried": retried}
+    return summary
+
+
+def _follow(ray, config: CollectConfig, pending: dict, events, show_progress: bool,
+            t0: float) -> tuple[dict, Counter]:
+    """Show the tasks' events on one bar until every task returned; stop them all on the first failure.
+
+    Returns each worker's totals and how many attempts of it started."""
+    bar = ProgressBar(config, show_progress, t0)
+    results: dict[int, dict] = {}
+    starts = Counter()
+
+    def take() -> None:
+        for event in ray.get(events.take.remote()):
+            starts[event["worker"]] += event["event"] == "start"
+            bar.event(event)
+
+    try:
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.2)
+            take()
+            for ref in ready:
+                w = pending.pop(ref)
+                try:
+                    results[w] = ray.get(ref)
+                except ray.exceptions.RayTaskError as e:  # the worker's own error: not retried, the run stops
+                    cause = getattr(e, "cause", None) or e
+                    first = (str(cause).splitlines() or [""])[0]
+                    text = first if isinstance(cause, DataError) else f"{type(cause).__name__}: {first}"
+                    raise DataError(f"worker {w}: {text}; fix that, then run again with --resume") from None
+                except ray.exceptions.RayError as e:  # its process or node lost once more than retried
+                    raise DataError(f"worker {w}: its Ray task was lost ({type(e).__name__}) and its retries are "
+                                    "spent; run again with --resume") from None
+        take()
+    except BaseException as e:
+        graceful = isinstance(e, KeyboardInterrupt)
+        for ref in pending:  # Ctrl-C: the tasks close their writers; otherwise they are killed (--resume recovers)
+            ray.cancel(ref, force=not graceful)
+        if graceful and pending:
+            ray.wait(list(pending), num_returns=len(pending), timeout=10.0)
+        raise
+    finally:
+        bar.close()
+    return results, starts
