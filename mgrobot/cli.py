@@ -94,6 +94,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true",
                    help="continue the collection in DIR (recovering episodes a killed run logged, and "
                         "rewriting its cut MCAP parts closed), with the settings it was started with")
+    p.add_argument("--engine", choices=("local", "ray"), default="local",
+                   help="local: worker processes on this machine (default); ray: each worker a Ray task on any "
+                        "node, retried where a node or process dies (needs pip install 'metagrasp[ray]')")
+    p.add_argument("--address", metavar="auto|HOST:PORT",
+                   help="--engine ray: the Ray cluster to run on (auto: the one this machine belongs to); "
+                        "default: start a Ray runtime on this machine, bound to 127.0.0.1, for the run")
     p.set_defaults(func=_collect)
     one_line_errors(p)
 
@@ -185,14 +191,21 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
 
 
 def _collect(args) -> int:
-    from mgrobot.collect import CollectConfig, collect, stored_config
+    from mgrobot.collect import CollectConfig, collect, collect_ray, stored_config
+
+    def warn(text: str) -> None:
+        print(f"metagrasp collect: warning: {text}", file=sys.stderr)
 
     given = {name: getattr(args, name) for name in _CONFIG_FLAGS if getattr(args, name) is not None}
     base = stored_config(args.out) if args.resume else None
     try:
         config = CollectConfig(**{**(base.to_dict() if base else {}), **given, "out": args.out})
-        summary = collect(config, resume=args.resume,
-                          warn=lambda text: print(f"metagrasp collect: warning: {text}", file=sys.stderr))
+        if args.address and args.engine != "ray":
+            raise DataError("--address: only with --engine ray")
+        if args.engine == "ray":
+            summary = collect_ray(config, resume=args.resume, address=args.address, warn=warn)
+        else:
+            summary = collect(config, resume=args.resume, warn=warn)
     except FieldError as e:
         raise _as_flag(e, _CONFIG_FLAGS) from None
     except KeyboardInterrupt:
