@@ -14,7 +14,7 @@ import os
 import sys
 import warnings
 
-PACKAGES = ("mgdata.cli", "mgrobot.cli", "mgmodel.cli", "metagrasp.demo")
+PACKAGES = ("mgdata.cli", "mgdata.export.cli", "mgrobot.cli", "mgmodel.cli", "metagrasp.demo")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -9,6 +9,8 @@ VENV="${METAGRASP_VENV:-$ROOT/.venv}"
 PY="${PYTHON:-python3}"
 TORCH_PIN="${METAGRASP_TORCH:-torch==2.13.0}"
 LOCK="${METAGRASP_CONSTRAINTS:-$ROOT/tools/constraints.txt}"  # the versions the tests ran with
+LEROBOT_VENV="${METAGRASP_LEROBOT_VENV:-$ROOT/.venv-lerobot}"  # LeRobot's own reader, for the export test
+LEROBOT_LOCK="$ROOT/tools/constraints-lerobot.txt"
 MIN_MESA="24.3"
 
 say() { printf '[setup] %s\n' "$*" >&2; }
@@ -120,9 +122,35 @@ ensure_venv() {
     echo "$want" > "$stamp"
 }
 
+# LeRobot's own dataset reader (lerobot-dataset 0.4.4) in an environment of its own, whose pins clash
+# with ours; tests/mgdata_tests/test_export_lerobot.py loads `metagrasp export lerobot` output with
+# it, offline. Its LeRobotDataset imports torch and torchvision: CPU torch first, as for .venv.
+ensure_lerobot_venv() {
+    if [ "${METAGRASP_SKIP_LEROBOT:-0}" = "1" ]; then say "skipping LeRobot's reader (METAGRASP_SKIP_LEROBOT=1)"; return; fi
+    local stamp="$LEROBOT_VENV/.metagrasp-installed" want
+    want="$(sha256sum < "$LEROBOT_LOCK" | cut -c1-16)-$TORCH_PIN"
+    if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
+        return
+    fi
+    if [ ! -x "$LEROBOT_VENV/bin/python" ]; then
+        say "creating LeRobot's reader environment in $LEROBOT_VENV"
+        "$PY" -m venv "$LEROBOT_VENV" || die "'$PY -m venv' failed: install python3-venv"
+    fi
+    say "installing lerobot-dataset 0.4.4 (CPU torch: $TORCH_PIN) into $LEROBOT_VENV"
+    local log="$LEROBOT_VENV/pip-install.log"
+    if ! { "$LEROBOT_VENV/bin/python" -m pip install --upgrade pip &&
+           "$LEROBOT_VENV/bin/python" -m pip install "$TORCH_PIN" -c "$LEROBOT_LOCK" &&
+           "$LEROBOT_VENV/bin/python" -m pip install torchvision lerobot-dataset==0.4.4 -c "$LEROBOT_LOCK"; } > "$log" 2>&1; then
+        tail -n 20 "$log" >&2
+        die "pip install of LeRobot's reader failed (full log: $log)"
+    fi
+    echo "$want" > "$stamp"
+}
+
 if [ "${1:-}" = "--archive" ]; then  # for the tests: print what would serve ${2}-backports
     debian_archive "$2"
     exit
 fi
 ensure_vulkan
 ensure_venv
+ensure_lerobot_venv

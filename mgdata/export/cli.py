@@ -1,0 +1,73 @@
+"""``metagrasp export FORMAT SRC... DST``: grasp datasets in other ecosystems' formats (LeRobot v3.0).
+
+The output policy is the other verbs' (:func:`mgdata.outputs.claim_output`), checked before any
+work: an output that is an input or lies inside one is always refused, an existing non-empty
+folder only replaced with ``--force``; the folder is written under a temporary name and renamed
+when complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from mgdata.cliargs import one_line_errors
+
+__all__ = ["register"]
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("export", help="write a dataset in another ecosystem's format (LeRobot v3.0)",
+                       description="Write every episode of the inputs in another ecosystem's dataset format.")
+    formats = p.add_subparsers(dest="format", metavar="FORMAT")
+    formats.required = True
+    one_line_errors(p)
+    q = formats.add_parser(
+        "lerobot", help="a LeRobot v3.0 dataset folder (needs the lerobot extra: pyarrow)",
+        description="One LeRobot episode of one frame per grasp episode: pre/post images and masks as PNG image "
+                    "features, the grasp (u, v, angle_index, angle, width, world x y z, approach_height) as the "
+                    "action, the label as next.reward/next.success, the task text, and the whole episode record "
+                    "as the string feature metagrasp.episode; meta/info.json, tasks, episodes and stats as "
+                    "LeRobot 0.4.4 writes them. Readable offline by LeRobot's LeRobotDataset(repo_id, root=DST).")
+    q.add_argument("paths", nargs="+", metavar="SRC... DST",
+                   help="collection folders, Zarr shards or MCAP files, then the new dataset folder")
+    q.add_argument("--renumber", action="store_true",
+                   help="inputs whose episode ids repeat an earlier input's get their ids shifted past them; "
+                        "without it such inputs are refused")
+    q.add_argument("--png-level", type=int, choices=range(10), default=1, metavar="0..9",
+                   help="PNG compression level (lossless at every level; default 1, LeRobot's own: fastest)")
+    q.add_argument("--force", action="store_true", help="replace DST if it exists (an input is never replaced)")
+    q.set_defaults(func=_lerobot)
+    one_line_errors(q)
+
+
+def _lerobot(args) -> int:
+    from tqdm import tqdm
+
+    from mgdata.dataset import expand_inputs
+    from mgdata.errors import DataError
+    from mgdata.export import CODEBASE_VERSION, export_lerobot
+    from mgdata.formats import Merge, kind
+    from mgdata.outputs import claim_output, is_url
+
+    if len(args.paths) < 2:
+        raise DataError("export lerobot needs at least one SRC and one DST")
+    *given, dest = args.paths
+    if is_url(dest):
+        raise DataError(f"{dest}: the LeRobot dataset is written to a local folder; give a path")
+    sources = expand_inputs(given, kind="zarr")
+    kinds = [kind(s) for s in sources]
+    empty = os.path.isdir(dest) and not os.path.islink(dest) and not os.listdir(dest)
+    claim_output(dest, [*given, *sources], force=args.force or empty, folder=True)
+    total = None
+    if all(k == "zarr" for k in kinds):
+        from mgdata.zarr import open_dataset
+
+        total = len(open_dataset(sources))
+    episodes = tqdm(Merge(sources, renumber=args.renumber), desc="exporting", unit="ep", total=total, disable=None)
+    out = export_lerobot(episodes, dest, sources=sources, png_level=args.png_level)
+    print(f"wrote {out.episodes} episodes ({out.frames} frames, {out.data_files} data files, "
+          f"{out.nbytes / 2**20:.1f} MiB) to {dest} as a LeRobot {CODEBASE_VERSION} dataset")
+    sys.stdout.flush()
+    return 0
