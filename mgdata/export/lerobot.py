@@ -127,66 +127,77 @@ def _arrow_schema(feats: dict):
     return pa.schema(cols, metadata=meta)
 
 
-def _png(rgb: np.ndarray, level: int) -> bytes:
+def _png(rgb: np.ndarray, level: int, grey: bool = False) -> bytes:
+    """Lossless PNG of an RGB image (``grey``: its three channels are equal, so no channel swap is needed)."""
     import cv2
 
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, level])
+    bgr = rgb if grey else cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, level])
     if not ok:
         raise DataError("PNG encoding failed")
     return buf.tobytes()
 
 
-def _quantile(hist: np.ndarray, edges: np.ndarray, target: float) -> float:
-    """LeRobot's ``RunningQuantileStats._compute_single_quantile``: the quantile interpolated in its bin."""
+def _quantiles(counts: np.ndarray, edges: np.ndarray, values: np.ndarray, n: float) -> list[float]:
+    """LeRobot's ``RunningQuantileStats._compute_single_quantile`` for each of :data:`QUANTILES`: each
+    interpolated in its bin of the histogram."""
+    hist, _ = np.histogram(values.astype(np.float64), bins=edges, weights=counts[values])
     cumsum = np.cumsum(hist)
-    idx = int(np.searchsorted(cumsum, target))
-    if idx == 0:
-        return float(edges[0])
-    if idx >= len(cumsum):
-        return float(edges[-1])
-    before = cumsum[idx - 1]
-    inside = cumsum[idx] - before
-    if inside == 0:
-        return float(edges[idx])
-    return float(edges[idx] + (target - before) / inside * (edges[idx + 1] - edges[idx]))
+    out = []
+    for q in QUANTILES:
+        target = q * n
+        idx = int(np.searchsorted(cumsum, target))
+        if idx == 0:
+            out.append(float(edges[0]))
+        elif idx >= len(cumsum):
+            out.append(float(edges[-1]))
+        else:
+            before = cumsum[idx - 1]
+            inside = cumsum[idx] - before
+            out.append(float(edges[idx]) if inside == 0 else
+                       float(edges[idx] + (target - before) / inside * (edges[idx + 1] - edges[idx])))
+    return out
 
 
-def _channel_stats(channel: np.ndarray) -> list[float]:
-    """min, max, mean, std and the quantiles of one uint8 channel, as LeRobot's histogram estimates them.
+_LEVELS = np.arange(256, dtype=np.float64)
 
-    The 256 possible values are counted once and binned with their counts as weights, which gives
-    the histogram of every pixel at a fraction of the cost.
-    """
-    counts = np.bincount(channel.reshape(-1), minlength=256).astype(np.float64)
+
+def _channel_stats(counts: np.ndarray) -> list[float]:
+    """min, max, mean, std and the quantiles of one uint8 channel from its 256 value counts, as LeRobot's
+    histogram estimates them (binning the values present, weighted by their counts, gives the histogram
+    of every pixel at a fraction of the cost)."""
     n = counts.sum()
     values = np.nonzero(counts)[0]
     lo, hi = float(values[0]), float(values[-1])
-    levels = np.arange(256, dtype=np.float64)
-    mean = float(counts @ levels / n)
-    std = float(np.sqrt(max(0.0, counts @ (levels ** 2) / n - mean ** 2)))
+    mean = float(counts @ _LEVELS / n)
+    std = float(np.sqrt(max(0.0, counts @ (_LEVELS ** 2) / n - mean ** 2)))
     edges = np.linspace(lo - 1e-10, hi + 1e-10, QUANTILE_BINS + 1)
-    hist, _ = np.histogram(values.astype(np.float64), bins=edges, weights=counts[values])
-    return [lo, hi, mean, std] + [_quantile(hist, edges, q * n) for q in QUANTILES]
+    return [lo, hi, mean, std] + _quantiles(counts, edges, values, n)
 
 
-def _image_stats(rgb: np.ndarray, replicated: bool = False) -> dict:
+_QKEYS = tuple(f"q{int(q * 100):02d}" for q in QUANTILES)
+
+
+def _image_stats(rgb: np.ndarray, grey: bool = False) -> dict:
     """One image's LeRobot stats: per channel, in [0, 1], shaped (3, 1, 1); count 1.
 
     LeRobot downsamples an image of 300 px or more by an integer stride before it computes them.
+    ``grey``: the three channels are equal, so one is counted.
     """
     h, w = rgb.shape[:2]
     if max(h, w) >= 300:
         step = int(w / 150) if w > h else int(h / 150)
         rgb = rgb[::step, ::step]
-    rows = [_channel_stats(rgb[..., 0])] * 3 if replicated else [_channel_stats(rgb[..., c]) for c in range(3)]
+    if grey:
+        counts = np.bincount(rgb[..., 0].reshape(-1), minlength=256).astype(np.float64)
+        rows = [_channel_stats(counts)] * 3
+    else:
+        rows = [_channel_stats(np.bincount(rgb[..., c].reshape(-1), minlength=256).astype(np.float64))
+                for c in range(3)]
     table = np.array(rows).T / 255.0  # (9 stats, 3 channels)
-    names = ("min", "max", "mean", "std") + _QKEYS
-    out = {name: table[i].reshape(3, 1, 1) for i, name in enumerate(names)}
+    out = {name: table[i].reshape(3, 1, 1) for i, name in enumerate(("min", "max", "mean", "std") + _QKEYS)}
     return {"min": out["min"], "max": out["max"], "mean": out["mean"], "std": out["std"],
             "count": np.array([1]), **{q: out[q] for q in _QKEYS}}
-
-
-_QKEYS = tuple(f"q{int(q * 100):02d}" for q in QUANTILES)
 
 
 def _value_stats(value: np.ndarray) -> dict:
@@ -279,13 +290,13 @@ class _Writer:
         row, stats = {}, {}
         for key, name in IMAGE_FEATURES.items():
             img = getattr(ep, name)
-            mask = img.ndim == 2
-            if mask:
-                img = np.repeat((img.astype(np.uint8) * 255)[..., None], 3, axis=2)
-            data = _png(img, self.png_level)
+            grey = img.ndim == 2
+            if grey:
+                img = np.repeat((img.view(np.uint8) * np.uint8(255))[..., None], 3, axis=2)
+            data = _png(img, self.png_level, grey)
             self.file_bytes += len(data)
             row[key] = {"bytes": data, "path": "frame-000000.png"}
-            stats[key] = _image_stats(img, replicated=mask)
+            stats[key] = _image_stats(img, grey)
         action = np.array([g.u, g.v, g.angle_index, g.angle, g.width, *g.world_point, g.approach_height], np.float32)
         values = {"action": action, "next.reward": np.array([float(g.success)], np.float32),
                   "next.success": np.array([g.success]), "next.done": np.array([True]),
