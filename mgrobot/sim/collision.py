@@ -48,8 +48,8 @@ COACD_SETTINGS = {"threshold": 0.05, "max_convex_hull": 16, "preprocess_mode": "
 #: leaves at seams: no grasp rests on them, and each costs the solver as much as a big one).
 MIN_PART_FRACTION = 0.002
 #: Bump when the cache file's layout changes: older files are then recomputed, never misread.
-CACHE_FORMAT = 1
-_CONVEX_TOL = 0.01  # a piece is convex when no vertex lies deeper than 1 % of its size inside its hull
+CACHE_FORMAT = 2
+_CONVEX_TOL = 0.02  # convex: no vertex or face centre deeper than 2 % of its size inside its hull (2 mm on 10 cm)
 
 
 def coacd_version() -> str:
@@ -127,17 +127,22 @@ def _run_coacd(vertices: np.ndarray, faces: np.ndarray, settings: dict) -> tuple
 
 
 def _job(vertices: np.ndarray, faces: np.ndarray, settings: dict, key: str) -> tuple[np.ndarray, ...]:
-    """One cache miss, in a worker process: decompose, then cache at once (a kill keeps what finished)."""
-    parts = _run_coacd(vertices, faces, settings)
+    """One cache miss, in a worker process: repair, decompose, then cache at once (a kill keeps what finished)."""
+    parts = _run_coacd(*_prepared(vertices, faces), settings)
     _write_cache(key, parts)
     return parts
 
 
-def _oriented(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Faces wound outward: many scans are closed but wound inside out (negative volume), which
-    CoACD would read as a mesh of holes."""
-    mesh = trimesh.Trimesh(vertices, faces, process=False)
-    return faces[:, ::-1] if mesh.is_watertight and mesh.volume < 0 else faces
+def _prepared(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh CoACD sees: vertices merged by position (texture seams split scans into open patches),
+    holes filled, faces wound outward (many scans are closed but inside out). A mesh that stays open
+    is remeshed by CoACD's own manifold preprocess, which costs ~10x more."""
+    mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=True)
+    trimesh.repair.fix_winding(mesh)
+    trimesh.repair.fill_holes(mesh)
+    if mesh.is_watertight and mesh.volume < 0:
+        mesh.invert()
+    return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
 
 
 def decompose(vertices: np.ndarray, faces: np.ndarray, settings: dict | None = None) -> tuple[np.ndarray, ...]:
@@ -150,8 +155,6 @@ def decompose_many(meshes: Sequence[tuple[np.ndarray, np.ndarray]], settings: di
     """:func:`decompose` of every (vertices, faces): cache hits read, misses decomposed in ``workers``
     processes (default :func:`mgdata.machine.cpu_count`) with a progress bar on stderr."""
     settings = dict(settings or COACD_SETTINGS)
-    meshes = [(np.asarray(v, np.float64), _oriented(np.asarray(v, np.float64), np.asarray(f, np.int64)))
-              for v, f in meshes]
     keys = [cache_key(v, f, settings) for v, f in meshes]
     results: list[tuple[np.ndarray, ...] | None] = [_read_cache(k) for k in keys]
     misses = [i for i, r in enumerate(results) if r is None]
@@ -219,8 +222,8 @@ def file_pieces(path: str | Path) -> list[trimesh.Trimesh]:
 
 def is_convex(mesh: trimesh.Trimesh) -> bool:
     """Whether the mesh is its own convex hull: every vertex and every face centre lies on the hull's
-    boundary (within 1 % of its size). Face centres matter: a U-shaped prism has all its vertices on
-    its hull, but not its inner walls."""
+    boundary within 2 % of its size (a dent no finger uses). Face centres matter: a U-shaped prism
+    has all its vertices on its hull, but not its inner walls."""
     points = np.vstack([mesh.vertices, mesh.triangles_center]) if len(mesh.faces) else np.asarray(mesh.vertices)
     try:
         hull = trimesh.convex.convex_hull(np.asarray(points, np.float64))
