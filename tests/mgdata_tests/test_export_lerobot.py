@@ -242,9 +242,19 @@ def test_a_killed_export_leaves_no_dataset_and_the_next_run_clears_its_temporary
 @pytest.mark.slow
 @pytest.mark.sim
 def test_a_collected_50_episode_folder_exports_and_loads_in_lerobot(tmp_path):
+    from mgdata.dataset import expand_inputs
+    from mgdata.formats import iter_episodes
+
     data = tmp_path / "data"
-    cli("collect", "--objects", "train", "--samples", "50", "--workers", "2", "--out", data, check=0, timeout=600)
+    cli("collect", "--objects", "train", "--samples", "50", "--workers", "2", "--profile", "fast", "--out", data,
+        check=0, timeout=600)
     cli("export", "lerobot", data, tmp_path / "lerobot", check=0)
     got, frames = read_with_lerobot(tmp_path / "lerobot", tmp_path)
-    assert got["episodes"] == 50 == len(frames["index"])
+    source = list(iter_episodes(expand_inputs([data])))
+    assert got["episodes"] == len(source) == len(frames["index"]) >= 50
     assert max(got["stats_diff"].values()) < 1e-9
+    for i, ep in enumerate(source):
+        assert np.array_equal(frames["observation.images.pre_rgb"][i], ep.pre_rgb)
+        assert np.array_equal(frames["observation.images.post_mask"][i][..., 0] > 127, ep.post_mask)
+        assert frames["next.success"][i].item() is ep.grasp.success
+        assert json.loads(str(frames[RECORD_FEATURE][i])) == ep.meta()
