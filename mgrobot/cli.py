@@ -107,7 +107,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("view", help="show episodes in the Rerun viewer (or save an .rrd)",
                        description="One episode per step of the 'episode' timeline: pre/post images, masks as "
-                                   "segmentation images, the grasp (closing line and centre), label and object id.")
+                                   "segmentation images, the grasp (closing line and centre), label and object id; the "
+                                   "objects in 3D at their poses when the MCAP files carry their meshes.")
     p.add_argument("paths", nargs="+", metavar="PATH", help="MCAP file(s), Zarr shard(s) or collection folder(s)")
     p.add_argument("--save", metavar="OUT.rrd", help=_SAVE_HELP)
     p.add_argument("--force", action="store_true", help="replace an existing --save file (an input never)")
@@ -120,7 +121,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "its recorded pose, the gripper following its trajectory and opening — beside its "
                                    "images and, for network policies, the 16 affordance maps. RUN is an MCAP file "
                                    "(`metagrasp evaluate --record FILE.mcap`, or a collection log) "
-                                   "or a folder of them.")
+                                   "or a folder of them. The meshes are the ones the file carries (older files: "
+                                   "the embedded sets'; other objects drawn as axes, with a warning).")
     p.add_argument("run", metavar="RUN", help="MCAP file or folder with *.mcap")
     p.add_argument("--save", metavar="OUT.rrd", help=_SAVE_HELP)
     p.add_argument("--trials", type=at_least(1), default=20, metavar="N", help="replay the first N trials (default 20)")
@@ -313,9 +315,12 @@ def _view(args) -> int:
 
     from mgrobot.replay.view import view
 
+    from mgrobot.replay.meshes import recorded_meshes
+
     paths = expand_inputs(args.paths, kind="zarr")
     _claim_rrd(args.save, [*args.paths, *paths], args.force)
-    n = view(iter_episodes(paths), save=args.save, limit=args.limit)
+    meshes = recorded_meshes(paths)  # the objects in 3D when the files carry their meshes
+    n = view(iter_episodes(paths), save=args.save, limit=args.limit, meshes=meshes if meshes.meshes else None)
     print(f"logged {n} episodes" + (f" to {args.save}" if args.save else " to the Rerun viewer"))
     return 0
 
@@ -323,7 +328,7 @@ def _view(args) -> int:
 def _replay(args) -> int:
     from mgdata.dataset import expand_inputs
 
-    from mgrobot.replay.trials import load_trials, replay
+    from mgrobot.replay.trials import load_meshes, load_trials, replay
 
     expand_inputs([args.run], kind="mcap")  # a collection folder missing a part its manifest names: refused here
     _claim_rrd(args.save, [args.run], args.force)
@@ -331,14 +336,15 @@ def _replay(args) -> int:
         frames = Path(args.frames)
         empty = frames.is_dir() and not any(frames.iterdir())
         claim_output(frames, [args.run], force=args.force or empty, folder=True)
+    meshes = load_meshes(args.run)  # first: a damaged mesh is named, not found as the file's bad checksum
     episodes, maps = load_trials(args.run, args.trials)
     if args.frames:
         from mgrobot.replay.frames import write_frames
 
-        written = write_frames(episodes, args.frames, maps)
+        written = write_frames(episodes, args.frames, maps, meshes=meshes)
         print(f"rendered {len(written)} trials to {args.frames}/")
     if args.save or not args.frames:
-        n = replay(episodes, save=args.save, maps=maps)
+        n = replay(episodes, save=args.save, maps=maps, meshes=meshes)
         print(f"replayed {n} trials" + (f" to {args.save}" if args.save else " in the Rerun viewer"))
     return 0
 

@@ -139,7 +139,11 @@ def collect_worker(config: dict, worker: int, ids: range, out_dir: str, progress
     collector = Collector(cfg, shard_name(worker))
     attrs = {"collector": {**cfg.settings(), "worker": worker, "ids": [ids.start, ids.stop]},
              "object_set": cfg.objects, "camera": collector.camera_attrs()}
-    with ShardSink(out_dir, worker, ids, image_size=cfg.image_size, block=cfg.block, attrs=attrs) as sink:
+    from mgrobot.replay.meshes import model_meshes
+
+    meshes = model_meshes(collector.models)  # each MCAP part carries the meshes of its episodes
+    with ShardSink(out_dir, worker, ids, image_size=cfg.image_size, block=cfg.block, attrs=attrs,
+                   meshes=meshes) as sink:
         if progress is not None:
             progress({"event": "start", "done": sink.done, "positives": sink.positives,
                       "negatives": sink.negatives, "recovered": sink.recovered})

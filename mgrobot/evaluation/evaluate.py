@@ -53,6 +53,9 @@ class TrialRecorder:
     """Every attempt's episode into one MCAP file (collector "eval"), and the 16 affordance maps of
     the first ``keep_maps`` attempts of each network policy's run beside it, for the replay.
 
+    The file carries the meshes of the objects its trials show (each once, an MCAP attachment), so
+    the replay needs nothing else: :meth:`add_models` names the models before their trials are written.
+
     The file is written under a temporary name in its folder and renamed by :meth:`close`, with
     the maps beside it (an older maps file of that name goes, so no stale maps sit beside a new
     recording); :meth:`discard` (or leaving the ``with`` block by an exception) drops it, so a
@@ -66,8 +69,15 @@ class TrialRecorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         remove_stale(self.path)
         self._tmp = temporary_name(self.path)
-        self.writer = McapWriter(self._tmp)
+        self.meshes: dict = {}  # content hash → mesh, read by the writer at each trial's first use of one
+        self.writer = McapWriter(self._tmp, meshes=self.meshes)
         self.maps: dict[str, object] = {}
+
+    def add_models(self, models) -> None:
+        """The object models whose trials may be written (their meshes are attached as they are first used)."""
+        from mgrobot.replay.meshes import model_meshes
+
+        self.meshes.update(model_meshes(models))
 
     def watch(self, policy: Policy) -> None:
         """Ask a network policy to keep the maps of its last plan."""
@@ -125,6 +135,7 @@ def evaluate_all(policies: list[str], scenarios: list[str], sets: list[tuple[str
                 policy = make_policy(name, config.seed, model=models.get(name))
                 if recorder is not None:
                     recorder.watch(policy)
+                    recorder.add_models(set_models)
                 per_object = scenario in ("singular", "texture")
                 total = len(set_models) * config.grasps * (len(config.textures) if scenario == "texture" else 1)
                 bar = tqdm(total=total if per_object else None, unit="grasp", desc=f"{name} {scenario} {set_name}",

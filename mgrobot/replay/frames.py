@@ -1,11 +1,12 @@
 """Recorded trials rendered back to pictures: ``metagrasp replay RUN --frames DIR``.
 
-The same replay as the Rerun recording — the objects at their recorded poses, the aimed-at one
-following its recorded trajectory, the gripper's palm and fingers following the recorded pose and
-opening — but rendered by SAPIEN from an oblique camera into one PNG per trial: the policy's view
-with the planned grasp (and its affordance map, when the evaluation kept the maps), then frames
-spread over the trial with their times. Nothing is simulated: the picture shows what was recorded,
-so it is the check that a recording holds a trial faithfully enough to watch it again.
+The same replay as the Rerun recording — the objects (the meshes the recording carries) at their
+recorded poses, the aimed-at one following its recorded trajectory, the gripper's palm and fingers
+following the recorded pose and opening — but rendered by SAPIEN from an oblique camera into one
+PNG per trial: the policy's view with the planned grasp (and its affordance map, when the
+evaluation kept the maps), then frames spread over the trial with their times. Nothing is
+simulated: the picture shows what was recorded, so it is the check that a recording holds a trial
+faithfully enough to watch it again.
 """
 
 from __future__ import annotations
@@ -162,15 +163,18 @@ def frame_stem(ep: Episode) -> str:
 
 
 def write_frames(episodes: list[Episode], out_dir: str | Path, maps: dict[str, np.ndarray] | None = None,
-                 n_frames: int = 7) -> list[Path]:
-    """One PNG per trial in ``out_dir`` (:func:`frame_stem`, each written whole); returns the paths written."""
+                 n_frames: int = 7, meshes=None) -> list[Path]:
+    """One PNG per trial in ``out_dir`` (:func:`frame_stem`, each written whole); returns the paths written.
+
+    ``meshes`` (:class:`~mgrobot.replay.meshes.RecordedMeshes`) are the recording's own, drawn in
+    preference to the embedded sets'."""
     from mgrobot.replay.trials import object_models
 
     if not episodes:
         raise DataError("no trials to render")
+    models = object_models(episodes, meshes)  # before the folder: a damaged recording leaves nothing behind
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    models = object_models(episodes)
     renderers: dict[tuple[str, str], TrialRenderer] = {}
     written = []
     for ep in episodes:

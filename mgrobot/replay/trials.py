@@ -1,8 +1,9 @@
 """``metagrasp replay``: recorded trials rebuilt in 3D in Rerun, each beside its 2D episode view.
 
-A trial's 3D world lives on the ``trial_time`` timeline: table, camera, the objects' meshes (the
-embedded sets, checked against the recorded content hashes), the aimed-at object following its
-recorded pose, and the gripper's palm and fingers following the recorded trajectory and opening.
+A trial's 3D world lives on the ``trial_time`` timeline: table, camera, the objects' meshes (those
+the recording carries, else the embedded sets', by content hash: :mod:`mgrobot.replay.meshes`), the
+aimed-at object following its recorded pose, and the gripper's palm and fingers following the
+recorded trajectory and opening.
 The policy's camera image carries the episode's mask and grasp, ``opening`` is the fingers' span
 over time and ``affordance`` the policy's 16 maps. The blueprint (:func:`replay_blueprint`) gives
 each trial a tab, so one trial at a time is in 3D, beside its 2D views.
@@ -10,7 +11,6 @@ each trial a tab, so one trial at a time is in 3D, beside its 2D views.
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 from pathlib import Path
 from typing import Iterable
@@ -24,11 +24,12 @@ from mgdata.inspect import GREEN, RED, pixels_per_metre
 from mgdata.records import Episode
 
 from mgrobot.replay.maps import load_maps, trial_key
+from mgrobot.replay.meshes import RecordedMeshes, recorded_meshes, scene_meshes
 from mgrobot.replay.rerun_log import CENTRE_COLOUR, OBJECT_CLASS, grasp_line, log_episode, mask_classes, recording
 from mgrobot.sim.constants import MAX_OPENING
 
-__all__ = ["TRIAL_TABS", "load_trials", "log_trial_3d", "object_meshes", "object_models", "replay", "replay_blueprint",
-           "trial_prefix"]
+__all__ = ["TRIAL_TABS", "load_meshes", "load_trials", "log_trial_3d", "object_meshes", "object_models", "replay",
+           "replay_blueprint", "trial_prefix"]
 
 TRIAL_TABS = 10  # trials given a tab of their own; the rest stay in the recording's entity tree
 
@@ -103,41 +104,54 @@ def log_trial_3d(rec: rr.RecordingStream, ep: Episode, meshes: dict[str, tuple[n
             rec.log(f"{prefix}/affordance/angle_{k:02d}", rr.Image(img))
 
 
-def object_models(episodes: Iterable[Episode]) -> dict:
-    """Instance id → :class:`mgrobot.sim.objects.ObjectModel` of the embedded sets the episodes name,
-    checked against their content hashes (a pile's repeated model ``<id>#k`` gets its own entry)."""
-    from mgrobot.sim.layouts import base_id
-    from mgrobot.sim.objects import object_set
+def object_models(episodes: Iterable[Episode], recorded: RecordedMeshes | None = None) -> dict:
+    """Instance id → a render-only :class:`mgrobot.sim.objects.ObjectModel` of each object's mesh
+    (:func:`~mgrobot.replay.meshes.scene_meshes`: attached to the recording, else its embedded set's);
+    a pile's repeated model ``<id>#k`` gets its own entry."""
+    from mgrobot.sim.objects import ObjectModel
 
-    wanted = {(o.set, o.id): o.mesh_hash for ep in episodes for o in ep.objects}
+    episodes = list(episodes)
+    meshes = scene_meshes(episodes, recorded)
     out = {}
-    for set_name in {s for s, _ in wanted}:
-        try:
-            models = {m.id: m for m in object_set(set_name)}
-        except (DataError, KeyError, ValueError):
-            continue  # a mesh folder or synthetic set: drawn as axes
-        for (s, oid), digest in wanted.items():
-            m = models.get(base_id(oid)) if s == set_name else None
-            if m is not None and m.mesh_hash == digest:
-                out[oid] = m if m.id == oid else dataclasses.replace(m, id=oid)
+    for o in (o for ep in episodes for o in ep.objects):
+        m = meshes.get(o.mesh_hash)
+        if m is not None and o.id not in out:
+            corners = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], np.float32)
+            lo, hi = m.vertices.min(0), m.vertices.max(0)
+            out[o.id] = ObjectModel(o.id, o.set, m.vertices, m.faces, (lo + corners * np.maximum(hi - lo, 1e-4),),
+                                    0.1, m.color, m.scale, m.smooth, m.source, mesh_hash=m.key)
     return out
 
 
-def object_meshes(episodes: Iterable[Episode]) -> dict[str, tuple[np.ndarray, np.ndarray, tuple]]:
-    """Meshes (vertices, faces, rgba) of :func:`object_models`, for the 3D replay."""
-    return {oid: (m.vertices, m.faces, m.color) for oid, m in object_models(episodes).items()}
+def object_meshes(episodes: Iterable[Episode],
+                  recorded: RecordedMeshes | None = None) -> dict[str, tuple[np.ndarray, np.ndarray, tuple]]:
+    """Instance id → (vertices, faces, rgba) of each object's mesh (as :func:`object_models`), for the 3D replay."""
+    episodes = list(episodes)
+    meshes = scene_meshes(episodes, recorded)
+    return {o.id: (m.vertices, m.faces, m.color) for ep in episodes for o in ep.objects
+            if (m := meshes.get(o.mesh_hash)) is not None}
+
+
+def _files(run: str | Path) -> list[Path]:
+    run = Path(run)
+    files = sorted(run.glob("*.mcap")) if run.is_dir() else [run]
+    if not files:
+        raise DataError(f"{run}: no .mcap files to replay")
+    return files
 
 
 def load_trials(run: str | Path, limit: int) -> tuple[list[Episode], dict[str, np.ndarray]]:
     """The first ``limit`` trials of an MCAP file or a folder of them, and the maps recorded beside them."""
     from mgdata.formats import iter_episodes
 
-    run = Path(run)
-    files = sorted(run.glob("*.mcap")) if run.is_dir() else [run]
-    if not files:
-        raise DataError(f"{run}: no .mcap files to replay")
+    files = _files(run)
     episodes = list(itertools.islice(iter_episodes([str(f) for f in files]), limit))
     return episodes, load_maps(files)
+
+
+def load_meshes(run: str | Path) -> RecordedMeshes:
+    """The meshes the MCAP file ``run`` (or the files of a folder) carries; a corrupt one is a DataError."""
+    return recorded_meshes(_files(run))
 
 
 def trial_prefix(ep: Episode) -> str:
@@ -171,15 +185,17 @@ def replay_blueprint(episodes: list[Episode], maps: dict[str, np.ndarray] | None
                          rrb.TimePanel(timeline="trial_time"), collapse_panels=False)
 
 
-def replay(episodes: list[Episode], save: str | None = None, maps: dict[str, np.ndarray] | None = None) -> int:
+def replay(episodes: list[Episode], save: str | None = None, maps: dict[str, np.ndarray] | None = None,
+           meshes: RecordedMeshes | None = None) -> int:
     """Each trial in 3D, one after another (entity prefix ``<shard>/trial_<id>``), plus its 2D images.
 
     ``maps`` maps :func:`~mgrobot.replay.maps.trial_key` → the policy's (16, 3, H, W) affordance
-    maps for that trial.
+    maps for that trial; ``meshes`` are the recording's own (:func:`load_meshes`), drawn in
+    preference to the embedded sets'.
     """
     if not episodes:
         raise DataError("no trials to replay")
-    meshes = object_meshes(episodes)
+    meshes = object_meshes(episodes, meshes)
     with recording("replay", save, replay_blueprint(episodes, maps)) as rec:
         for step, ep in enumerate(episodes):
             rec.reset_time()  # the episode's 2D view carries no time of the trial before it
