@@ -25,7 +25,13 @@ __all__ = ["register", "register_evaluate"]
 
 #: Flags that shape the dataset; with --resume they default to what the folder was collected with.
 _CONFIG_FLAGS = ("objects", "samples", "workers", "collector", "seed", "confirm", "image_size", "profile",
-                 "continuous_angle", "block", "pile", "units", "collision", "rest")
+                 "continuous_angle", "block", "pile", "units", "collision", "rest", "randomize")
+#: What ``--randomize`` says in collect and evaluate (mgrobot.sim.randomize).
+_RANDOMIZE_HELP = ("domain randomization, drawn per trial and recorded in each episode's scene.randomization: none "
+                   "(the paper's plain grey workspace and fixed light), or standard (procedural table textures and "
+                   "tints — never an evaluation texture —, object colours, light direction/intensity/colour, camera "
+                   "height ±1.5 cm and tilt ≤ 1°, pixel noise sigma ≤ 4); knobs as NAME,knob=value,... with ranges "
+                   "lo:hi, e.g. standard,noise_sigma=0:8,camera_tilt_deg=0")
 #: What ``--objects`` says of the generated set (mgrobot.sim.procedural).
 _PROCEDURAL_HELP = (f"{PROCEDURAL}[:N[:SEED]] (generated: N objects, default {PROCEDURAL_SIZE}, seed 0 — mugs, pans, "
                     "tools, rings, hooks, flat and soft-looking shapes, random unions of convex parts, a few too wide "
@@ -45,7 +51,7 @@ _REST_HELP = ("how each object comes to lie on the table: random (default; the p
               "side down where it keeps rolling or leaves the workspace; broadest: broadest side down with a random "
               "yaw. Clutter piles are dropped in random orientations either way")
 #: ScenarioConfig fields that ``metagrasp evaluate`` sets from a flag of the same name.
-_SCENARIO_FLAGS = ("grasps", "rounds", "textures", "image_size", "profile", "seed", "rest")
+_SCENARIO_FLAGS = ("grasps", "rounds", "textures", "image_size", "profile", "seed", "rest", "randomize")
 
 
 def _as_flag(error: FieldError, flags: tuple[str, ...]) -> DataError:
@@ -91,6 +97,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--units", choices=UNITS, help=_UNITS_HELP)
     p.add_argument("--collision", choices=COLLISIONS, help=_COLLISION_HELP)
     p.add_argument("--rest", choices=RESTS, help=_REST_HELP)
+    p.add_argument("--randomize", metavar="PROFILE", help=_RANDOMIZE_HELP + " (default standard)")
     p.add_argument("--resume", action="store_true",
                    help="continue the collection in DIR (recovering episodes a killed run logged, and "
                         "rewriting its cut MCAP parts closed), with the settings it was started with")
@@ -179,6 +186,8 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", metavar="DIR",
                    help=f"write {RESULTS_NAME} and the plot here (made if missing; results already there are "
                         "replaced only with --force)")
+    p.add_argument("--randomize", default="none", metavar="PROFILE",
+                   help=_RANDOMIZE_HELP + " (default none: the paper's evaluation scenes)")
     p.add_argument("--record", metavar="FILE.mcap",
                    help="also log every attempt as an episode (collector 'eval') to this MCAP file, and the "
                         "network policies' 16 affordance maps of the first --record-maps attempts to FILE.maps.npz; "
@@ -279,7 +288,8 @@ def _evaluate(args) -> int:
                   file=sys.stderr)
     try:
         config = ScenarioConfig(grasps=args.grasps, rounds=args.rounds, textures=tuple(args.textures),
-                                image_size=image_size, profile=args.profile, seed=args.seed, rest=args.rest)
+                                image_size=image_size, profile=args.profile, seed=args.seed, rest=args.rest,
+                                randomize=args.randomize)
     except FieldError as e:
         raise _as_flag(e, _SCENARIO_FLAGS) from None
     with TrialRecorder(args.record, args.record_maps) if args.record else nullcontext() as recorder:

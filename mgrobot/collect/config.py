@@ -23,6 +23,7 @@ from mgdata.schema import CURRENT
 from mgdata.zarr import DEFAULT_BLOCK
 
 from mgrobot.errors import FieldError
+from mgrobot.sim.randomize import parse_randomize
 from mgrobot.sim.constants import COLLECTORS, COLLISIONS, PROFILES, RESTS, UNITS
 
 __all__ = ["COLLECT_FILE", "MAX_PILE", "CollectConfig", "check_run", "prepare_run", "shard_name", "stored_config",
@@ -50,6 +51,7 @@ class CollectConfig:
     units: str = "auto"  # length unit of a mesh folder's files (mgrobot.sim.objects.load_mesh)
     collision: str = "auto"  # how a mesh folder's objects collide (mgrobot.sim.collision)
     rest: str = "random"  # dropped from a random orientation and settled, or "broadest" side down
+    randomize: str = "standard"  # domain randomization profile (mgrobot.sim.randomize); "none": the paper's grey
     out: str = ""
 
     def __post_init__(self):
@@ -72,6 +74,7 @@ class CollectConfig:
         for ok, name, problem in checks:
             if not ok:
                 raise FieldError(name, problem)
+        parse_randomize(self.randomize)  # a bad profile or knob is a FieldError naming "randomize"
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -83,7 +86,8 @@ class CollectConfig:
         if unknown:
             raise DataError(f"collect config: unknown keys {', '.join(unknown)} (written by a newer metagrasp?)")
         # collected before --collision and --rest: meshes collided as hulls, objects lay broadest side down
-        return cls(**{"collision": "hull", "rest": "broadest", **data})
+        # and before --randomize: rendered unrandomized
+        return cls(**{"collision": "hull", "rest": "broadest", "randomize": "none", **data})
 
     def settings(self) -> dict:
         """The fields that decide the contents: all but ``out`` (a collection may move)."""

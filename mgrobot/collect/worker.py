@@ -48,10 +48,12 @@ class Collector:
     def __init__(self, config: CollectConfig, shard: str = ""):
         from mgrobot.sim.gripper import build_workspace
         from mgrobot.sim.objects import resolve_objects
+        from mgrobot.sim.randomize import parse_randomize
 
         self.config, self.shard = config, shard
         _, self.models = resolve_objects(config.objects, units=config.units, collision=config.collision)
         self.scene, self.gripper = build_workspace(config.image_size, config.profile, rest=config.rest)
+        self.randomization = parse_randomize(config.randomize)
         self._base = replace(self.scene.stats)
 
     def warm_up(self) -> float:
@@ -73,6 +75,7 @@ class Collector:
         """Attempt ``attempt`` at episode ``episode_id``: pick an object (or a pile), drop it afresh, run one trial."""
         import numpy as np
 
+        from mgrobot.sim.randomize import randomize
         from mgrobot.sim.trial import run_trial
 
         c = self.config
@@ -91,6 +94,8 @@ class Collector:
             model = self.models[int(rng.integers(len(self.models)))]
             obj = self.scene.set_object(model)
             self.scene.place_object(obj, rng)
+        # its own stream (spawn draws nothing from rng): the objects and poses do not depend on the profile
+        randomize(self.scene, self.randomization, rng.spawn(1)[0])
         return run_trial(self.scene, self.gripper, obj, rng, c.collector, c.confirm, episode_id=episode_id,
                          shard=self.shard, seed=c.seed, continuous_angle=c.continuous_angle, replace=False)
 

@@ -46,6 +46,7 @@ from mgdata.records import Episode
 from mgrobot.errors import FieldError
 from mgrobot.evaluation.policies import GraspPlan, Policy, PolicyObservation
 from mgrobot.sim.constants import PROFILES, RESTS, TEXTURES
+from mgrobot.sim.randomize import parse_randomize, randomize
 from mgrobot.sim.layouts import base_id, clear, drop_pile, instances, keep_in_view, place_apart, remove_lost
 from mgrobot.sim.trial import grasp_episode
 
@@ -74,6 +75,7 @@ class ScenarioConfig:
     profile: str = "default"
     seed: int = 0
     rest: str = "random"  # objects dropped from a random orientation and settled, or "broadest" side down
+    randomize: str = "none"  # domain randomization per attempt (mgrobot.sim.randomize); the paper's scenes: none
 
     def __post_init__(self):
         object.__setattr__(self, "textures", tuple(self.textures))
@@ -89,6 +91,7 @@ class ScenarioConfig:
             raise FieldError("seed", f"must be ≥ 0, got {self.seed}")
         if self.rest not in RESTS:
             raise FieldError("rest", f"{self.rest!r} is not one of {', '.join(RESTS)}")
+        parse_randomize(self.randomize)
         bad = [t for t in self.textures if t not in TEXTURES]
         if bad or not self.textures:
             raise FieldError("textures", f"{bad or 'none'} not among {', '.join(TEXTURES)}")
@@ -208,6 +211,7 @@ class ScenarioRun:
         self.setup_s = 0.0  # scene building, outside the timed attempts
         self.run_s = 0.0
         self._set_key = zlib.crc32(set_name.encode())
+        self._knobs = parse_randomize(config.randomize)
         self._episode_id = 0
 
     def run(self) -> "ScenarioRun":
@@ -245,8 +249,10 @@ class ScenarioRun:
             scene = ws.scene
             obj = scene.set_object(model)
             scene.place_object(obj, rng)
+            knob_rng = np.random.default_rng(self._seed(i, 2))
             failures = 0
             for _ in range(c.grasps):
+                self._randomize(ws, knob_rng)
                 obs = self._view_alone(ws, obj, rng)
                 plan, plan_s = self._plan(obs)
                 if plan is None:
@@ -257,6 +263,11 @@ class ScenarioRun:
                     scene.place_object(obj, rng)
                     failures = 0
             scene.remove_object(obj)
+
+    def _randomize(self, ws: Workspace, knob_rng: np.random.Generator):
+        """``--randomize``: fresh values before each attempt, from their own stream so the scenes stay
+        those of an unrandomized run; the texture scenario keeps its table."""
+        randomize(ws.scene, self._knobs, knob_rng, table=self.scenario != "texture")
 
     def _view_alone(self, ws: Workspace, obj, rng: np.random.Generator) -> PolicyObservation:
         """The observation with ``obj`` in view, re-placing it if it has left the workspace."""
@@ -270,6 +281,7 @@ class ScenarioRun:
         c = self.config
         rng = np.random.default_rng(self._seed(zlib.crc32(self.scenario.encode()), r))
         self.policy.reset(self._seed(zlib.crc32(self.scenario.encode()), r, 1))
+        knob_rng = np.random.default_rng(self._seed(zlib.crc32(self.scenario.encode()), r, 2))
         isolated = self.scenario == "isolated"
         chosen = instances(self.models, c.isolated_objects if isolated else c.clutter_objects, rng)
         if isolated:
@@ -292,6 +304,7 @@ class ScenarioRun:
             if len(outcomes) >= (placed + 1) * budget:  # unreachable while every success removes an object
                 ended = "attempt_cap"
                 break
+            self._randomize(ws, knob_rng)
             obs = PolicyObservation.from_scene(ws.scene)
             plan, plan_s = self._plan(obs)
             if plan is None:

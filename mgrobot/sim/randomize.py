@@ -19,7 +19,8 @@ plausible top-down tabletop picture that the evaluation's grey and textured tabl
   horizontal axis; the episode's K/world_T_camera are the jittered camera's.
 - pixel noise: Gaussian, sigma (of 255) drawn from ``noise_sigma``.
 
-Swapping a table texture costs one texture upload (≈ 1.5 ms), not a scene rebuild.
+Swapping a table texture costs one texture upload, not a scene rebuild; textures are made once per
+process and uploads kept per scene, so a collection pays for each of the 256 standard tables once.
 
 A profile is named on the command line as ``NAME`` or ``NAME,knob=value,...`` (a range as
 ``lo:hi``, table families joined by ``+``), e.g. ``standard,noise_sigma=0:8,camera_tilt_deg=0``.
@@ -57,7 +58,7 @@ class Randomization:
 
     name: str = "standard"
     table_families: tuple[str, ...] = TABLE_FAMILIES
-    table_variants: int = 1000  # seeded textures per family
+    table_variants: int = 32  # seeded textures per family: 256 in all, each made and uploaded once per worker
     table_tint_value: tuple[float, float] = (0.55, 1.0)  # brightness of the colour the texture is multiplied by
     table_tint_saturation: tuple[float, float] = (0.0, 0.4)
     object_colour_share: float = 0.75
@@ -152,7 +153,7 @@ def _mix(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
     return a * (1 - t[..., None]) + b * t[..., None]
 
 
-@functools.lru_cache(maxsize=64)
+@functools.lru_cache(maxsize=1024)
 def table_texture(family: str, variant: int, size: int = TEXTURE_SIZE) -> np.ndarray:
     """The seeded texture ``family``/``variant`` (RGBA uint8, ``size``²); the same arguments give the same bytes."""
     if family not in TABLE_FAMILIES:
@@ -194,7 +195,7 @@ def table_texture(family: str, variant: int, size: int = TEXTURE_SIZE) -> np.nda
         nearest = np.argmin((x[..., None] - sx) ** 2 + (y[..., None] - sy) ** 2, axis=-1)
         rgb = colours[nearest]
     else:  # rings
-        cx, cy = rng.uniform(-0.3, 1.3, 2)
+        cx, cy = rng.uniform(0.15, 0.85, 2)  # a centre in view: rings, never near-parallel bands like a wood grain
         period = rng.uniform(0.02, 0.12)
         rgb = _mix(c0, c1, 0.5 + 0.5 * np.sin(np.hypot(x - cx, y - cy) / period * 2 * math.pi))
     rgba = np.concatenate([np.clip(np.asarray(rgb) * 255, 0, 255), np.full((size, size, 1), 255.0)], -1)
@@ -243,7 +244,8 @@ def apply(scene: GraspScene, record: dict) -> None:
         return
     table = record.get("table")
     if table is not None:
-        scene.set_table(table_texture(table["family"], table["variant"]), table["tint"])
+        key = f"{table['family']}-{table['variant']}"
+        scene.set_table(table_texture(table["family"], table["variant"]), table["tint"], key=key)
     else:
         scene.set_table(None, None)
     by_id = {o.model.id: o for o in scene.objects}

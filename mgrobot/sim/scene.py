@@ -33,6 +33,7 @@ from mgrobot.sim.objects import ObjectModel
 
 TABLE_HALF = 0.6  # the table is larger than the view so nothing is ever seen falling off an edge
 BODY_CACHE = 256  # object bodies a scene keeps built for reuse (≈ 3 ms each to rebuild; a few MB for 256)
+TEXTURE_CACHE = 512  # uploaded table textures a scene keeps (64 kB each at 128²)
 _Q_TOP_DOWN = [0.5, -0.5, 0.5, 0.5]  # (w, x, y, z): a SAPIEN camera looking straight down, image-up = world +y
 
 
@@ -183,6 +184,7 @@ class GraspScene:
         self.randomization: dict = {"profile": "none"}  # what mgrobot.sim.randomize last applied
         self._randomized = False
         self._noise: tuple[float, np.random.Generator] | None = None
+        self._textures: dict[str, render.RenderTexture2D] = {}
         self.objects: list[PlacedObject] = []
         self._cache: OrderedDict[str, PlacedObject] = OrderedDict()  # least recently added first
         self._version = 0
@@ -243,14 +245,22 @@ class GraspScene:
 
     # ------------------------------------------------------------------ randomization (mgrobot.sim.randomize)
 
-    def set_table(self, texture: np.ndarray | None, tint) -> None:
-        """Swap the workspace's texture (RGBA uint8) and tint: one texture upload, no rebuild; None: as configured."""
+    def set_table(self, texture: np.ndarray | None, tint, key: str | None = None) -> None:
+        """Swap the workspace's texture (RGBA uint8) and tint: one texture upload (none for a ``key`` seen
+        before), no rebuild; None: as configured."""
         if texture is None:
             base_texture, colour = self._table_base
             self._table_material.set_base_color_texture(base_texture)
             self._table_material.base_color = colour
         else:
-            self._table_material.set_base_color_texture(render.RenderTexture2D(texture, "R8G8B8A8Unorm"))
+            uploaded = self._textures.pop(key, None) if key is not None else None
+            if uploaded is None:
+                uploaded = render.RenderTexture2D(texture, "R8G8B8A8Unorm")
+            if key is not None:
+                self._textures[key] = uploaded  # re-inserted: the dict's order is least recently used first
+                if len(self._textures) > TEXTURE_CACHE:
+                    self._textures.pop(next(iter(self._textures)))
+            self._table_material.set_base_color_texture(uploaded)
             self._table_material.base_color = [*map(float, tint), 1.0]
         self._randomized = True
         self.touch()
@@ -283,10 +293,9 @@ class GraspScene:
         self.camera.entity.set_pose(sapien.Pose([0, 0, height], np.roll(q.as_quat(), 1)))
         self._read_extrinsics(height)
         if tilt_deg:
-            h, w = self.config.image_size, self.config.image_size
-            v, u = np.mgrid[0:h, 0:w]
-            rays = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3) @ (self.world_T_camera[:3, :3] @ self._K_inv).T
-            self._ray_z = rays[:, 2].reshape(h, w)
+            a, b, c = self.world_T_camera[2, :3] @ self._K_inv  # a ray's world z is linear in (u, v)
+            n = self.config.image_size
+            self._ray_z = a * np.arange(n)[None, :] + b * np.arange(n)[:, None] + c
         self._randomized = True
         self.touch()
 
