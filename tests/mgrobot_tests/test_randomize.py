@@ -275,3 +275,15 @@ def test_evaluate_randomizes_only_when_asked_and_the_texture_scenario_keeps_its_
     assert [o.id for o in plain.objects] == [o.id for o in varied.objects]
     np.testing.assert_allclose(plain.objects[0].pose, varied.objects[0].pose, atol=1e-6,
                                err_msg="the knobs' own stream leaves the scene where an unrandomized run puts it")
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_bench_randomize_reports_both_rates_and_the_ratio():
+    from helpers import run_python
+
+    out = run_python(REPO / "tools" / "bench_randomize.py", "--trials", 4, "--block", 2, "--image-size", 64,
+                     check=0, timeout=300).stdout
+    for start in ("none:", "standard:"):
+        assert any(line.strip().startswith(start) and "trials/s" in line for line in out.splitlines()), out
+    assert "ratio standard/none:" in out and "at the same physics steps" in out and "table swap:" in out
