@@ -197,6 +197,12 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
                    help="replace existing --out results and --record files (an input never)")
     p.add_argument("--record-maps", type=at_least(0), default=8, metavar="N",
                    help="attempts per network policy whose maps are kept (default 8; float16, ~5 MB each at 224²)")
+    p.add_argument("--engine", choices=("local", "ray"), default="local",
+                   help="local: every run in this process (default); ray: each scenario × set × policy run a Ray "
+                        "task on any node, same results (needs pip install 'metagrasp[ray]'; no --record)")
+    p.add_argument("--address", metavar="auto|HOST:PORT",
+                   help="--engine ray: the Ray cluster to run on (auto: the one this machine belongs to); "
+                        "default: start a Ray runtime on this machine, bound to 127.0.0.1, for the run")
     p.set_defaults(func=_evaluate)
     one_line_errors(p)
 
@@ -276,6 +282,10 @@ def _evaluate(args) -> int:
     from mgrobot.evaluation.policies import load_model
     from mgrobot.sim.objects import resolve_sets
 
+    if args.address and args.engine != "ray":
+        raise DataError("--address: only with --engine ray")
+    if args.record and args.engine == "ray":
+        raise DataError("--record: not with --engine ray (the attempts stay on the nodes); record a local run")
     paths = _checkpoints(args.policy, args.checkpoint)
     _claim_evaluation_outputs(args, [*paths.values(), *(s for s in args.objects if s not in SET_NAMES)])
     models = {name: load_model(path) for name, path in paths.items()}
@@ -292,9 +302,14 @@ def _evaluate(args) -> int:
                                 randomize=args.randomize)
     except FieldError as e:
         raise _as_flag(e, _SCENARIO_FLAGS) from None
-    with TrialRecorder(args.record, args.record_maps) if args.record else nullcontext() as recorder:
-        results = evaluate_all(args.policy, args.scenario, sets, config, models=models, checkpoints=paths,
-                               recorder=recorder)
+    if args.engine == "ray":
+        from mgrobot.evaluation import evaluate_all_ray
+
+        results = evaluate_all_ray(args.policy, args.scenario, sets, config, checkpoints=paths, address=args.address)
+    else:
+        with TrialRecorder(args.record, args.record_maps) if args.record else nullcontext() as recorder:
+            results = evaluate_all(args.policy, args.scenario, sets, config, models=models, checkpoints=paths,
+                                   recorder=recorder)
     print(format_table(results))
     if args.out:
         json_path, plot_path = write_results(results, args.out, {k: v for k, v in vars(args).items() if k != "func"})

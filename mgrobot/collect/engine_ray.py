@@ -36,7 +36,7 @@ from mgrobot.collect.repair import repair_cut_logs
 from mgrobot.collect.resources import worker_bytes
 from mgrobot.collect.worker import collect_worker
 
-__all__ = ["INSTALL_HINT", "MAX_RETRIES", "TASK_NAME", "collect_ray", "import_ray", "parse_address"]
+__all__ = ["INSTALL_HINT", "MAX_RETRIES", "TASK_NAME", "collect_ray", "import_ray", "parse_address", "start_ray"]
 
 INSTALL_HINT = "pip install 'metagrasp[ray]'"
 MAX_RETRIES = 3  # per worker task: a process or node lost this many times more ends the run (--resume continues)
@@ -77,8 +77,19 @@ class _Events:
         return items
 
 
+def _default_priority() -> int:
+    """Undo the nice 15 Ray starts its workers at (measured), where the OS lets this process: at 15, a collect
+    task on a busy node gets a fraction of the CPU a local worker gets. Returns the niceness it runs at."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, 0)
+    except OSError:  # no CAP_SYS_NICE: it stays as Ray made it
+        pass
+    return os.getpriority(os.PRIO_PROCESS, 0)
+
+
 def _collect_range(config: dict, worker: int, ids: range, out_dir: str, events) -> dict:
     """One Ray task: close what an earlier attempt of this worker left cut, then :func:`collect_worker`."""
+    nice = _default_priority()
     repaired = repair_cut_logs(out_dir, worker=worker)
     batch: list[dict] = []
     last = [time.monotonic()]
@@ -98,17 +109,19 @@ def _collect_range(config: dict, worker: int, ids: range, out_dir: str, events) 
     flush()
     import ray
 
-    return {**result, "repaired": repaired, "node": ray.get_runtime_context().get_node_id(), "pid": os.getpid()}
+    return {**result, "repaired": repaired, "node": ray.get_runtime_context().get_node_id(), "pid": os.getpid(),
+            "nice": nice}
 
 
-def _init(ray, address: str | None, workers: int) -> bool:
-    """Connect to ``address`` or start a local runtime; True when this call started Ray (and must stop it)."""
+def start_ray(ray, address: str | None, cpus: int) -> bool:
+    """Connect to ``address`` or start a local runtime of ``cpus`` CPUs on 127.0.0.1; True when this call
+    started Ray (and must stop it), False where Ray was running in this process already."""
     if ray.is_initialized():  # a caller that runs several collections on one runtime (tools/bench_collect.py)
         return False
     quiet = {"logging_level": logging.WARNING, "log_to_driver": False}
     try:
         if address is None:
-            ray.init(address="local", _node_ip_address="127.0.0.1", num_cpus=workers, include_dashboard=False,
+            ray.init(address="local", _node_ip_address="127.0.0.1", num_cpus=cpus, include_dashboard=False,
                      **quiet)
         else:
             ray.init(address=address, **quiet)
@@ -135,7 +148,7 @@ def collect_ray(config: CollectConfig, resume: bool = False, address: str | None
 def _run_tasks(ray, config: CollectConfig, address: str | None, show_progress: bool,
                max_retries: int) -> CollectSummary:
     started_at, t0 = now(), time.perf_counter()
-    owned = _init(ray, address, config.workers)
+    owned = start_ray(ray, address, config.workers)
     try:
         events = ray.remote(num_cpus=0)(_Events).remote()
         task = ray.remote(_collect_range)

@@ -221,3 +221,39 @@ def _resume_point(out: Path, worker: int) -> int:
 
     first = sorted(out.glob(f"shard-{worker:03d}.part-*.mcap"))[0]
     return mcap_summary(first)["episodes"]
+
+
+# -- evaluate ---------------------------------------------------------------------------------------------------------
+
+def _without_timing(x):
+    if isinstance(x, dict):
+        return {k: _without_timing(v) for k, v in x.items() if k != "timing" and not k.endswith("_s")}
+    if isinstance(x, list):
+        return [_without_timing(v) for v in x]
+    return x
+
+
+@pytest.mark.slow
+def test_evaluate_on_ray_gives_the_local_results(tmp_path):
+    """Every scenario × set × policy run a Ray task: every attempt (object, pixel, angle, outcome, reason) and every
+    rate the same as in one local process; only the timings differ."""
+    pytest.importorskip("ray")
+    base = ["evaluate", "--policy", "random", "antipodal", "--scenario", "singular", "isolated", "--objects", "blocks",
+            "--grasps", "2", "--rounds", "1", "--image-size", str(SIZE), "--profile", "fast", "--seed", "4"]
+    docs = {}
+    for engine in ("local", "ray"):
+        proc = cli(*base, "--engine", engine, "--out", str(tmp_path / engine), check=0, timeout=600)
+        assert "blocks" in proc.stdout
+        docs[engine] = json.loads((tmp_path / engine / "results.json").read_text())["results"]
+    assert [(r["policy"], r["scenario"]) for r in docs["ray"]] == [
+        ("random", "singular"), ("antipodal", "singular"), ("random", "isolated"), ("antipodal", "isolated")]
+    assert all(r["attempts"] for r in docs["ray"])
+    assert _without_timing(docs["ray"]) == _without_timing(docs["local"])
+
+
+def test_evaluate_refuses_record_with_ray(tmp_path):
+    proc = cli("evaluate", "--policy", "random", "--engine", "ray", "--record", str(tmp_path / "e.mcap"), check=2)
+    assert proc.stderr.strip().splitlines() == [
+        "metagrasp evaluate: error: --record: not with --engine ray (the attempts stay on the nodes); "
+        "record a local run"]
+    assert not (tmp_path / "e.mcap").exists()
