@@ -14,7 +14,7 @@ import os
 import sys
 import warnings
 
-PACKAGES = ("mgdata.cli", "mgdata.export.cli", "mgrobot.cli", "mgmodel.cli", "metagrasp.demo")
+PACKAGES = ("mgdata.cli", "mgdata.export.cli", "mgrobot.cli", "mgmodel.cli", "metagrasp.demo", "metagrasp.recipe")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,6 +1,7 @@
 """Make a training checkpoint the shipped network (``--checkpoint pretrained``).
 
-    python tools/ship_pretrained.py RUN/best.pt --command "metagrasp recipe --out R" --data-seed 0 [--note TEXT]
+    python tools/ship_pretrained.py DIR/metagrasp.pt            # what `metagrasp recipe` exported
+    python tools/ship_pretrained.py RUN/best.pt --command "..." --data-seed 0 [--note TEXT]
 
 Writes ``mgmodel/weights/metagrasp.pt`` (package data): weights, model config, data record and
 training config, plus the provenance given here and the commit of this checkout. Refuses a file
@@ -17,6 +18,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mgdata import __version__  # noqa: E402
+from mgmodel.checkpoint import load_checkpoint  # noqa: E402
 from mgmodel.pretrained import current_commit, export_weights, pretrained_path  # noqa: E402
 
 LIMIT = 10 * 1024 * 1024
@@ -25,14 +27,21 @@ LIMIT = 10 * 1024 * 1024
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint", help="RUN/best.pt or RUN/last.pt")
-    p.add_argument("--command", required=True, help="the command that produced the checkpoint")
-    p.add_argument("--data-seed", type=int, required=True, help="the seed of its data collection")
+    p.add_argument("--command", help="the command that produced the checkpoint (default: its own provenance, "
+                                     "as `metagrasp recipe` writes it)")
+    p.add_argument("--data-seed", type=int, help="the seed of its data collection (default: its provenance's)")
     p.add_argument("--commit", help="the commit that trained it (default: this checkout's)")
     p.add_argument("--note", default="", help="a line for people (what it scored, what it is for)")
     p.add_argument("--dest", default=str(pretrained_path()), help="default: the package's weights file")
     args = p.parse_args(argv)
-    prov = {"command": args.command, "data_seed": args.data_seed, "commit": args.commit or current_commit(),
-            "software_version": __version__, "created": datetime.date.today().isoformat(), "note": args.note}
+    own = load_checkpoint(args.checkpoint).get("provenance") or {}
+    prov = {**own, "software_version": own.get("software_version", __version__),
+            "created": own.get("created", datetime.date.today().isoformat())}
+    for key, value in (("command", args.command), ("data_seed", args.data_seed), ("commit", args.commit),
+                       ("note", args.note or None)):
+        if value is not None:
+            prov[key] = value
+    prov.setdefault("commit", current_commit())
     dest = export_weights(args.checkpoint, args.dest, prov)
     size = dest.stat().st_size
     if size > LIMIT:

@@ -1,0 +1,111 @@
+"""``metagrasp recipe``: the headline network from a fresh clone — collect, train, export.
+
+collect (CGS; the procedural object set and domain randomization when this build has them) →
+train (small preset, 22× augmentation on the fly, held-out objects) → ``DIR/metagrasp.pt``, the
+best checkpoint without optimizer state and with its provenance (this command, the data seed, the
+commit): what ``tools/ship_pretrained.py`` turns into the shipped ``--checkpoint pretrained``.
+Every step resumes: running the recipe again continues a killed run. ``--evaluate`` adds the
+development yardstick (network against antipodal on household, singular).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import shlex
+import sys
+import time
+from pathlib import Path
+
+#: The training settings the demo measured (momentum SGD at lr 0.01 without the probability clip:
+#: the official clip stalls training from scratch at 224², see metagrasp/demo.py).
+TRAIN_SETTINGS = ("--preset", "small", "--arch", "metagrasp", "--augment", "random", "--momentum", "0.9",
+                  "--lr", "0.01", "--no-clip")
+#: ``--scale``: (episodes, training steps, evaluation grasps per object). ``full`` fits in
+#: 90 minutes on 2 cores; ``tiny`` is the end-to-end test.
+SCALES = {"full": (20000, 20000, 10), "paper": (6370, 8000, 10), "tiny": (64, 4, 1)}
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from mgdata.cliargs import at_least, one_line_errors
+
+    p = sub.add_parser("recipe", help="collect + train the headline network and export it (≈ 90 min on 2 cores)",
+                       description="Collect grasp episodes with the corrective grasp strategy, train the small "
+                                   "network with 22x augmentation on held-out objects, and export DIR/metagrasp.pt "
+                                   "(the best checkpoint with its provenance: this command, the data seed, the "
+                                   "commit), which tools/ship_pretrained.py makes the shipped --checkpoint "
+                                   "pretrained. Running it again continues a killed run.")
+    p.add_argument("--out", default="metagrasp-recipe", metavar="DIR", help="run folder (default ./metagrasp-recipe)")
+    p.add_argument("--scale", choices=SCALES, default="full",
+                   help="full (default: " + ", ".join(f"{k} = {v[0]} episodes / {v[1]} steps"
+                                                        for k, v in SCALES.items()) + ")")
+    p.add_argument("--objects", default=None, metavar="SET|DIR",
+                   help="training objects (default: procedural where this build has it, else train)")
+    p.add_argument("--samples", type=at_least(16), metavar="N", help="episodes to collect (default: the scale's)")
+    p.add_argument("--steps", type=at_least(1), metavar="S", help="training steps of batch 8 (default: the scale's)")
+    p.add_argument("--workers", type=at_least(1), default=2, metavar="N", help="collector processes (default 2)")
+    p.add_argument("--seed", type=at_least(0), default=0, metavar="S", help="seed of every step (default 0)")
+    p.add_argument("--evaluate", action="store_true",
+                   help="then evaluate the network against antipodal on household (singular)")
+    p.set_defaults(func=run_recipe)
+    one_line_errors(p)
+
+
+def default_objects() -> str:
+    """``procedural`` where the object generator is present, else the embedded train set."""
+    from mgrobot.sim.objects import resolve_objects
+
+    try:
+        resolve_objects("procedural:16")
+    except Exception:  # a build without the generator
+        return "train"
+    return "procedural"
+
+
+def _step(title: str, argv: list[str]) -> None:
+    from metagrasp.cli import main
+
+    print(f"\n== {title}\n   metagrasp {shlex.join(argv)}", file=sys.stderr, flush=True)
+    code = main(argv)
+    if code:
+        from mgdata.errors import DataError
+
+        raise DataError(f"recipe step '{title}' failed (exit {code}); fix it and run the recipe again to continue")
+
+
+def run_recipe(args) -> int:
+    from mgdata import __version__
+    from mgmodel.pretrained import current_commit, export_weights
+
+    samples, steps, grasps = SCALES[args.scale]
+    samples, steps = args.samples or samples, args.steps or steps
+    objects = args.objects or default_objects()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    data, run = out / "data", out / "run"
+    started = time.perf_counter()
+    resume = ["--resume"] if (data / "collect.json").exists() else []
+    _step("1/3 collect grasp episodes (corrective grasp strategy)",
+          ["collect", "--objects", objects, "--samples", str(samples), "--workers", str(args.workers),
+           "--seed", str(args.seed), "--out", str(data), *resume])
+    resume = ["--resume"] if (run / "last.pt").exists() else []
+    _step("2/3 train the affordance interpreter network",
+          ["train", "--data", str(data), "--out", str(run), "--steps", str(steps), "--seed", str(args.seed),
+           *TRAIN_SETTINGS, *resume])
+    best = run / "best.pt" if (run / "best.pt").exists() else run / "last.pt"
+    command = (f"metagrasp recipe --scale {args.scale} --objects {shlex.quote(objects)} --samples {samples} "
+               f"--steps {steps} --workers {args.workers} --seed {args.seed}")
+    provenance = {"command": command, "data_seed": args.seed, "commit": current_commit(),
+                  "software_version": __version__, "created": datetime.date.today().isoformat(),
+                  "objects": objects, "samples": samples, "steps": steps, "checkpoint": best.name}
+    weights = export_weights(best, out / "metagrasp.pt", provenance)
+    print(f"\n== 3/3 exported {weights} ({weights.stat().st_size / 2**20:.1f} MB)", file=sys.stderr)
+    if args.evaluate:
+        _step("evaluate: network against antipodal on household (singular)",
+              ["evaluate", "--policy", "network", "antipodal", "--checkpoint", str(weights), "--objects",
+               "household", "--grasps", str(grasps), "--seed", str(args.seed), "--out", str(out / "eval"),
+               "--force"])
+    minutes = (time.perf_counter() - started) / 60
+    print(f"recipe finished in {minutes:.1f} min: {weights}; ship it with "
+          f"`python tools/ship_pretrained.py {shlex.quote(str(weights))}`")
+    return 0
