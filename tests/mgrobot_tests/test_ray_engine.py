@@ -19,6 +19,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +33,7 @@ from mgdata.zarr import COLUMNS, ZarrShard  # noqa: E402
 from mgrobot.collect import COLLECT_FILE  # noqa: E402
 from mgrobot.collect.engine_ray import TASK_NAME  # noqa: E402
 
-from helpers import cli, logged_count, python_env, run_python, start_python  # noqa: E402
+from helpers import cli, python_env, run_python, start_python  # noqa: E402
 
 SIZE, BLOCK, SEED = 96, 8, 3
 
@@ -145,13 +146,13 @@ def cluster(monkeypatch):
         shutil.rmtree(root, ignore_errors=True)
 
 
-def _task_process(root: str):
-    """The process of one running collect task of this cluster (its title is ``ray::metagrasp-collect-WWW``)."""
+def _task_process(root: str, worker: int):
+    """The process running worker ``worker``'s collect task on this cluster (titled ``ray::metagrasp-collect-WWW``)."""
     import psutil
 
     for p in _cluster_processes(root):
         try:
-            if (p.cmdline() or [""])[0].startswith(f"ray::{TASK_NAME}-"):
+            if (p.cmdline() or [""])[0] == f"ray::{TASK_NAME}-{worker:03d}":
                 return p
         except psutil.Error:
             continue
@@ -175,13 +176,13 @@ def test_killed_task_on_a_two_node_cluster_gives_the_local_pools_dataset(tmp_pat
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 240
-        while logged_count(out) < 12:  # well into both ranges of 32
+        while min(_logged(out, w) for w in (0, 1)) < 5:  # both tasks well into their ranges of 32
             assert child.poll() is None, child.stderr.read()[-2000:]
-            assert time.monotonic() < deadline, "the Ray run logged no 12 episodes in 240 s"
+            assert time.monotonic() < deadline, "the Ray run's workers logged no 5 episodes each in 240 s"
             time.sleep(0.05)
-        victim = _task_process(root)
-        assert victim is not None, "no running collect task found"
-        killed_worker = int(victim.cmdline()[0].rsplit("-", 1)[1])
+        killed_worker = 0
+        victim = _task_process(root, killed_worker)
+        assert victim is not None, "worker 0's collect task is not running"
         os.kill(victim.pid, signal.SIGKILL)
         stdout, stderr = child.communicate(timeout=300)
     finally:
@@ -213,6 +214,21 @@ def test_killed_task_on_a_two_node_cluster_gives_the_local_pools_dataset(tmp_pat
     assert "0 new" in proc.stdout
     check_exact(out, n)
     assert [s.get("engine") for s in json.loads((out / COLLECT_FILE).read_text())["sessions"]] == ["ray", "ray"]
+
+
+def _logged(out: Path, worker: int) -> int:
+    """Episodes worker ``worker``'s MCAP parts hold right now (while it may be writing them)."""
+    from mgdata.mcap import mcap_summary
+
+    total = 0
+    for part in out.glob(f"shard-{worker:03d}.part-*.mcap"):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # an open part has no summary yet
+                total += mcap_summary(part)["episodes"]
+        except Exception:  # caught mid-write: look again next time
+            pass
+    return total
 
 
 def _resume_point(out: Path, worker: int) -> int:
