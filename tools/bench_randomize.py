@@ -29,17 +29,25 @@ def main() -> None:
     from mgrobot.sim.scene import GraspScene, SceneConfig
 
     common = dict(objects=args.objects, samples=args.trials, image_size=args.image_size)
-    runs = {"none": Collector(CollectConfig(randomize="none", **common)),
-            args.randomize: Collector(CollectConfig(randomize=args.randomize, **common))}
+    # the camera jitter moves the masks, hence the grasp pixels, so a run with it grasps (and steps physics)
+    # differently from "none"; the same profile with the camera fixed grasps exactly alike: its ratio is the
+    # pure cost of the other knobs
+    fixed = f"{args.randomize},camera_height_jitter=0,camera_tilt_deg=0"
+    profiles = {"none": "none", args.randomize: args.randomize, "camera fixed": fixed}
+    runs = {name: Collector(CollectConfig(randomize=spec, **common)) for name, spec in profiles.items()}
     seconds = dict.fromkeys(runs, 0.0)
-    for c in runs.values():
-        c.warm_up()
     knobs = runs[args.randomize].randomization
     tables = [(f, k) for f in knobs.table_families for k in range(knobs.table_variants)] if knobs else []
     t = time.perf_counter()
-    for family, variant in tables:  # what a long collection pays once: every table made and uploaded
-        runs[args.randomize].scene.set_table(table_texture(family, variant), (1, 1, 1), key=f"{family}-{variant}")
-    first_use = time.perf_counter() - t
+    for name in (args.randomize, "camera fixed"):
+        scene = runs[name].scene
+        for family, variant in tables:  # what a long collection pays once per worker: every table made and uploaded
+            scene.set_table(table_texture(family, variant), (1, 1, 1), key=f"{family}-{variant}")
+            scene.observe()  # the upload happens at the first render that shows it
+        scene.reset_randomization()
+    first_use = (time.perf_counter() - t) / 2
+    for c in runs.values():
+        c.warm_up()  # the time totals start here
     for start in range(0, args.trials, args.block):
         for name, c in runs.items():
             t = time.perf_counter()
@@ -47,22 +55,18 @@ def main() -> None:
                 c.trial(episode_id)
             seconds[name] += time.perf_counter() - t
     rate = {name: args.trials / s for name, s in seconds.items()}
-    # randomized images move the grasp pixels, so the two runs grasp differently and step physics a different
-    # number of times: the fair figure also prices the physics at the same steps
-    fair = {}
     for name, c in runs.items():
         sim = c.sim_totals()
-        other_s = seconds[name] - sim["physics_s"]
-        fair[name] = sim["physics_s"] / sim["steps"]
         print(f"{name:>12}: {rate[name]:.2f} trials/s ({seconds[name]:.1f} s for {args.trials}; physics "
               f"{sim['physics_s']:.1f} s for {sim['steps']} steps, render {sim['render_s']:.1f} s for "
-              f"{sim['renders']} renders, everything else {other_s:.1f} s)")
-        fair[name] = (other_s, sim["steps"])
-    steps = fair["none"][1]
-    step_s = runs["none"].sim_totals()["physics_s"] / steps
-    same = {name: args.trials / (other + steps * step_s) for name, (other, _) in fair.items()}
-    print(f"ratio {args.randomize}/none: {rate[args.randomize] / rate['none']:.3f} as run; "
-          f"{same[args.randomize] / same['none']:.3f} at the same physics steps (target ≥ 0.9)")
+              f"{sim['renders']} renders)")
+    base = runs["none"].sim_totals()
+    step_s = base["physics_s"] / base["steps"]
+    for name in (args.randomize, "camera fixed"):
+        sim = runs[name].sim_totals()
+        same = seconds[name] - sim["physics_s"] + base["steps"] * step_s  # its physics priced at none's steps
+        print(f"ratio {name}/none: {rate[name] / rate['none']:.3f} as run; "
+              f"{seconds['none'] / same:.3f} at the same physics steps (target ≥ 0.9)")
 
     print(f"first use of the {len(tables)} tables (made and uploaded once per worker, before the timed trials): "
           f"{first_use:.1f} s")

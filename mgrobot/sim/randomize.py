@@ -232,7 +232,7 @@ def sample(knobs: Randomization, rng: np.random.Generator, object_ids: list[str]
     rec["camera"] = {"height_offset": float(rng.uniform(-1, 1) * knobs.camera_height_jitter),
                      "tilt_deg": float(rng.uniform(0, knobs.camera_tilt_deg)),
                      "tilt_axis_deg": float(rng.uniform(0, 360))}
-    rec["noise_sigma"] = float(rng.uniform(*knobs.noise_sigma))
+    rec["noise_sigma"] = round(float(rng.uniform(*knobs.noise_sigma)) * 16) / 16  # as GraspScene.set_noise applies it
     rec["noise_seed"] = int(rng.integers(2 ** 31))
     return rec
 

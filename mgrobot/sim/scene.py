@@ -12,6 +12,7 @@ z forward) and ``K`` puts integer pixel indices at pixel centres.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 import zlib
@@ -300,8 +301,12 @@ class GraspScene:
         self.touch()
 
     def set_noise(self, sigma: float, seed: int) -> None:
-        """Add Gaussian noise of ``sigma`` (of 255) to every rgb rendered from now on, drawn from ``seed``."""
-        self._noise = (float(sigma), np.random.default_rng(seed)) if sigma > 0 else None
+        """Add Gaussian noise of ``sigma`` (of 255, applied in steps of 1/16) to every rgb rendered from now on.
+
+        Each render takes a window at a random offset (drawn from ``seed``) of one fixed bank of
+        unit-Gaussian samples: ≈ 0.5 ms at 224² instead of ≈ 2.5 ms for fresh draws.
+        """
+        self._noise = (int(round(sigma * 16)), np.random.default_rng(seed)) if sigma > 0 else None
         self._randomized = True
         self.touch()
 
@@ -502,9 +507,7 @@ class GraspScene:
         self.camera.take_picture()
         rgb = (np.clip(self.camera.get_picture("Color")[..., :3], 0, 1) * 255 + 0.5).astype(np.uint8)
         if self._noise is not None:
-            sigma, noise_rng = self._noise
-            noisy = rgb + sigma * noise_rng.standard_normal(rgb.shape, dtype=np.float32)
-            rgb = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+            rgb = self._add_noise(rgb)
         if self.config.shader == "minimal":
             ps = self.camera.get_picture("PositionSegmentation")
             depth = (-ps[..., 2]).astype(np.float32) / 1000.0
@@ -517,6 +520,14 @@ class GraspScene:
         self.stats.render_s += time.perf_counter() - t
         self.stats.renders += 1
         return obs
+
+    def _add_noise(self, rgb: np.ndarray) -> np.ndarray:
+        sixteenths, noise_rng = self._noise
+        n = rgb.size
+        bank = _noise_bank(2 * n)
+        start = int(noise_rng.integers(len(bank) - n))
+        unit16 = bank[start:start + n].reshape(rgb.shape).astype(np.int32)
+        return np.clip(rgb + ((unit16 * sixteenths + 128) >> 8), 0, 255).astype(np.uint8)
 
     def render(self, obj: PlacedObject | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rgb uint8 H×W×3, mask bool H×W of ``obj`` — or of all objects —, depth float32 m)."""
@@ -552,6 +563,13 @@ class GraspScene:
         if self._ray_z is None:
             return (self._camera_height - depth).astype(np.float32)
         return (self.world_T_camera[2, 3] + depth * self._ray_z).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=4)
+def _noise_bank(n: int) -> np.ndarray:
+    """``n`` samples of 16·N(0, 1) as int8, the same in every process (GraspScene.set_noise)."""
+    bank = np.random.default_rng(0).standard_normal(n, dtype=np.float32) * 16
+    return np.clip(np.rint(bank), -127, 127).astype(np.int8)
 
 
 def _hull_volume(points: np.ndarray) -> float:
