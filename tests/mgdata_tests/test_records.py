@@ -84,3 +84,43 @@ def test_schema_refuses_newer_major_and_names_migrate_for_older_minor():
 def test_angle_bins():
     assert [index_of_angle(angle_of_index(i)) for i in range(16)] == list(range(16))
     assert index_of_angle(2 * math.pi - 0.01) == 0
+
+
+def test_source_and_randomization_round_trip():
+    ep = synthetic_episode(2)
+    ep.objects[0].source = "procedural:mug"
+    ep.randomization = {"profile": "standard", "table": None, "objects": [{"id": ep.objects[0].id, "colour": None}],
+                        "light": {"direction": [0.0, 0.6, -0.8], "colour": [1.0, 1.0, 1.0], "intensity": 0.7,
+                                  "ambient": 0.4},
+                        "camera": {"height_offset": 0.01, "tilt_deg": 0.5, "tilt_axis_deg": 90.0},
+                        "noise_sigma": 2.0, "noise_seed": 3}
+    meta = ep.meta()
+    validate("metagrasp.grasp_episode", meta)
+    back = Episode.from_meta(meta, _images(ep))
+    assert episodes_equal(ep, back) and back.objects[0].source == "procedural:mug"
+    assert synthetic_episode(2).meta()["scene"]["randomization"] == {"profile": "none"}
+
+
+def test_episode_hop_v1_2_to_v1_3_fills_no_randomization_and_empty_sources():
+    import json
+
+    from mgdata.migrate import HOPS, upgrade
+    from mgdata.migrate.hops import episode_v1_2_to_v1_3
+
+    meta = synthetic_episode(0, size=32).meta()
+    old = json.loads(json.dumps(meta))
+    del old["scene"]["randomization"]
+    for o in old["scene"]["objects"]:
+        del o["source"]
+    old["schema_version"] = "1.2"
+    with pytest.raises(VersionError, match="migrate"):
+        validate("metagrasp.grasp_episode", old)
+    assert HOPS[("metagrasp.grasp_episode", "1.2")].upgrade is episode_v1_2_to_v1_3
+    new = upgrade(old)
+    validate("metagrasp.grasp_episode", new)
+    assert new["scene"]["randomization"] == {"profile": "none"}
+    assert all(o["source"] == "" for o in new["scene"]["objects"])
+    assert new == meta, "a synthetic episode is unrandomized and sourceless: the hop restores it exactly"
+    kept = upgrade({**old, "scene": {**old["scene"], "objects": [{**o, "source": "a.obj"} for o in
+                                                                   old["scene"]["objects"]]}})
+    assert all(o["source"] == "a.obj" for o in kept["scene"]["objects"]), "the hop keeps what is there"

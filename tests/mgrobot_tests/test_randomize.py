@@ -117,27 +117,6 @@ def test_records_are_schema_valid_and_bad_values_refused():
         validate(EPISODE_SCHEMA, doc)
 
 
-def test_migration_hop_from_v1_2():
-    from mgdata.migrate import upgrade
-    from mgdata.migrate.hops import episode_v1_2_to_v1_3
-    from mgdata.synthetic import synthetic_episode
-
-    meta = synthetic_episode(0, size=32).meta()
-    old = json.loads(json.dumps(meta))
-    del old["scene"]["randomization"]
-    for o in old["scene"]["objects"]:
-        del o["source"]
-    old["schema_version"] = "1.2"
-    with pytest.raises(DataError, match="migrate"):
-        validate(EPISODE_SCHEMA, old)
-    new = upgrade(old)
-    assert new == episode_v1_2_to_v1_3(old)
-    validate(EPISODE_SCHEMA, new)
-    assert new["scene"]["randomization"] == {"profile": "none"}
-    assert all(o["source"] == "" for o in new["scene"]["objects"])
-    assert new == {**meta, "software_version": new["software_version"]}
-
-
 # ---------------------------------------------------------------------- real SAPIEN
 
 
