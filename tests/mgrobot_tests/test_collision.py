@@ -107,8 +107,8 @@ def test_coacd_decomposes_once_then_reads_its_cache(tmp_path, own_cache):
     first_s = time.perf_counter() - t
     assert 3 <= len(first.parts) <= collision.COACD_SETTINGS["max_convex_hull"]
     assert sum(trimesh.convex.convex_hull(p).volume for p in first.parts) < 1.15 * fork_mesh().volume
-    cached = sorted(own_cache.glob("*.npz"))
-    assert len(cached) == 1 and not [p for p in own_cache.iterdir() if p.suffix != ".npz"]
+    cached = list(own_cache.iterdir())
+    assert len(cached) == 1 and cached[0].suffix == ".npz"  # one file, and no temporary left beside it
     t = time.perf_counter()
     second = load_mesh(path, collision="coacd")
     assert time.perf_counter() - t < max(0.05, first_s / 5)
@@ -170,13 +170,15 @@ def test_a_mesh_folder_decomposes_its_misses_in_parallel(tmp_path, own_cache):
 def test_kit_scans_load_decomposed(tmp_path, own_cache):
     folder = tmp_path / "kit"
     folder.mkdir()
-    for name in ("Pony_800_tex.obj", "Amicelli_800_tex.obj", "Moon_800_tex.obj"):
+    for name in ("Sprudelflasche_800_tex.obj", "Amicelli_800_tex.obj", "Marjoram_800_tex.obj"):  # CoACD: < 1 s each
         shutil.copy(KIT / name, folder / name)
     t = time.perf_counter()
     models = load_mesh_folder(folder)
     first_s = time.perf_counter() - t
-    assert [m.id for m in models] == ["Amicelli_800_tex", "Moon_800_tex", "Pony_800_tex"]
-    assert all(1 <= len(m.parts) <= 16 for m in models) and len(models[2].parts) > 1
+    assert [m.id for m in models] == ["Amicelli_800_tex", "Marjoram_800_tex", "Sprudelflasche_800_tex"]
+    assert [len(m.parts) > 1 for m in models] == [False, True, True]  # a box of sweets is convex, bottles are not
+    assert all(len(m.parts) <= collision.COACD_SETTINGS["max_convex_hull"] for m in models)
+    assert len(list(own_cache.iterdir())) == 2
     t = time.perf_counter()
     again = load_mesh_folder(folder)
     assert time.perf_counter() - t < first_s / 5
