@@ -24,13 +24,14 @@ from __future__ import annotations
 
 import logging
 import os
+import socket
 import time
 from collections import Counter
 from typing import Callable
 
 from mgdata.errors import DataError
 
-from mgrobot.collect.config import CollectConfig
+from mgrobot.collect.config import CollectConfig, check_run
 from mgrobot.collect.pool import CollectSummary, ProgressBar, now, run_collection
 from mgrobot.collect.repair import repair_cut_logs
 from mgrobot.collect.resources import worker_bytes
@@ -118,6 +119,13 @@ def start_ray(ray, address: str | None, cpus: int) -> bool:
     started Ray (and must stop it), False where Ray was running in this process already."""
     if ray.is_initialized():  # a caller that runs several collections on one runtime (tools/bench_collect.py)
         return False
+    if address not in (None, "auto"):  # Ray itself retries an address where nothing listens for minutes
+        host, _, port = address.rpartition(":")
+        try:
+            socket.create_connection((host, int(port)), timeout=10).close()
+        except OSError as e:
+            raise DataError(f"--address {address}: no Ray head node answers there ({e.strerror or e}); start one "
+                            "with `ray start --head`, or give its address") from None
     quiet = {"logging_level": logging.WARNING, "log_to_driver": False}
     try:
         if address is None:
@@ -137,31 +145,33 @@ def collect_ray(config: CollectConfig, resume: bool = False, address: str | None
     """:func:`mgrobot.collect.collect` with every worker a Ray task, on a local runtime or the cluster at ``address``.
 
     A local runtime checks this machine's CPUs and memory as the local pool does; a cluster's are
-    its scheduler's to place.
+    its scheduler's to place. Ray is reached before the folder is touched, so a cluster that is not
+    there leaves nothing behind.
     """
     ray = import_ray()
     address = parse_address(address)
-    return run_collection(config, resume, lambda lock: _run_tasks(ray, config, address, show_progress, max_retries),
-                          warn=warn, local=address is None)
-
-
-def _run_tasks(ray, config: CollectConfig, address: str | None, show_progress: bool,
-               max_retries: int) -> CollectSummary:
-    started_at, t0 = now(), time.perf_counter()
+    check_run(config, resume)  # a refused folder costs no Ray start
     owned = start_ray(ray, address, config.workers)
     try:
-        events = ray.remote(num_cpus=0)(_Events).remote()
-        task = ray.remote(_collect_range)
-        pending = {}
-        for w in range(config.workers):
-            ref = task.options(name=f"{TASK_NAME}-{w:03d}", num_cpus=1, memory=worker_bytes(config.image_size),
-                               max_retries=max_retries, retry_exceptions=False).remote(
-                config.to_dict(), w, config.worker_ids(w), config.out, events)
-            pending[ref] = w
-        results, starts = _follow(ray, config, pending, events, show_progress, t0)
+        return run_collection(config, resume, lambda lock: _run_tasks(ray, config, show_progress, max_retries),
+                              warn=warn, local=address is None)
     finally:
         if owned:
             ray.shutdown()
+
+
+def _run_tasks(ray, config: CollectConfig, show_progress: bool, max_retries: int) -> CollectSummary:
+    started_at, t0 = now(), time.perf_counter()
+    events = ray.remote(num_cpus=0, max_restarts=-1)(_Events).remote()  # a lost node's actor comes back empty
+    task = ray.remote(_collect_range)
+    pending = {}
+    for w in range(config.workers):
+        ref = task.options(name=f"{TASK_NAME}-{w:03d}", num_cpus=1, memory=worker_bytes(config.image_size),
+                           max_retries=max_retries, retry_exceptions=False).remote(
+            config.to_dict(), w, config.worker_ids(w), config.out, events)
+        pending[ref] = w
+    results, starts = _follow(ray, config, pending, events, show_progress, t0)
+    ray.kill(events)
     workers = [results[w] for w in sorted(results)]
     summary = CollectSummary(config, workers, time.perf_counter() - t0, started=started_at)
     summary.repaired = [r for w in workers for r in w["repaired"]]
@@ -180,7 +190,11 @@ def _follow(ray, config: CollectConfig, pending: dict, events, show_progress: bo
     starts = Counter()
 
     def take() -> None:
-        for event in ray.get(events.take.remote()):
+        try:
+            batch = ray.get(events.take.remote(), timeout=30)
+        except ray.exceptions.RayError:  # the events' actor is being restarted: only the bar misses them
+            return
+        for event in batch:
             starts[event["worker"]] += event["event"] == "start"
             bar.event(event)
 

@@ -73,6 +73,7 @@ def test_without_ray_the_error_names_the_extra(tmp_path):
     (["--engine", "ray", "--address", "nohost"], "--address nohost: give auto or HOST:PORT"),
     (["--engine", "ray", "--address", "127.0.0.1:0"], "--address 127.0.0.1:0: give auto or HOST:PORT"),
     (["--address", "127.0.0.1:6379"], "--address: only with --engine ray"),
+    (["--engine", "ray", "--address", "127.0.0.1:1"], "--address 127.0.0.1:1: no Ray head node answers there"),
 ])
 def test_bad_address_is_one_line(tmp_path, more, says):
     pytest.importorskip("ray")
