@@ -274,3 +274,18 @@ def test_evaluate_refuses_record_with_ray(tmp_path):
         "metagrasp evaluate: error: --record: not with --engine ray (the attempts stay on the nodes); "
         "record a local run"]
     assert not (tmp_path / "e.mcap").exists()
+
+
+@pytest.mark.slow
+def test_bench_compares_ray_with_the_local_pool():
+    """``tools/bench_collect.py --engine ray``: both engines per worker count, their ratio and the 1 -> 2 scaling."""
+    pytest.importorskip("ray")
+    out = run_python("tools/bench_collect.py", "--engine", "ray", "--workers", "1,2", "--trials", "2", "--rounds", "1",
+                     "--image-size", str(SIZE), "--profile", "fast", "--objects", "blocks", check=0, timeout=600).stdout
+    rows = {tuple(line.split()[:2]): line.split() for line in out.splitlines() if line.split()[:2] in (
+        ["1", "local"], ["1", "ray"], ["2", "local"], ["2", "ray"])}
+    assert len(rows) == 4, out
+    for (workers, _), cells in rows.items():
+        assert int(cells[2]) >= 2 * int(workers) and float(cells[3]) > 0 and float(cells[4]) > 0, out
+    assert rows[("2", "ray")][5].endswith("x"), out  # the ray/local ratio of steady trials/s
+    assert "scaling local 1 -> 2 workers:" in out and "ray 1 -> 2 workers:" in out, out
