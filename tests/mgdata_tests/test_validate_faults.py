@@ -276,7 +276,7 @@ def test_a_truncated_v1_0_mcap_is_recovered_by_one_command(tmp_path):
     one_line(cli("migrate", cut), 2, r"truncated MCAP .*`metagrasp migrate .*cut.mcap --out NEW.mcap`")
     fixed = tmp_path / "fixed.mcap"
     out = cli("migrate", cut, "--out", fixed, check=0).stdout
-    assert re.search(r"recovered 2 complete episodes of .*cut.mcap into .*fixed.mcap \(v1\.2\)", out), out
+    assert re.search(r"recovered 2 complete episodes of .*cut.mcap into .*fixed.mcap \(v1\.3\)", out), out
     assert digest(cut) == before and not (tmp_path / "x.zarr").exists()
     one_line(cli("validate", fixed), 0, r"^ok .*: mcap, 2 episodes", "stdout")
     fresh = [synthetic_episode(i, seed=7, size=32, shard="fixture-v1_0") for i in range(2)]
