@@ -82,10 +82,6 @@ class ProceduralSet(Sequence):
         self.size, self.seed, self.keep = int(size), int(seed), int(keep)
         self._memo: OrderedDict[int, ObjectModel] = OrderedDict()
 
-    @property
-    def name(self) -> str:
-        return PROCEDURAL
-
     def __len__(self) -> int:
         return self.size
 
