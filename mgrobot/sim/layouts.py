@@ -21,17 +21,26 @@ if TYPE_CHECKING:
     from mgrobot.sim.scene import GraspScene, Observation, PlacedObject
 
 __all__ = ["APART_GAP", "MIN_VISIBLE", "PILE_BOX_HALF", "base_id", "clear", "drop_pile", "instances", "keep_in_view",
+           "min_visible",
            "place_apart", "remove_lost"]
 
 PILE_BOX_HALF = 0.11  # m: pile objects are dropped into a 22 cm box, taken away before the first grasp
 APART_GAP = 0.03  # m kept free between isolated objects (room for a finger), relaxed if they do not fit
-MIN_VISIBLE = 20  # pixels; fewer means the object fell out of view
+MIN_VISIBLE = 20  # pixels at 224²; fewer means the object fell out of view (see min_visible)
 
 
-def remove_lost(scene: GraspScene, min_visible: int = MIN_VISIBLE) -> int:
-    """Remove the objects in play that left the workspace or the view; returns how many."""
+def min_visible(scene: GraspScene) -> int:
+    """:data:`MIN_VISIBLE` at this scene's image size: the same area of table, never under 4 pixels
+    (at 64² a small prism standing upright shows 17 pixels and was taken for lost)."""
+    return max(4, round(MIN_VISIBLE * (scene.config.image_size / 224) ** 2))
+
+
+def remove_lost(scene: GraspScene, visible: int | None = None) -> int:
+    """Remove the objects in play that left the workspace or the view (fewer than ``visible`` pixels,
+    default :func:`min_visible`); returns how many."""
     obs = scene.observe()
-    lost = [o for o in scene.in_play() if not scene.on_table(o) or obs.mask(o).sum() < min_visible]
+    visible = min_visible(scene) if visible is None else visible
+    lost = [o for o in scene.in_play() if not scene.on_table(o) or obs.mask(o).sum() < visible]
     for obj in lost:
         scene.remove_object(obj)
     return len(lost)
@@ -44,7 +53,7 @@ def keep_in_view(scene: GraspScene, obj: PlacedObject, rng: np.random.Generator,
     for placed in range(tries):
         if not obj.body.kinematic and scene.on_table(obj):
             obs = scene.observe()
-            if obs.mask(obj).sum() >= MIN_VISIBLE:
+            if obs.mask(obj).sum() >= min_visible(scene):
                 return obs, placed
         scene.place_object(obj, rng)
     raise DataError(f"{obj.model.id}: not in view after {tries} placements (is it larger than the workspace?)")

@@ -27,7 +27,7 @@ from mgdata.errors import DataError
 from mgdata.records import N_ANGLES, Episode, Grasp, SceneObject, Trajectory, angle_of_index, index_of_angle
 
 from mgrobot.sim.constants import COLLECTORS
-from mgrobot.sim.layouts import MIN_VISIBLE, keep_in_view
+from mgrobot.sim.layouts import keep_in_view, min_visible
 
 if TYPE_CHECKING:
     from mgrobot.sim.gripper import GraspOutcome, Gripper
@@ -79,7 +79,7 @@ def run_trial(scene: GraspScene, gripper: Gripper, obj: PlacedObject | None, rng
     if obj is None:
         obs = scene.observe()
         pre_mask = obs.mask()
-        if pre_mask.sum() < MIN_VISIBLE:
+        if pre_mask.sum() < min_visible(scene):
             raise DataError("pile trial: no object in view")
     else:
         obs, _ = keep_in_view(scene, obj, rng)

@@ -161,3 +161,13 @@ def test_mesh_folder_loads_kit_scans_and_rejects_a_broken_file(sim, tmp_path):
         assert scene.on_table(obj) and scene.render(obj)[1].sum() > 100
         episode = run_trial(scene, gripper, obj, rng)
         assert episode.objects[0].mesh_hash == m.mesh_hash
+
+
+def test_the_lost_object_threshold_is_the_same_table_area_at_every_image_size():
+    from types import SimpleNamespace
+
+    from mgrobot.sim.layouts import MIN_VISIBLE, min_visible
+
+    at = lambda size: min_visible(SimpleNamespace(config=SimpleNamespace(image_size=size)))  # noqa: E731
+    assert at(224) == MIN_VISIBLE and at(448) == 4 * MIN_VISIBLE
+    assert at(96) == 4 and at(64) == 4  # a 17-pixel prism at 64² is in view
