@@ -91,6 +91,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=at_least(1), help="worker processes (default: one per core)")
     p.add_argument("--codec", choices=("lz4", "zstd"), default="lz4",
                    help="image compressor (default lz4: fastest to read; zstd: smaller, slower)")
+    p.add_argument("--force", action="store_true",
+                   help="replace an existing DST (an input never); the old shard stays until the new one is complete")
     p.set_defaults(func=_flushed(_augment))
 
 
@@ -238,9 +240,9 @@ def _augment(args) -> int:
 
     *given, dest = args.paths
     sources = expand_inputs(given, kind="zarr")
-    _claim(dest, [*given, *sources], None, folder=True)
+    _claim(dest, [*given, *sources], args.force, folder=True)
     t0 = time.perf_counter()
-    shard = materialize(sources, dest, block=args.block, workers=args.workers, codec=args.codec)
+    shard = materialize(sources, dest, block=args.block, workers=args.workers, codec=args.codec, replace=args.force)
     seconds = time.perf_counter() - t0
     attrs, (stored, raw) = shard.attrs, shard.nbytes()
     print(f"wrote {len(shard)} samples ({attrs['source_samples']} sources × {len(attrs['variants'])} variants) to "

@@ -139,8 +139,11 @@ def _clear_partial(partial: str) -> None:
 
 def materialize(sources, dest: str | os.PathLike, *, block: int = DEFAULT_BLOCK, workers: int | None = None,
                 codec: str = "lz4", variants: Sequence = VARIANTS, progress: bool = True,
-                task_blocks: int = TASK_BLOCKS) -> AugmentedShard:
+                task_blocks: int = TASK_BLOCKS, replace: bool = False) -> AugmentedShard:
     """Write every item of ``AugmentedView(sources, variants)`` to the new local shard ``dest``.
+
+    ``replace`` allows an existing ``dest``: it stays whole until the new shard is complete, then
+    the two are swapped (a kill at any point leaves the old shard or the new one, never half).
 
     ``workers`` processes (default: all cores; 1 = in this process) each make whole runs of
     ``task_blocks`` output blocks, reading their sources once. Returns the committed shard.
@@ -152,7 +155,7 @@ def materialize(sources, dest: str | os.PathLike, *, block: int = DEFAULT_BLOCK,
     if local is None:
         raise DataError(f"{dest}: augmented shards are written to local paths (the final rename is the commit); "
                         f"write locally, then copy")
-    if os.path.exists(local):
+    if os.path.exists(local) and not replace:
         raise DataError(f"{dest}: already exists; choose a new output path")
     if codec not in CODECS:
         raise DataError(f"codec: {codec!r} is not one of {', '.join(CODECS)}")
@@ -187,7 +190,13 @@ def materialize(sources, dest: str | os.PathLike, *, block: int = DEFAULT_BLOCK,
         for name, values in columns.items():  # every chunk stored, zeros too: an absent one is then damage
             group[name].with_config({"write_empty_chunks": True})[:] = values.astype(AUG_COLUMNS[name])
         group.update_attributes({"count": n})  # the commit marker, written last
-        os.replace(partial, local)
+        if os.path.lexists(local):
+            aside = local.rstrip("/") + f".old-{os.getpid()}"
+            os.replace(local, aside)
+            os.replace(partial, local)
+            shutil.rmtree(aside, ignore_errors=True)
+        else:
+            os.replace(partial, local)
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
         raise

@@ -273,3 +273,20 @@ def test_augment_verb(source, tmp_path, capsys):
     assert main(["augment", *paths, str(dst)]) == 2
     assert "already exists" in capsys.readouterr().err
     assert main(["augment", str(dst)]) == 2
+
+
+def test_force_replaces_an_existing_output_only_once_the_new_one_is_complete(source, tmp_path):
+    """``augment --force``: the old shard stays whole until the new one is written, then the two swap; an input is
+    still refused."""
+    from helpers import cli
+
+    paths, _ = source
+    dst = tmp_path / "aug.zarr"
+    materialize(paths[:1], dst, block=8, workers=1, progress=False)
+    first = len(AugmentedShard(dst))
+    refused = cli("augment", *paths, str(dst), "--workers", "1", check=2)
+    assert "pass --force" in refused.stderr and len(AugmentedShard(dst)) == first
+    cli("augment", *paths, str(dst), "--workers", "1", "--force", check=0)
+    assert len(AugmentedShard(dst)) == len(_view(tuple(paths))) > first
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["aug.zarr"]  # nothing aside or partial left
+    assert "is the input" in cli("augment", *paths, paths[0], "--force", check=2).stderr
