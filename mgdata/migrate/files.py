@@ -80,16 +80,25 @@ def rewrite_mcap(src: str, dst: str, transform: Callable[[dict], dict], recover:
     file; a chunk ends after every episode as in :class:`mgdata.mcap.McapWriter`. The messages of
     an episode are held until its ``/episode`` record arrives, so a truncated ``src`` ends ``dst``
     after its last complete episode: with ``recover`` that is the result, without it a DataError.
+
+    The log times follow the time model of :class:`mgdata.mcap.McapWriter` (docs/DESIGN.md §4):
+    an episode's messages are written in time order and the whole episode is shifted, where it
+    would overlap the previous one, to start ``EPISODE_GAP_NS`` after it. Files written before the
+    time model (their trajectories ran past the next episode's start) come out with monotonic
+    channels and no overlapping chunks; the stamps inside the copied payloads keep their values.
+    Mesh attachments are carried over, each written before the episode it preceded.
     """
-    from mcap.records import Message, Metadata
+    from mcap.records import Attachment, Message, Metadata
     from mcap.writer import CompressionType, Writer
 
     from mgdata.mcap import EPISODE_TOPIC, Scan
-    from mgdata.mcap.writer import CHUNK_SIZE
+    from mgdata.mcap.writer import CHUNK_SIZE, EPISODE_GAP_NS
 
     scan = Scan(Path(src))
     channels = {}
     held: list = []  # (message, data) of the episode being read, written when its /episode arrives
+    attachments: list = []  # attachments met since the last complete episode
+    free = 0  # the earliest log time the next episode may start at
     n = 0
     with open(dst, "wb") as f:
         w = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD, enable_crcs=True, enable_data_crcs=True)
@@ -100,15 +109,24 @@ def rewrite_mcap(src: str, dst: str, transform: Callable[[dict], dict], recover:
                 if rec.name == "metagrasp":
                     meta["schema_version"] = CURRENT[EPISODE_SCHEMA]
                 w.add_metadata(rec.name, meta)
+            elif isinstance(rec, Attachment):
+                attachments.append(rec)
             elif isinstance(rec, Message):
                 ch = scan.channels[rec.channel_id]
                 if ch.topic != EPISODE_TOPIC:
                     held.append((rec, rec.data))
                     continue
                 held.append((rec, json.dumps(transform(json.loads(rec.data)), separators=(",", ":")).encode()))
+                held.sort(key=lambda item: item[0].log_time)  # stable: ties keep the file's order
+                shift = max(0, free - held[0][0].log_time)
+                for a in attachments:
+                    w.add_attachment(log_time=held[0][0].log_time + shift, create_time=a.create_time, name=a.name,
+                                     media_type=a.media_type, data=a.data)
                 for msg, data in held:
-                    _copy_message(w, scan, channels, msg, data)
+                    _copy_message(w, scan, channels, msg, data, shift)
+                free = held[-1][0].log_time + shift + EPISODE_GAP_NS
                 held.clear()
+                attachments.clear()
                 w.flush()
                 n += 1
         w.finish()
@@ -118,8 +136,9 @@ def rewrite_mcap(src: str, dst: str, transform: Callable[[dict], dict], recover:
     return n
 
 
-def _copy_message(w, scan, channels: dict, rec, data: bytes) -> None:
-    """Write one message of ``scan`` into writer ``w``, registering its schema and channel on first use."""
+def _copy_message(w, scan, channels: dict, rec, data: bytes, shift: int = 0) -> None:
+    """Write one message of ``scan`` into writer ``w``, ``shift`` ns later, registering its schema and
+    channel on first use."""
     from mcap.well_known import MessageEncoding, SchemaEncoding
 
     from mgdata.mcap import EPISODE_TOPIC
@@ -135,8 +154,8 @@ def _copy_message(w, scan, channels: dict, rec, data: bytes) -> None:
             sid = w.register_schema(s.name, s.encoding, s.data)
             enc = ch.message_encoding
         channels[rec.channel_id] = w.register_channel(ch.topic, enc, sid, dict(ch.metadata))
-    w.add_message(channels[rec.channel_id], log_time=rec.log_time, publish_time=rec.publish_time, data=data,
-                  sequence=rec.sequence)
+    w.add_message(channels[rec.channel_id], log_time=rec.log_time + shift, publish_time=rec.publish_time + shift,
+                  data=data, sequence=rec.sequence)
 
 
 def mcap_is_cut(path: str) -> bool:

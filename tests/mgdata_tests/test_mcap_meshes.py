@@ -197,3 +197,16 @@ def test_the_payload_checksum_is_sha256_of_what_is_drawn():
     box = box_mesh()
     data = encode_mesh(box)
     assert hashlib.sha256(box.vertices.tobytes() + box.faces.tobytes()).hexdigest().encode() in data
+
+
+def test_migrate_carries_the_meshes_over(tmp_path):
+    box, ring = box_mesh(), ring_mesh(0.001)
+    path = tmp_path / "run.mcap"
+    with McapWriter(path, meshes={box.key: box, ring.key: ring}) as w:
+        w.write(with_mesh(synthetic_episode(0, size=32), box))
+        w.write(with_mesh(synthetic_episode(1, size=32), ring))
+    out = tmp_path / "migrated.mcap"
+    cli("migrate", path, "--out", out, check=0)
+    assert [a.name for a in attachments(out)] == [a.name for a in attachments(path)]
+    assert set(read_meshes(out).meshes) == {box.key, ring.key}
+    assert_clean(out)

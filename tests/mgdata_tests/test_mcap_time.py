@@ -133,21 +133,18 @@ def test_converted_files_pass_rerun_check(tmp_path):
 
 def test_an_older_file_is_found_out_read_and_converted(tmp_path):
     """The frozen v1.0 fixture was written before the time model: Rerun's checker and validate both say so,
-    it still reads (after migrate, as every v1.0 file), and convert puts it on the model."""
+    it still reads, and migrate (as every v1.0 file needs) or convert puts it on the model."""
     old = tmp_path / "old.mcap"
     shutil.copyfile(FIXTURE, old)
     rows = check(old)
     status, chunks, issues = rows["/tf"]
     assert status == "PROBLEM" and "unordered chunks on message_log_time" in issues, rows
     assert re.search(r"^\s*Overlapping time ranges\s+yes$", rerun("mcap", "info", old), re.M)
-    migrated = tmp_path / "migrated.mcap"
-    cli("migrate", old, "--out", migrated, check=0)  # copies the records, old times included
-    proc = cli("validate", migrated, check=0)
     unordered = int(re.match(r"(\d+) unordered chunks on message_log_time", issues)[1])
-    assert proc.stdout.startswith("ok "), proc.stdout
-    assert f"log times out of order (/tf unordered in {unordered} of {chunks} chunks; chunk time ranges overlap): " \
-           f"written before the time model" in proc.stdout and "`metagrasp convert`" in proc.stdout, proc.stdout
-    assert proc.stdout.count("\n") == 1
+    assert unordered > 0
+    migrated = tmp_path / "migrated.mcap"
+    cli("migrate", old, "--out", migrated, check=0)  # re-timed onto the model, payloads copied byte for byte
+    assert_clean(migrated)
     fresh = tmp_path / "fresh.mcap"
     cli("convert", migrated, fresh, check=0)
     assert_clean(fresh)
