@@ -11,6 +11,13 @@ across rounds as in a real session. Worker processes that a worker count leaves 
     .venv/bin/python tools/bench_collect.py --workers 2 --trials 96 --rounds 4
     .venv/bin/python tools/bench_collect.py --engine ray   # whole collections: Ray tasks against the local pool
 
+``--collision-vs-hull`` compares collision shapes instead: collecting from a mesh folder (default
+the KIT scans) with decomposed meshes (``--collision``, default auto; the cache is warmed first and
+that time reported, not counted) against ``hull``, two sets of warm workers alternated round by
+round on the same episode ids; every model's bodies are cooked before the first round.
+
+    .venv/bin/python tools/bench_collect.py --collision-vs-hull --workers 2 --trials 48 --rounds 4
+
 ``--engine ray`` compares engines instead: whole collections (``collect`` and ``collect_ray`` on
 one local Ray runtime started once, as a cluster would be), alternated round by round on the same
 seed, so both run the very same trials. "steady" is trials over the slowest worker's collecting
@@ -34,9 +41,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mgdata.recording import ShardSink, shard_name  # noqa: E402
 from mgrobot.collect import CollectConfig, Collector, WorkerStats, fill  # noqa: E402
+from mgrobot.sim.constants import COLLISIONS, SET_NAMES  # noqa: E402
+
+KIT = Path(__file__).resolve().parents[2] / "shared" / "objects" / "kit"
 
 
-def _worker(conn, config: dict, worker: int, out: str) -> None:
+def _worker(conn, config: dict, worker: int, out: str, precook: bool = False) -> None:
     """A warm worker: builds its scene and its sink once, then runs (mode, count) commands until told to stop.
 
     "full" records the next ``count`` ids of its range; "bare" runs the ``count`` ids that "full"
@@ -45,6 +55,9 @@ def _worker(conn, config: dict, worker: int, out: str) -> None:
     os.environ.setdefault("LP_NUM_THREADS", "1")
     cfg = CollectConfig.from_dict(config)
     collector = Collector(cfg, shard_name(worker))
+    if precook:  # every model's collision bodies built now, not in the first trial that draws it
+        for model in collector.models:
+            collector.scene.remove_object(collector.scene.add_object(model))
     conn.send({"warm_up_s": collector.warm_up()})
     ids = range(worker * 10**6, (worker + 1) * 10**6)
     with ShardSink(out, worker, ids, image_size=cfg.image_size, block=cfg.block) as sink:
@@ -97,10 +110,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--block", type=int, default=CollectConfig.block)
     ap.add_argument("--engine", choices=("pool", "ray"), default="pool",
                     help="pool: bare loop against full collector (default); ray: Ray tasks against the local pool")
+    ap.add_argument("--collision-vs-hull", action="store_true",
+                    help="compare collecting from a mesh folder (--objects, default the KIT scans) with --collision "
+                         "against hull instead")
+    ap.add_argument("--collision", choices=COLLISIONS, default="auto",
+                    help="--collision-vs-hull: the collision compared with hull (default auto)")
     args = ap.parse_args(argv)
     counts = sorted({int(x) for x in args.workers.split(",")})
     if args.engine == "ray":
         return _engines(args, counts)
+    if args.collision_vs_hull:
+        return _collisions(args, counts)
     config = CollectConfig(objects=args.objects, samples=10**9, workers=max(counts), collector=args.collector,
                            image_size=args.image_size, profile=args.profile, block=args.block).to_dict()
 
@@ -215,6 +235,83 @@ def _engines(args, counts: list[int]) -> int:
         lo, hi = counts[0], counts[-1]
         print("scaling " + ", ".join(f"{engine} {lo} -> {hi} workers: {rate(hi, engine, 1) / rate(lo, engine, 1):.2f}x"
                                      for engine in ("local", "ray")) + " (steady)")
+    load1 = os.getloadavg()
+    print(f"load average {load1[0]:.2f} at the end (1 min), {load1[1]:.2f} (5 min)")
+    return 0
+
+
+def _collisions(args, counts: list[int]) -> int:
+    """Full collection from a mesh folder with ``args.collision`` against ``hull``: one set of warm workers
+    per collision, alternated round by round on the same episode ids; trials/s and physics per trial."""
+    from mgrobot.sim.objects import resolve_objects
+
+    objects = str(KIT) if args.objects == "train" else args.objects
+    if objects in SET_NAMES:
+        print(f"--collision-vs-hull: {objects} is an embedded set (exact convex parts); give a mesh folder",
+              file=sys.stderr)
+        return 2
+    variants = (args.collision, "hull")
+    t = time.perf_counter()
+    parts = [len(m.parts) for m in resolve_objects(objects, collision=args.collision)[1]]
+    warm_s = time.perf_counter() - t  # CoACD for the cache's misses, or reading its hits
+    ctx = mp.get_context("spawn")
+    out = Path(tempfile.mkdtemp(prefix="bench-collision-"))
+    conns, procs = {}, []
+    for v in variants:
+        config = CollectConfig(objects=objects, samples=10**9, workers=max(counts), collector=args.collector,
+                               image_size=args.image_size, profile=args.profile, block=args.block,
+                               collision=v).to_dict()
+        pipes = [ctx.Pipe() for _ in range(max(counts))]
+        procs += [ctx.Process(target=_worker, args=(child, config, w, str(out / v), True), daemon=True)
+                  for w, (_, child) in enumerate(pipes)]
+        conns[v] = [parent for parent, _ in pipes]
+    for p in procs:
+        p.start()
+    for v in variants:
+        for conn in conns[v]:
+            conn.recv()
+    load0 = os.getloadavg()
+    print(f"{os.cpu_count()} cores, load average {load0[0]:.2f} at start; {objects}: {len(parts)} meshes, "
+          f"{args.collision}: {statistics.median(parts):.0f} parts median, {max(parts)} max, {sum(parts)} in all "
+          f"(loaded in {warm_s:.1f} s, cache warmed, not counted); image {args.image_size} px, profile "
+          f"{args.profile}, collector {args.collector}")
+    rows = []
+    try:
+        for n in counts:
+            totals, ratios = {v: {} for v in variants}, []
+            for r in range(args.rounds):
+                pair = {}
+                for v in (variants if r % 2 == 0 else variants[::-1]):
+                    pair[v] = _round(conns[v][:n], "full", args.trials)
+                    _add(totals[v], pair[v])
+                a, b = (pair[v] for v in variants)
+                ratios.append(((a["trials"] / a["round_wall_s"]) / (b["trials"] / b["round_wall_s"]),
+                               (a["physics_s"] / a["trials"]) / (b["physics_s"] / b["trials"])))
+            rows.append((n, totals, ratios))
+    finally:
+        for v in variants:
+            for conn in conns[v]:
+                conn.send(None)
+        for p in procs:
+            p.join()
+        shutil.rmtree(out, ignore_errors=True)
+
+    head = (f"{'workers':>7} {'collision':>9} {'trials':>6} {'wall s':>7} {'trials/s':>8} {'cpu ms':>7} "
+            f"{'physics':>7} {'render':>7} {'rate vs hull':>12} {'physics vs hull':>15}")
+    print(head)
+    print("-" * len(head))
+    for n, totals, ratios in rows:
+        for v in variants:
+            t = totals[v]
+            per = 1e3 / t["trials"]
+            rel = ["", ""]
+            if v != "hull":
+                rel = [f"{statistics.median(r[k] for r in ratios):.2f}x" for k in (0, 1)]
+            print(f"{n:>7} {v:>9} {t['trials']:>6} {t['round_wall_s']:>7.1f} {t['trials'] / t['round_wall_s']:>8.1f} "
+                  f"{t['cpu_s'] * per:>7.1f} {t['physics_s'] * per:>7.1f} {t['render_s'] * per:>7.1f} "
+                  f"{rel[0]:>12} {rel[1]:>15}")
+    print("ms per trial: cpu = worker process CPU, physics/render = GraspScene.stats. rate vs hull: trials/s over "
+          "hull's, physics vs hull: physics ms per trial over hull's, medians over the rounds (target rate >= 0.8x)")
     load1 = os.getloadavg()
     print(f"load average {load1[0]:.2f} at the end (1 min), {load1[1]:.2f} (5 min)")
     return 0

@@ -43,7 +43,7 @@ __all__ = ["CACHE_FORMAT", "COACD_SETTINGS", "MIN_PART_FRACTION", "cache_dir", "
 #: CoACD's settings for ``--collision coacd``/``auto``. Chosen by measurement on KIT scans (the
 #: collision note): its defaults take minutes per mesh and up to dozens of hulls, these take
 #: seconds and keep the hull count (and so the physics cost per step) small.
-COACD_SETTINGS = {"threshold": 0.05, "max_convex_hull": 16, "preprocess_mode": "auto", "preprocess_resolution": 30,
+COACD_SETTINGS = {"threshold": 0.1, "max_convex_hull": 8, "preprocess_mode": "auto", "preprocess_resolution": 30,
                   "mcts_iterations": 50, "mcts_nodes": 20, "mcts_max_depth": 3, "resolution": 2000, "seed": 0}
 #: Parts with less than this fraction of the parts' summed hull volume are dropped (slivers CoACD
 #: leaves at seams: no grasp rests on them, and each costs the solver as much as a big one).

@@ -170,13 +170,13 @@ def test_a_mesh_folder_decomposes_its_misses_in_parallel(tmp_path, own_cache):
 def test_kit_scans_load_decomposed(tmp_path, own_cache):
     folder = tmp_path / "kit"
     folder.mkdir()
-    for name in ("Sprudelflasche_800_tex.obj", "Amicelli_800_tex.obj", "Marjoram_800_tex.obj"):  # CoACD: < 1 s each
+    for name in ("Fish_800_tex.obj", "Amicelli_800_tex.obj", "Heart1_800_tex.obj"):  # CoACD: < 1 s each
         shutil.copy(KIT / name, folder / name)
     t = time.perf_counter()
     models = load_mesh_folder(folder)
     first_s = time.perf_counter() - t
-    assert [m.id for m in models] == ["Amicelli_800_tex", "Marjoram_800_tex", "Sprudelflasche_800_tex"]
-    assert [len(m.parts) > 1 for m in models] == [False, True, True]  # a box of sweets is convex, bottles are not
+    assert [m.id for m in models] == ["Amicelli_800_tex", "Fish_800_tex", "Heart1_800_tex"]
+    assert [len(m.parts) > 1 for m in models] == [False, True, True]  # a box of sweets is convex, these are not
     assert all(len(m.parts) <= collision.COACD_SETTINGS["max_convex_hull"] for m in models)
     assert len(list(own_cache.iterdir())) == 2
     t = time.perf_counter()
