@@ -6,9 +6,9 @@ gaps the fingers should reach into. So a mesh from a folder collides as a set of
 * ``parts``: the file already holds convex pieces (an OBJ with several ``o``/``g`` groups, as
   V-HACD writes, or a GLB with several geometries); each piece's hull is one part.
 * ``coacd``: CoACD (Wei et al. 2022) decomposes the mesh with :data:`COACD_SETTINGS`, chosen by
-  measurement on the KIT scans (docs: /README collision note). It costs seconds per mesh, so
-  the result is cached on disk, keyed by the mesh content, the settings and CoACD's version
-  (:func:`cache_dir`); a folder's misses run in parallel worker processes.
+  measurement on the KIT scans. It costs up to seconds per mesh, so the result is cached on disk,
+  keyed by the mesh content, the settings and CoACD's version (:func:`cache_dir`); a folder's
+  misses run in parallel worker processes. A mesh convex within 2 % (:func:`is_convex`) is its hull.
 * ``auto`` (the default): ``parts`` when the file's pieces are all convex, else ``coacd``.
 * ``hull``: the single convex hull (fast, fills every concavity; the behaviour before CoACD).
 
@@ -40,9 +40,10 @@ from mgrobot.sim.constants import COLLISIONS
 __all__ = ["CACHE_FORMAT", "COACD_SETTINGS", "MIN_PART_FRACTION", "cache_dir", "cache_key", "check_collision",
            "clean_parts", "coacd_version", "decompose", "decompose_many", "file_pieces", "is_convex"]
 
-#: CoACD's settings for ``--collision coacd``/``auto``. Chosen by measurement on KIT scans (the
-#: collision note): its defaults take minutes per mesh and up to dozens of hulls, these take
-#: seconds and keep the hull count (and so the physics cost per step) small.
+#: CoACD's settings for ``--collision coacd``/``auto``, chosen by measurement on the KIT scans: its
+#: defaults take minutes per mesh; threshold 0.05 with 16 hulls cost 2x these in CPU and made
+#: collection 0.63x as fast as hull's; these (median 0.6 s a scan; mean surface error 0.9-1.4 mm on
+#: a cup, a pitcher and a toy pony, the hull's 1.8-2.6 mm) collect at 0.84-0.94x hull's rate.
 COACD_SETTINGS = {"threshold": 0.1, "max_convex_hull": 8, "preprocess_mode": "auto", "preprocess_resolution": 30,
                   "mcts_iterations": 50, "mcts_nodes": 20, "mcts_max_depth": 3, "resolution": 2000, "seed": 0}
 #: Parts with less than this fraction of the parts' summed hull volume are dropped (slivers CoACD
