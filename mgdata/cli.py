@@ -101,10 +101,14 @@ def _validate(args) -> int:
     from mgdata.errors import DataError
     from mgdata.validate import validate_path
 
+    from mgdata.remote import StorageError
+
     bad = 0
     for arg in args.paths:
         try:
             inputs = list(iter_inputs([arg], kind="any"))
+        except StorageError:  # a bad URL, a missing bucket, a silent endpoint: no finding about the data
+            raise
         except DataError as e:  # an incomplete collection is one INVALID line, like a broken file
             print(f"INVALID {e}")
             bad += 1
@@ -188,6 +192,7 @@ def _convert(args) -> int:
     from mgdata.errors import DataError
     from mgdata.formats import Merge, kind, write_episodes
     from mgdata.migrate import mcap_version
+    from mgdata.remote import on_local
     from mgdata.schema import CURRENT, parse_version
 
     if len(args.paths) < 2:
@@ -201,7 +206,7 @@ def _convert(args) -> int:
     _claim(dest, [*given, *sources], args.force, folder=out_kind == "zarr")
     for s in logs:  # an old log is refused before any is converted, naming the one command that recovers it
         try:
-            version, current = mcap_version(s), CURRENT["metagrasp.grasp_episode"]
+            version, current = on_local(s, mcap_version), CURRENT["metagrasp.grasp_episode"]
         except DataError:
             continue  # no episode to tell the version by: reading it says what is wrong
         if parse_version(version) < parse_version(current):

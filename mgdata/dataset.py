@@ -4,8 +4,10 @@
 ``D/shard-WWW.part-KKK.mcap`` per session, and ``D/collect.json``. Every reader verb takes ``D``
 itself (or a glob the shell left unexpanded) through :func:`expand_inputs`, which checks the
 manifest against the folder first, so an incomplete folder is one clear error and never a
-silently smaller dataset. The manifest lists no files: what it names follows from its worker
-count (one shard each) and from the part numbers on disk (a session's part cannot be skipped).
+silently smaller dataset. ``D`` may be a URL (``s3://bucket/run``): the folder is listed and
+its manifest read through fsspec (:mod:`mgdata.remote`). The manifest lists no files: what it
+names follows from its worker count (one shard each) and from the part numbers on disk (a
+session's part cannot be skipped).
 """
 
 from __future__ import annotations
@@ -17,8 +19,10 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from mgdata import remote
 from mgdata.errors import DataError
 from mgdata.lock import LOCK_FILE
+from mgdata.remote import is_remote
 from mgdata.schema import validate
 
 __all__ = ["COLLECTION_SCHEMA", "KINDS", "MANIFEST", "Collection", "check_manifest", "expand_inputs", "is_collection",
@@ -64,9 +68,40 @@ class Collection:
 
 
 def is_collection(path: str | os.PathLike) -> bool:
-    """A local folder holding a manifest."""
-    p = os.fspath(path)
-    return "://" not in p and os.path.isfile(os.path.join(p, MANIFEST))
+    """A folder holding a manifest: local, ``file://`` or at an fsspec URL (:mod:`mgdata.remote`).
+
+    A URL named like a shard or a log (``.zarr``, ``.mcap``) is taken for one without asking the
+    store, so that naming shards costs no round trip and no network before the reader opens them."""
+    p = _local(os.fspath(path))
+    if is_remote(p):
+        return not p.rstrip("/").endswith((".zarr", ".mcap")) and remote.exists(remote.join(p, MANIFEST))
+    return os.path.isfile(os.path.join(p, MANIFEST))
+
+
+def _local(path: str) -> str:
+    """``file://`` URLs as the local paths they name; everything else as it is."""
+    return path[len("file://"):] if path.startswith("file://") else path
+
+
+class _Folder:
+    """The few folder operations :func:`read_collection` needs, on a local folder or at a URL."""
+
+    def __init__(self, path: str):
+        self.path, self.remote = path, is_remote(path)
+
+    def join(self, *names: str) -> str:
+        return remote.join(self.path, *names) if self.remote else os.path.join(self.path, *names)
+
+    def read_text(self, name: str) -> str:
+        return remote.read_bytes(self.join(name)).decode() if self.remote else Path(self.join(name)).read_text()
+
+    def names(self) -> list[str]:
+        return remote.listdir(self.path) if self.remote else os.listdir(self.path)
+
+    def is_store(self, name: str) -> bool:
+        """Whether ``name`` is a Zarr store (holds ``zarr.json``)."""
+        inner = self.join(name, "zarr.json")
+        return remote.exists(inner) if self.remote else os.path.isfile(inner)
 
 
 def _field(doc: dict, where: str, name: str, kind: type, default=None):
@@ -102,10 +137,11 @@ def read_collection(folder: str | os.PathLike) -> Collection:
     without a gap (its episodes were logged before they reached the shard). A manifest without a
     worker count stands for the ``shard-*.zarr`` that are there.
     """
-    folder = os.fspath(folder).rstrip("/") or "/"
-    where = os.path.join(folder, MANIFEST)
+    folder = _local(os.fspath(folder)).rstrip("/") or "/"
+    place = _Folder(folder)
+    where = place.join(MANIFEST)
     try:
-        doc = json.loads(Path(where).read_text())
+        doc = json.loads(place.read_text(MANIFEST))
     except (OSError, ValueError) as e:
         raise DataError(f"{where}: unreadable ({type(e).__name__}: {e})") from None
     check_manifest(doc, where)
@@ -114,22 +150,24 @@ def read_collection(folder: str | os.PathLike) -> Collection:
     sessions = _field(doc, where, "sessions", list, [])
     workers = _field(config, where, "workers", int)
     samples = _field(config, where, "samples", int, 0)
-    names = os.listdir(folder)
+    names = place.names()
     found: dict[int, dict[int, str]] = {}
     for name in names:
         m = _PART.match(name)
         if m:
-            found.setdefault(int(m.group(1)), {})[int(m.group(2))] = os.path.join(folder, name)
+            found.setdefault(int(m.group(1)), {})[int(m.group(2))] = place.join(name)
     if workers is None:
         ids = sorted(int(n[6:9]) for n in names if re.fullmatch(r"shard-\d{3}\.zarr", n))
     else:
         ids = list(range(workers))
     shards, parts = [], []
     for w in ids:
-        shard = os.path.join(folder, f"shard-{w:03d}.zarr")
-        if not os.path.isfile(os.path.join(shard, "zarr.json")):
+        name = f"shard-{w:03d}.zarr"
+        shard = place.join(name)
+        if not place.is_store(name):
             named = f"the manifest ({workers} workers) names" if workers else "holds"
-            state = "is no Zarr store (no zarr.json)" if os.path.lexists(shard) else "is missing"
+            there = name in names if place.remote else os.path.lexists(shard)
+            state = "is no Zarr store (no zarr.json)" if there else "is missing"
             raise DataError(f"{folder}: {named} {os.path.basename(shard)}, which {state}")
         shards.append(shard)
         numbers = found.get(w, {})

@@ -16,9 +16,23 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
 def kind(path: str) -> str:
-    """``"mcap"`` or ``"zarr"`` from the file's content (not its name); DataError otherwise."""
-    if "://" in path and not path.startswith("file://"):
-        return "zarr"
+    """``"mcap"`` or ``"zarr"`` from the file's content (not its name); DataError otherwise.
+
+    At a URL: a Zarr store where ``zarr.json`` is, else an MCAP file by its first bytes."""
+    from mgdata import remote
+
+    if remote.is_remote(path):
+        if remote.exists(remote.join(path, "zarr.json")):
+            return "zarr"
+        try:
+            head = remote.read_bytes(path, end=len(MCAP_MAGIC)) if remote.exists(path) else None
+        except (FileNotFoundError, IsADirectoryError):
+            head = None
+        if head is None:
+            raise DataError(f"{path}: nothing there (no object, no Zarr store)")
+        if head == MCAP_MAGIC:
+            return "mcap"
+        raise DataError(f"{path}: neither an MCAP file nor a Zarr store")
     local = path[len("file://"):] if path.startswith("file://") else path
     if os.path.isdir(local):
         if os.path.exists(os.path.join(local, "zarr.json")):
@@ -38,8 +52,14 @@ def iter_episodes(paths: str | list[str]) -> Iterator[Episode]:
     from mgdata.mcap import read_mcap
     from mgdata.zarr import open_dataset
 
+    from mgdata import remote
+
     for path in [paths] if isinstance(paths, str) else paths:
-        if kind(path) == "mcap":
+        found = kind(path)
+        if found == "mcap" and remote.is_remote(path):
+            with remote.local_copy(path) as local:  # the MCAP reader seeks: a local copy while it reads
+                yield from read_mcap(local)
+        elif found == "mcap":
             yield from read_mcap(path)
         else:
             yield from open_dataset([path]).iter_episodes()

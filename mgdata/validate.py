@@ -21,6 +21,7 @@ import numpy as np
 
 from mgdata.errors import DataError
 from mgdata.formats import kind
+from mgdata.remote import is_remote
 from mgdata.records import Episode, index_of_angle
 
 __all__ = ["MAX_LISTED", "Report", "validate_path"]
@@ -74,7 +75,9 @@ def validate_path(path: str) -> Report:
     report = Report(path)
     try:
         report.kind = kind(path)
-        if report.kind == "mcap":
+        if report.kind == "mcap" and is_remote(path):
+            _validate_remote_mcap(path, report)
+        elif report.kind == "mcap":
             _validate_mcap(path, report)
         else:
             _validate_zarr(path, report)
@@ -83,6 +86,20 @@ def validate_path(path: str) -> Report:
     except Exception as e:  # a library's error on bytes it cannot parse is a finding too, never a traceback
         report.fatal = f"cannot be read ({type(e).__name__}: {error_line(e)})"
     return report
+
+
+def _validate_remote_mcap(url: str, report: Report) -> None:
+    """An MCAP file at a URL, checked in a local copy (the reader seeks); the report names the URL."""
+    from mgdata.remote import local_copy
+
+    with local_copy(url) as local:
+        try:
+            _validate_mcap(local, report)
+        except DataError as e:
+            raise DataError(str(e).replace(local, url)) from None
+        finally:
+            for items in (report.bad, report.damaged, report.notes, report.remarks):
+                items[:] = [text.replace(local, url) for text in items]
 
 
 def _validate_mcap(path: str, report: Report) -> None:

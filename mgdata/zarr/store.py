@@ -103,8 +103,11 @@ def open_store(location: str | os.PathLike, read_only: bool):
     local = local_root(text)
     if local is not None:
         return LocalStore(local, read_only=read_only)
+    from mgdata.remote import check_location, storage_options
+
+    check_location(text)  # a bad URL, a missing bucket or a silent endpoint: one line now, not a zarr error later
     try:
-        return FsspecStore.from_url(text, read_only=read_only)
+        return FsspecStore.from_url(text, storage_options=storage_options(text), read_only=read_only)
     except (ImportError, ValueError) as e:
         raise DataError(f"{text}: cannot open this URL ({e})") from None
 
