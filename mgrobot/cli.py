@@ -69,7 +69,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "The same --seed gives the same dataset. A killed run loses at most the episodes in flight: "
                     "run the same command with --resume to finish it. One run at a time per DIR: a run holds "
                     "DIR/.metagrasp.lock, and a second one is refused with the first's pid.")
-    p.add_argument("--out", required=True, metavar="DIR", help="folder of the collection (new, or with --resume)")
+    p.add_argument("--out", required=True, metavar="DIR|URL",
+                   help="folder of the collection (new, or with --resume), or an object-store URL (s3://bucket/run): "
+                        "collected in a local --stage folder, then uploaded, collect.json last; credentials and "
+                        "endpoint from AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_ENDPOINT_URL")
+    p.add_argument("--stage", metavar="DIR",
+                   help="with an s3:// --out: the local folder the run collects in before its upload (default: a "
+                        "temporary folder, removed once uploaded; a run that stops keeps it and names it). With "
+                        "--engine ray on several nodes, give one every node sees")
     p.add_argument("--objects", metavar="SET|DIR",
                    help=f"object set ({', '.join(SET_NAMES)}), {_PROCEDURAL_HELP}, or a folder of .obj/.stl/.glb "
                         "meshes (default train)")
@@ -208,15 +215,37 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
 
 
 def _collect(args) -> int:
+    from mgdata.remote import is_remote
+    from mgrobot.collect.stage import open_stage
+
+    if args.stage and not is_remote(args.out):
+        raise DataError("--stage: only with an object-store --out (s3://bucket/run)")
+    stage = open_stage(args.out, args.resume, args.stage) if is_remote(args.out) else None
+    try:
+        return _collect_into(args, stage.folder if stage else args.out, stage)
+    except (DataError, KeyboardInterrupt) as e:
+        if stage is None or stage.discard_if_unused():
+            raise
+        if isinstance(e, KeyboardInterrupt):
+            print(f"metagrasp collect: stopped before the upload to {args.out}; {stage.hint()}", file=sys.stderr)
+            raise
+        raise DataError(f"{e}; nothing was uploaded to {args.out}, {stage.hint()}") from None
+
+
+def _collect_into(args, out: str, stage) -> int:
+    """``collect`` into the local folder ``out`` (the stage of an object-store --out), then its upload."""
+    import dataclasses
+
     from mgrobot.collect import CollectConfig, collect, collect_ray, stored_config
+    from mgrobot.collect.stage import publish
 
     def warn(text: str) -> None:
         print(f"metagrasp collect: warning: {text}", file=sys.stderr)
 
     given = {name: getattr(args, name) for name in _CONFIG_FLAGS if getattr(args, name) is not None}
-    base = stored_config(args.out) if args.resume else None
+    base = stored_config(out) if args.resume else None
     try:
-        config = CollectConfig(**{**(base.to_dict() if base else {}), **given, "out": args.out})
+        config = CollectConfig(**{**(base.to_dict() if base else {}), **given, "out": out})
         if args.address and args.engine != "ray":
             raise DataError("--address: only with --engine ray")
         if args.engine == "ray":
@@ -226,9 +255,15 @@ def _collect(args) -> int:
     except FieldError as e:
         raise _as_flag(e, _CONFIG_FLAGS) from None
     except KeyboardInterrupt:
-        print(f"metagrasp collect: stopped; run it again with --resume to finish {args.out}", file=sys.stderr)
+        if stage is None:
+            print(f"metagrasp collect: stopped; run it again with --resume to finish {args.out}", file=sys.stderr)
         raise
+    if stage is not None:
+        files, sent, seconds = publish(stage)
+        summary.config = dataclasses.replace(config, out=args.out)
     print(summary.report())
+    if stage is not None:
+        print(f"  uploaded {files} files ({sent / 2**20:.1f} MiB) to {args.out} in {seconds:.1f} s")
     return 0
 
 
