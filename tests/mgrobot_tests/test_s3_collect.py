@@ -5,13 +5,16 @@ from __future__ import annotations
 
 import json
 import os
+import signal
+import subprocess
 
 import pytest
 
 import s3server
-from helpers import cli
+from helpers import cli, logged_count, sigkill, start_python, wait_for
 from mgdata import remote
 from mgdata.errors import DataError
+from mgdata.zarr import ZarrShard
 from mgrobot.collect.stage import open_stage, publish
 
 s3_server, s3 = s3server.s3_server, s3server.s3  # the module's fixtures
@@ -94,3 +97,29 @@ def test_collect_into_s3_then_train_from_it_and_resume(s3, tmp_path):
     doc = json.loads(remote.read_bytes(f"{url}/collect.json"))
     assert len(doc["sessions"]) == 2 and doc["sessions"][1]["collected"] == 0
     assert cli("validate", url, check=0).stdout.count("ok ") == 3
+
+
+@pytest.mark.sim
+@pytest.mark.slow  # ≈ 40 s: a run stopped mid-way, then resumed from its stage
+def test_a_stopped_run_keeps_its_stage_uploads_nothing_and_resumes_from_it(s3, tmp_path):
+    url, stage = f"{s3}/stopped", tmp_path / "stage"
+    argv = ["collect", "--objects", "train", "--samples", "60", "--profile", "fast", "--image-size", "96"]
+    proc = start_python("-m", "metagrasp.cli", *argv, "--out", url, "--stage", stage, stdout=subprocess.PIPE,
+                        stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        wait_for(proc, lambda: logged_count(stage) >= 5, timeout=120, what="collect")
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        sigkill(proc, group=True)
+    assert proc.returncode == 130, err
+    assert f"stopped before the upload to {url}; its files are kept in {stage}: run again with --resume --stage " \
+           f"{stage}" in err
+    assert remote.listdir(url) == []  # nothing half-uploaded
+    proc = cli("collect", "--out", url, "--resume", "--stage", stage, check=0)
+    assert "collected 60 episodes" in proc.stdout and "recovered" in proc.stdout, proc.stdout
+    assert remote.listdir(url) == ["collect.json", "shard-000.part-000.mcap", "shard-000.part-001.mcap",
+                                   "shard-000.zarr"]  # one MCAP part per session
+    ids = ZarrShard(f"{url}/shard-000.zarr").episode_ids()
+    assert sorted(ids.tolist()) == list(range(60))
+    assert cli("validate", url, check=0).stdout.count("ok ") == 4
