@@ -234,8 +234,6 @@ def _collect(args) -> int:
 
 def _collect_into(args, out: str, stage) -> int:
     """``collect`` into the local folder ``out`` (the stage of an object-store --out), then its upload."""
-    import dataclasses
-
     from mgrobot.collect import CollectConfig, collect, collect_ray, stored_config
     from mgrobot.collect.stage import publish
 
@@ -258,10 +256,11 @@ def _collect_into(args, out: str, stage) -> int:
         if stage is None:
             print(f"metagrasp collect: stopped; run it again with --resume to finish {args.out}", file=sys.stderr)
         raise
+    report = summary.report()
     if stage is not None:
         files, sent, seconds = publish(stage)
-        summary.config = dataclasses.replace(config, out=args.out)
-    print(summary.report())
+        report = report.replace(stage.folder, args.out)  # the stage was only where the files waited
+    print(report)
     if stage is not None:
         print(f"  uploaded {files} files ({sent / 2**20:.1f} MiB) to {args.out} in {seconds:.1f} s")
     return 0
