@@ -38,7 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Check every episode of MCAP files or Zarr shards: schema name and version, "
                                    "array shapes, counts, bad rows. Exit code 0 only when all is valid.")
     p.add_argument("paths", nargs="+", metavar="PATH",
-                   help="MCAP file, Zarr shard (path or fsspec URL) or collection folder")
+                   help="MCAP file, Zarr shard or collection folder: a path or a URL (s3://bucket/run, file://…)")
     p.set_defaults(func=_flushed(_validate))
     one_line_errors(p)
 
@@ -46,7 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Totals, positives/negatives, per object, image sizes; --grid writes a contact "
                                    "sheet of random samples with the grasp drawn (green success, red failure).")
     p.add_argument("paths", nargs="+", metavar="PATH",
-                   help="MCAP file(s), Zarr shard(s) or collection folder(s)")
+                   help="MCAP file(s), Zarr shard(s) or collection folder(s): paths or URLs (s3://bucket/run)")
     p.add_argument("--grid", metavar="OUT.png", help="write a contact sheet of samples to this PNG")
     p.add_argument("-n", "--samples", type=at_least(1), default=64, help="samples on the contact sheet (default 64)")
     p.add_argument("--seed", type=int, default=0, help="which random samples go on the sheet")
@@ -58,7 +58,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("convert", help="MCAP ↔ Zarr, or several inputs into one",
                        description="Copy every episode of the inputs into one new output. The output kind comes "
                                    "from --to or its name (.mcap → MCAP, anything else → Zarr shard).")
-    p.add_argument("paths", nargs="+", metavar="SRC... DST", help="inputs (files or collection folders), then DST")
+    p.add_argument("paths", nargs="+", metavar="SRC... DST",
+                   help="inputs (files or collection folders, paths or s3:// URLs), then DST")
     p.add_argument("--to", choices=("mcap", "zarr"), help="output format (default: from DST's name)")
     p.add_argument("--renumber", action="store_true",
                    help="inputs whose episode ids repeat an earlier input's get their ids shifted past them (the "

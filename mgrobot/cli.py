@@ -123,7 +123,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="One episode per step of the 'episode' timeline: pre/post images, masks as "
                                    "segmentation images, the grasp (closing line and centre), label and object id; the "
                                    "objects in 3D at their poses when the MCAP files carry their meshes.")
-    p.add_argument("paths", nargs="+", metavar="PATH", help="MCAP file(s), Zarr shard(s) or collection folder(s)")
+    p.add_argument("paths", nargs="+", metavar="PATH",
+                   help="MCAP file(s), Zarr shard(s) or collection folder(s): paths or URLs (s3://bucket/run)")
     p.add_argument("--save", metavar="OUT.rrd", help=_SAVE_HELP)
     p.add_argument("--force", action="store_true", help="replace an existing --save file (an input never)")
     p.add_argument("--limit", type=at_least(1), metavar="N", help="only the first N episodes")
@@ -369,8 +370,11 @@ def _claim_rrd(save: str | None, inputs: list[str], force: bool) -> None:
 
 
 def _view(args) -> int:
+    import contextlib
+
     from mgdata.dataset import expand_inputs
-    from mgdata.formats import iter_episodes
+    from mgdata.formats import iter_episodes, kind
+    from mgdata.remote import is_remote, local_copy
 
     from mgrobot.replay.view import view
 
@@ -378,8 +382,10 @@ def _view(args) -> int:
 
     paths = expand_inputs(args.paths, kind="zarr")
     _claim_rrd(args.save, [*args.paths, *paths], args.force)
-    meshes = recorded_meshes(paths)  # the objects in 3D when the files carry their meshes
-    n = view(iter_episodes(paths), save=args.save, limit=args.limit, meshes=meshes if meshes.meshes else None)
+    with contextlib.ExitStack() as copies:  # an MCAP log at a URL is read (episodes and meshes) from a local copy
+        paths = [copies.enter_context(local_copy(p)) if is_remote(p) and kind(p) == "mcap" else p for p in paths]
+        meshes = recorded_meshes(paths)  # the objects in 3D when the files carry their meshes
+        n = view(iter_episodes(paths), save=args.save, limit=args.limit, meshes=meshes if meshes.meshes else None)
     print(f"logged {n} episodes" + (f" to {args.save}" if args.save else " to the Rerun viewer"))
     return 0
 

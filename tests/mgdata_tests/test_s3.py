@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import s3server
-from helpers import cli, write_log, write_shard
+from helpers import cli, run_python, write_log, write_shard
 from metagrasp.cli import main
 from mgdata import remote
 from mgdata.dataset import read_collection
@@ -132,3 +132,12 @@ def test_upload_puts_data_before_metadata_and_the_manifest_last(s3, local_collec
     roots = [order.index(f"shard-00{w}.zarr/zarr.json") for w in range(2)]
     assert min(roots) > max(k for k in meta if order[k].count("/") == 2)  # arrays before their group
     assert remote.listdir(f"{s3}/order") == NAMES
+
+
+def test_bench_s3_reports_each_way_against_the_local_baseline():
+    proc = run_python("tools/bench_s3.py", "--episodes", "16", "--size", "32", "--repeats", "1", check=0)
+    lines = proc.stdout.splitlines()
+    assert lines[0].startswith("16 episodes at 32², median of 1")
+    assert [ln.split("  ")[1].strip() for ln in lines[1:]] == ["write local", "write s3 direct",
+                                                               "write local + upload", "read local", "read s3"]
+    assert all(ln.endswith(("of write local", "of read local")) for ln in lines[1:])

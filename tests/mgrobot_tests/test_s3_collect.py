@@ -60,6 +60,22 @@ def test_a_stage_downloads_on_resume_and_uploads_only_what_changed(s3, tmp_path)
         open_stage(f"{s3}/loose", resume=True)
 
 
+def test_view_reads_a_collection_and_an_mcap_log_at_a_url(s3, tmp_path, capsys):
+    from helpers import write_log, write_shard
+    from metagrasp.cli import main
+    from mgdata.synthetic import synthetic_episode
+
+    d = tmp_path / "coll"
+    eps = [synthetic_episode(i, seed=2, size=32, traj_len=2, shard="shard-000") for i in range(3)]
+    write_shard(d / "shard-000.zarr", eps, size=32)
+    write_log(d / "shard-000.part-000.mcap", eps)
+    (d / "collect.json").write_text(json.dumps({"config": {"workers": 1}, "sessions": [{"episodes": 3}]}))
+    remote.upload(d, f"{s3}/view", last=("collect.json",))
+    for arg in (f"{s3}/view", f"{s3}/view/shard-000.part-000.mcap"):
+        assert main(["view", arg, "--save", str(tmp_path / "v.rrd"), "--force"]) == 0
+        assert "logged 3 episodes" in capsys.readouterr().out and (tmp_path / "v.rrd").stat().st_size > 0
+
+
 def test_collect_refuses_a_bad_out_url_in_one_line_before_any_scene(s3, tmp_path):
     for out, said in [("s3://no-such-bucket-here/c", "bucket 'no-such-bucket-here' does not exist"),
                       ("s3://", "no bucket"), ("nosuch://b/c", "unknown storage protocol")]:
