@@ -284,13 +284,14 @@ class Trainer:
                         last_eval, tick, done_since = self.step, time.perf_counter(), 0
             if last_eval != self.step:
                 self.evaluate_and_save()
+            bar.close()
         except KeyboardInterrupt:
             if self.env.world > 1:  # the other ranks may be gone: no collective save
                 raise
             self.save()
             raise TrainingInterrupted(self.out / "last.pt", self.step) from None
         finally:
-            bar.close()
+            bar.close(finished=False)
             if self._log is not None:
                 self._log.close()
                 self._log = None

@@ -67,11 +67,13 @@ class StepProgress:
         print(f"{self.desc}: " + ", ".join(parts), file=self.stream, flush=True)
         self.printed = self.step
 
-    def close(self) -> None:
+    def close(self, finished: bool = True) -> None:
+        """End the bar; a finished run's last step gets its line (a failed one ends on its error alone)."""
         if self.bar is not None:
             self.bar.close()
-        elif self.enabled and self.step != self.printed:
+        elif self.enabled and finished and self.step != self.printed:
             self._line()
+        self.enabled = False
 
 
 def _isatty(stream) -> bool:
