@@ -170,7 +170,8 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--policy", nargs="+", required=True, choices=POLICIES, metavar="POLICY",
                    help=f"one or more of {', '.join(POLICIES)}")
     p.add_argument("--checkpoint", action="append", default=[], metavar="[POLICY=]PATH",
-                   help="checkpoint for network/mag; a plain PATH serves every network policy listed, "
+                   help="checkpoint for network/mag ('pretrained': the shipped network); a plain PATH serves every "
+                        "network policy listed, "
                         "POLICY=PATH only that one (repeat the flag)")
     p.add_argument("--scenario", nargs="+", default=["singular"], choices=SCENARIOS, metavar="SCENARIO",
                    help=f"one or more of {', '.join(SCENARIOS)} (default singular)")
@@ -191,11 +192,11 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--units", choices=UNITS, default="auto", help=_UNITS_HELP)
     p.add_argument("--collision", choices=COLLISIONS, default="auto", help=_COLLISION_HELP)
     p.add_argument("--rest", choices=RESTS, default="random", help=_REST_HELP)
+    p.add_argument("--randomize", default="none", metavar="PROFILE",
+                   help=_RANDOMIZE_HELP + " (default none: the paper's evaluation scenes)")
     p.add_argument("--out", metavar="DIR",
                    help=f"write {RESULTS_NAME} and the plot here (made if missing; results already there are "
                         "replaced only with --force)")
-    p.add_argument("--randomize", default="none", metavar="PROFILE",
-                   help=_RANDOMIZE_HELP + " (default none: the paper's evaluation scenes)")
     p.add_argument("--record", metavar="FILE.mcap",
                    help="also log every attempt as an episode (collector 'eval') to this MCAP file, and the "
                         "network policies' 16 affordance maps of the first --record-maps attempts to FILE.maps.npz; "
@@ -268,7 +269,10 @@ def _collect_into(args, out: str, stage) -> int:
 
 
 def _checkpoints(policies: list[str], given: list[str]) -> dict[str, str]:
-    """Map each network policy to its checkpoint path from ``--checkpoint [POLICY=]PATH`` flags."""
+    """Map each network policy to its checkpoint path from ``--checkpoint [POLICY=]PATH`` flags
+    (``pretrained``: the shipped network)."""
+    from mgmodel.pretrained import PRETRAINED, resolve as resolve_checkpoint
+
     wanted = [p for p in dict.fromkeys(policies) if p in NETWORK_POLICIES]
     plain, named = [], {}
     for item in given:
@@ -287,9 +291,9 @@ def _checkpoints(policies: list[str], given: list[str]) -> dict[str, str]:
         path = named.get(name) or (plain[0] if plain else None)
         if not path:
             raise DataError(f"--policy {name} needs a checkpoint: pass --checkpoint PATH")
-        if not Path(path).is_file():
+        if path != PRETRAINED and not Path(path).is_file():
             raise DataError(f"--checkpoint {path}: no such file")
-        out[name] = path
+        out[name] = str(resolve_checkpoint(path))
     return out
 
 
@@ -412,6 +416,7 @@ def _replay(args) -> int:
         n = replay(episodes, save=args.save, maps=maps, meshes=meshes)
         print(f"replayed {n} trials" + (f" to {args.save}" if args.save else " in the Rerun viewer"))
     return 0
+
 
 def _register_objects(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("objects", help="list an object set (and draw it)",
