@@ -9,6 +9,21 @@ import pytest
 from helpers import sigkill, start_python
 
 
+@pytest.fixture(scope="session", autouse=True)
+def private_cache(tmp_path_factory):
+    """Collision decompositions go to a cache of this test session, never the user's ``~/.cache``
+    (CLI children inherit the variable); a test that needs a cold cache sets its own."""
+    import os
+
+    before = os.environ.get("METAGRASP_CACHE")
+    os.environ["METAGRASP_CACHE"] = str(tmp_path_factory.mktemp("cache"))
+    yield
+    if before is None:
+        os.environ.pop("METAGRASP_CACHE", None)
+    else:
+        os.environ["METAGRASP_CACHE"] = before
+
+
 @pytest.fixture(scope="module")
 def one_thread():
     """Small convolutions on one thread: two OpenMP threads on a shared 2-core box spin-wait each
