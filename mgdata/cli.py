@@ -132,8 +132,11 @@ def _claim(dest: str, inputs, force: bool | None, folder: bool) -> None:
     from mgdata.outputs import claim_output, is_url
 
     local = dest[len("file://"):] if dest.startswith("file://") else dest
-    if is_url(local):
-        return  # an object store: no folder to make, nothing to rename
+    if is_url(local):  # an object store: no folder to make, nothing to rename; never an input, though
+        for src in map(str, inputs):
+            if dest.rstrip("/") == src.rstrip("/") or dest.startswith(src.rstrip("/") + "/"):
+                raise DataError(f"{dest}: is the input {src}; choose another output, the input is never overwritten")
+        return
     claim_output(local, [s[len("file://"):] if s.startswith("file://") else s for s in inputs], force=True,
                  folder=folder)
     if os.path.lexists(local) and not force:

@@ -116,10 +116,17 @@ def write_episodes(path: str, episodes: Iterable[Episode], out_kind: str | None 
     (object stores have no rename). ``late_attrs``: attributes known only once every episode has
     been read (a :class:`Merge`'s), stored in the Zarr root or as MCAP metadata ``metagrasp.convert``.
     """
+    from mgdata import remote
+
     out_kind = out_kind or ("mcap" if path.endswith(".mcap") else "zarr")
     local = path[len("file://"):] if path.startswith("file://") else path
     if os.path.exists(local) and not overwrite:
         raise DataError(f"{path}: already exists; choose a new output path")
+    if remote.is_remote(path) and remote.exists(path):  # a writer would append to the store that is there
+        if not overwrite:
+            raise DataError(f"{path}: already exists; choose a new output path")
+        fs, key = remote.filesystem(path)
+        fs.rm(key, recursive=True)  # no rename on an object store: the old output goes first
     it = iter(episodes)
     first = next(it, None)
     if first is None:

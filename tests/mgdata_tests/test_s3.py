@@ -81,6 +81,20 @@ def test_convert_and_augment_read_from_s3(uploaded, tmp_path, capsys):
     assert main(["validate", str(tmp_path / "aug.zarr"), str(tmp_path / "all.zarr")]) == 0
 
 
+def test_convert_writes_a_shard_at_a_url_never_over_an_input_and_replaces_only_with_force(uploaded, capsys):
+    dest = f"{uploaded}-all.zarr"
+    assert main(["convert", uploaded, dest]) == 0
+    assert main(["validate", dest]) == 0 and ": zarr, 48 episodes" in capsys.readouterr().out
+    assert main(["convert", f"{uploaded}/shard-000.zarr", dest]) == 2
+    assert capsys.readouterr().err.strip().endswith(f"{dest}: already exists; choose a new output path")
+    assert main(["convert", "--force", f"{uploaded}/shard-000.zarr", dest]) == 0
+    assert len(ZarrShard(dest)) == 24
+    for src, out in ((dest, dest), (uploaded, f"{uploaded}/all.zarr")):
+        assert main(["convert", "--force", src, out]) == 2
+        assert f"{out}: is the input {src}; choose another output" in capsys.readouterr().err
+    assert len(ZarrShard(dest)) == 24 and remote.listdir(uploaded) == NAMES
+
+
 def test_an_incomplete_collection_on_s3_is_one_invalid_line(uploaded, capsys):
     fs, path = remote.filesystem(uploaded)
     fs.rm(f"{path}/shard-001.zarr", recursive=True)
