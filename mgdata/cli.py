@@ -146,7 +146,7 @@ def _claim(dest: str, inputs, force: bool | None, folder: bool) -> None:
 
 def _inspect(args) -> int:
     import numpy as np
-    from tqdm import tqdm
+    from mgdata.progress import track
 
     from mgdata.errors import DataError
     from mgdata.formats import iter_episodes, kind
@@ -173,7 +173,7 @@ def _inspect(args) -> int:
         names = ", ".join(os.path.basename(f) for f in c.files("any"))
         print(f"{c.path}: collection of {len(c.shards)} shards and {len(c.parts)} MCAP parts: {names}",
               file=sys.stderr if args.json else sys.stdout)
-    for ep in tqdm(iter_episodes(paths), desc="reading", unit="ep", disable=None, leave=False):
+    for ep in track(iter_episodes(paths), "reading", "episode"):
         stats.add(ep)
         if args.grid:  # reservoir sampling: a uniform sample without holding every episode
             if len(keep) < args.samples:
@@ -191,7 +191,7 @@ def _inspect(args) -> int:
 
 
 def _convert(args) -> int:
-    from tqdm import tqdm
+    from mgdata.progress import track
 
     from mgdata.errors import DataError
     from mgdata.formats import Merge, kind, write_episodes
@@ -217,7 +217,7 @@ def _convert(args) -> int:
             raise DataError(f"{s}: episodes are v{version}, older than v{current}; run `metagrasp migrate {s} "
                             f"--out NEW.mcap` first (it also recovers a truncated file), then convert NEW.mcap")
     merge = Merge(sources, renumber=args.renumber)
-    episodes = tqdm(merge, desc="converting", unit="ep", disable=None)
+    episodes = track(merge, "converting", "episode")
     n = write_episodes(dest, episodes, out_kind=out_kind, overwrite=args.force, late_attrs=merge.attrs)
     shifted = "".join(f"; {r['source']}: ids +{r['offset']}" for r in merge.renumbered)
     print(f"wrote {n} episodes to {dest}{shifted}")

@@ -148,7 +148,7 @@ def materialize(sources, dest: str | os.PathLike, *, block: int = DEFAULT_BLOCK,
     ``workers`` processes (default: all cores; 1 = in this process) each make whole runs of
     ``task_blocks`` output blocks, reading their sources once. Returns the committed shard.
     """
-    from tqdm import tqdm
+    from mgdata.progress import Progress
 
     dest = os.fspath(dest)
     local = local_root(dest)
@@ -176,10 +176,11 @@ def materialize(sources, dest: str | os.PathLike, *, block: int = DEFAULT_BLOCK,
         step = block * task_blocks
         tasks = [_Task.make(view, partial, block, j0, min(j0 + step, n)) for j0 in range(0, n, step)]
         grasp = np.empty((n, 3), np.float64)
-        with tqdm(total=n, desc="augmenting", unit="sample", disable=None if progress else True) as bar:
-            for j0, j1, g in _run(tasks, workers):
-                grasp[j0:j1] = g
-                bar.update(j1 - j0)
+        bar = Progress(n, "augmenting", "sample", enabled=progress)
+        for j0, j1, g in _run(tasks, workers):
+            grasp[j0:j1] = g
+            bar.update(j1 - j0)
+        bar.close()
         src, var = view.source, view.variant
         shard_of = np.searchsorted(table.starts, src, side="right") - 1
         columns = {"u": grasp[:, 0], "v": grasp[:, 1], "angle": grasp[:, 2], "label": table.label[src],
@@ -213,7 +214,7 @@ def _run(tasks: list[_Task], workers: int):
         return
     import multiprocessing
 
-    # spawn, not fork: the parent runs zarr's event-loop thread and tqdm's monitor thread
+    # spawn, not fork: the parent runs zarr's event-loop thread (and tqdm's monitor thread on a terminal)
     pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init)
     try:
         pending = {pool.submit(_write_task, t) for t in tasks}

@@ -43,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _lerobot(args) -> int:
-    from tqdm import tqdm
+    from mgdata.progress import track
 
     from mgdata.dataset import expand_inputs
     from mgdata.errors import DataError
@@ -65,7 +65,7 @@ def _lerobot(args) -> int:
         from mgdata.zarr import open_dataset
 
         total = len(open_dataset(sources))
-    episodes = tqdm(Merge(sources, renumber=args.renumber), desc="exporting", unit="ep", total=total, disable=None)
+    episodes = track(Merge(sources, renumber=args.renumber), "exporting", "episode", total=total)
     out = export_lerobot(episodes, dest, sources=sources, png_level=args.png_level)
     print(f"wrote {out.episodes} episodes ({out.frames} frames, {out.data_files} data files, "
           f"{out.nbytes / 2**20:.1f} MiB) to {dest} as a LeRobot {CODEBASE_VERSION} dataset")

@@ -52,6 +52,7 @@ from mgdata.atomic import write_text
 from mgdata.errors import DataError
 from mgdata.lock import LOCK_FILE, FolderLock
 from mgdata.outputs import claim_output
+from mgdata.progress import Progress
 
 from mgmodel.checkpoint import load_checkpoint, make_checkpoint, rng_state, save_checkpoint, set_rng_state
 from mgmodel.loader import TrainingData, open_training_data, resolve_shards
@@ -61,7 +62,6 @@ from mgmodel.trainer.curves import write_curves
 from mgmodel.trainer.distributed import (DistEnv, agree, amp_dtype, average, gather, pick_device, process_group,
                                          seeded_generator)
 from mgmodel.trainer.evaluation import better, evaluate, run_loss
-from mgmodel.trainer.progress import StepProgress
 from mgmodel.trainer.resources import check_memory
 
 __all__ = ["Trainer", "TrainingInterrupted", "resume_command", "train"]
@@ -246,8 +246,8 @@ class Trainer:
         if self.env.main:
             self.out.mkdir(parents=True, exist_ok=True)
         self._open_log()
-        bar = StepProgress(self.expected_steps(), self.step, f"train {cfg.arch}",
-                           enabled=self.env.main and cfg.progress is not False, every=cfg.log_every)
+        bar = Progress(self.expected_steps(), f"train {cfg.arch}", "step", initial=self.step,
+                       enabled=self.env.main and cfg.progress is not False, every=cfg.log_every, every_s=None)
         last_eval = -1
         tick, done_since = time.perf_counter(), 0
         try:
@@ -265,7 +265,7 @@ class Trainer:
                         rate = done_since * cfg.batch / max(time.perf_counter() - tick, 1e-9)
                         self.log({"kind": "train", "step": self.step, "epoch": self.epoch, "loss": loss,
                                   "lr": self.scheduler.get_last_lr()[0], "samples_per_s": round(rate, 2)})
-                    bar.update(loss, rate, self.epoch)
+                    bar.update(1, f"loss {loss:.4f}, {rate:.1f} samples/s, epoch {self.epoch}")
                     if self.epochs is None and self.finished():
                         break
                     if cfg.eval_every and self.step % cfg.eval_every == 0:

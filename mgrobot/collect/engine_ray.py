@@ -215,6 +215,7 @@ def _follow(ray, config: CollectConfig, pending: dict, events, show_progress: bo
                     raise DataError(f"worker {w}: its Ray task was lost ({type(e).__name__}) and its retries are "
                                     "spent; run again with --resume") from None
         take()
+        bar.close()
     except BaseException as e:
         graceful = isinstance(e, KeyboardInterrupt)
         for ref in pending:  # Ctrl-C: the tasks close their writers; otherwise they are killed (--resume recovers)
@@ -223,5 +224,5 @@ def _follow(ray, config: CollectConfig, pending: dict, events, show_progress: bo
             ray.wait(list(pending), num_returns=len(pending), timeout=10.0)
         raise
     finally:
-        bar.close()
+        bar.close(finished=False)
     return results, starts

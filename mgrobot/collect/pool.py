@@ -180,11 +180,10 @@ class ProgressBar:
     """
 
     def __init__(self, config: CollectConfig, show: bool, t0: float | None = None):
-        from tqdm import tqdm
+        from mgdata.progress import Progress
 
         self.t0 = time.perf_counter() if t0 is None else t0
-        self.bar = tqdm(total=config.samples, desc="collecting", unit="ep", disable=None if show else True,
-                        smoothing=0.05)
+        self.bar = Progress(config.samples, "collecting", "episode", enabled=show)
         self.share: dict[int, Counter] = {}
         self.counts = Counter()
 
@@ -195,7 +194,7 @@ class ProgressBar:
             new = Counter(done=event["done"], positives=event["positives"], negatives=event["negatives"])
             self.counts.update(new)
             self.counts.subtract(share)
-            self.bar.update(new["done"] - share["done"])
+            self.bar.update(new["done"] - share["done"], None)
             self.share[event["worker"]] = new
         elif kind == "trial":
             self.counts["trials"] += 1
@@ -205,16 +204,16 @@ class ProgressBar:
                 key = "positives" if event["label"] else "negatives"
                 share.update({key: 1, "done": 1})
                 self.counts[key] += 1
-                self.bar.update(1)
-        else:
-            return
+                self.bar.update(1, self._postfix())
+
+    def _postfix(self) -> str:
         c = self.counts
         rate = c["trials"] / max(time.perf_counter() - self.t0, 1e-9)
-        self.bar.set_postfix_str(f"{rate:.1f} trials/s, +{c['positives']} -{c['negatives']}, "
-                                 f"{c['dropped']} dropped", refresh=False)
+        return f"{rate:.1f} trials/s, +{c['positives']} -{c['negatives']}, {c['dropped']} dropped"
 
-    def close(self) -> None:
-        self.bar.close()
+    def close(self, finished: bool = True) -> None:
+        """End the bar; a finished run's last line is printed (a failed run ends on its error alone)."""
+        self.bar.close(finished)
 
 
 def _run_workers(config: CollectConfig, lock: _HeldLock, show_progress: bool) -> CollectSummary:
@@ -244,6 +243,7 @@ def _run_workers(config: CollectConfig, lock: _HeldLock, show_progress: bool) ->
                 results[w] = event["result"]
                 continue
             bar.event(event)
+        bar.close()
     except KeyboardInterrupt:
         _stop(procs, graceful=True)
         raise
@@ -251,7 +251,7 @@ def _run_workers(config: CollectConfig, lock: _HeldLock, show_progress: bool) ->
         _stop(procs, graceful=False)
         raise
     finally:
-        bar.close()
+        bar.close(finished=False)
     for p in procs.values():
         p.join()
     return CollectSummary(config, [results[w] for w in sorted(results)], time.perf_counter() - t0, started=started_at)

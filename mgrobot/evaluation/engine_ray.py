@@ -15,7 +15,6 @@ refused with this engine.
 
 from __future__ import annotations
 
-import sys
 
 from mgdata.errors import DataError
 
@@ -42,7 +41,7 @@ def evaluate_all_ray(policies: list[str], scenarios: list[str], sets: list[tuple
                      progress: bool = True) -> list[EvalResult]:
     """:func:`~mgrobot.evaluation.evaluate.evaluate_all` with every run a Ray task (on a local runtime of this
     machine's CPUs, or the cluster at ``address``); the results in the same order."""
-    from tqdm import tqdm
+    from mgdata.progress import Progress
 
     from mgdata.machine import cpu_count
 
@@ -56,13 +55,13 @@ def evaluate_all_ray(policies: list[str], scenarios: list[str], sets: list[tuple
         refs = [task.remote(name, scenario, set_name, models, config, checkpoints.get(name))
                 for scenario in dict.fromkeys(scenarios) for set_name, models in stored
                 for name in dict.fromkeys(policies)]
-        with tqdm(total=len(refs), unit="run", desc="evaluating", disable=None if progress else True,
-                  file=sys.stderr) as bar:
-            pending = list(refs)
-            while pending:
-                done, pending = ray.wait(pending, num_returns=1)
-                ray.get(done)  # the first failure ends the run
-                bar.update(len(done))
+        bar = Progress(len(refs), "evaluating", "run", enabled=progress)
+        pending = list(refs)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            ray.get(done)  # the first failure ends the run
+            bar.update(len(done))
+        bar.close()
         return ray.get(refs)
     except ray.exceptions.RayTaskError as e:
         for ref in refs:

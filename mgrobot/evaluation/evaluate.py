@@ -10,7 +10,6 @@ results.json and the plot.
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
 
 from mgdata.atomic import remove_stale, temporary_name
@@ -125,7 +124,7 @@ def evaluate_all(policies: list[str], scenarios: list[str], sets: list[tuple[str
     scenes for every policy (seeded by ``config.seed``). ``models`` holds the network policies'
     trained models and ``checkpoints`` their paths (stored with the results); ``recorder`` gets
     every attempt. A progress bar per run goes to stderr."""
-    from tqdm import tqdm
+    from mgdata.progress import Progress
 
     models, checkpoints = models or {}, checkpoints or {}
     results = []
@@ -138,12 +137,15 @@ def evaluate_all(policies: list[str], scenarios: list[str], sets: list[tuple[str
                     recorder.add_models(set_models)
                 per_object = scenario in ("singular", "texture")
                 total = len(set_models) * config.grasps * (len(config.textures) if scenario == "texture" else 1)
-                bar = tqdm(total=total if per_object else None, unit="grasp", desc=f"{name} {scenario} {set_name}",
-                           leave=True, disable=None if progress else True, file=sys.stderr)
-                with bar:
+                bar = Progress(total if per_object else None, f"{name} {scenario} {set_name}", "grasp",
+                               enabled=progress)
+                try:
                     results.append(evaluate(policy, scenario, set_models, config=config, set_name=set_name,
                                             checkpoint=checkpoints.get(name),
                                             on_attempt=lambda a, bar=bar: bar.update(1),
                                             on_episode=(lambda ep, p=policy: recorder.write(p, ep))
                                             if recorder is not None else None))
+                    bar.close()
+                finally:
+                    bar.close(finished=False)
     return results

@@ -23,7 +23,6 @@ import io
 import json
 import os
 import re
-import sys
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -168,16 +167,14 @@ def decompose_many(meshes: Sequence[tuple[np.ndarray, np.ndarray]], settings: di
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        from tqdm import tqdm
+        from mgdata.progress import track
 
         # spawn: the caller may hold a SAPIEN/Vulkan context, which a forked child must not inherit
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool, \
-                tqdm(total=len(misses), desc="decomposing meshes (CoACD)", unit="mesh", file=sys.stderr,
-                     disable=None if progress else True) as bar:
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
             futures = {pool.submit(_job, *meshes[i], settings, keys[i]): i for i in misses}
-            for fut in as_completed(futures):
+            for fut in track(as_completed(futures), "decomposing meshes (CoACD)", "mesh", total=len(misses),
+                             enabled=progress):
                 results[futures[fut]] = fut.result()
-                bar.update()
     return results
 
 

@@ -20,7 +20,10 @@ TRAIN = ["--steps", "1", "--batch", "2", "--eval-every", "1", "--save-every", "1
 @pytest.fixture(scope="module")
 def collection(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("collect") / "data"
-    cli("collect", "--out", out, *FLAGS, check=0)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("METAGRASP_PROGRESS_SECONDS", "0")  # a line per episode, as a long run's log gets them
+        proc = cli("collect", "--out", out, *FLAGS, check=0)
+    assert "collecting: episode 4/4 (100 %)" in proc.stderr, proc.stderr  # progress in a log file, not a bar
     return out
 
 
@@ -33,7 +36,10 @@ def test_every_verb_takes_the_collection_folder(collection, tmp_path):
     proc = cli("inspect", d, check=0)
     assert f"{d}: collection of 2 shards and 2 MCAP parts" in proc.stdout and "episodes      4" in proc.stdout
     assert "wrote 4 episodes" in cli("convert", d, tmp_path / "all.zarr", check=0).stdout
-    assert "wrote 88 samples" in cli("augment", d, tmp_path / "aug.zarr", check=0).stdout
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("METAGRASP_PROGRESS_SECONDS", "0")
+        proc = cli("augment", d, tmp_path / "aug.zarr", check=0)
+    assert "wrote 88 samples" in proc.stdout and "augmenting: sample 88/88 (100 %)" in proc.stderr
     cli("train", "--data", d, "--out", tmp_path / "run", *TRAIN, check=0)
     assert "logged 4 episodes" in cli("view", d, "--save", tmp_path / "x.rrd", check=0).stdout
     assert (tmp_path / "x.rrd").stat().st_size > 0
