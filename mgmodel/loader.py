@@ -143,6 +143,7 @@ class GraspDataset(torch.utils.data.IterableDataset):
             image_dtype
         self._epoch: int | None = None
         self._iterations = 0
+        self.rank, self.world = 0, 1
         self._open: tuple[int, list] | None = None
         if self.kind == "episodes":
             self._read_episode_index(variants)
@@ -218,6 +219,15 @@ class GraspDataset(torch.utils.data.IterableDataset):
             raise DataError(f"set_epoch: {epoch} must be a non-negative integer")
         self._epoch = int(epoch)
 
+    def share(self, rank: int, world: int) -> None:
+        """Yield this rank's slice ``batch[rank::world]`` of every global batch (DDP): every rank walks
+        the same item order, which costs next to nothing, and augments and labels only its own items,
+        which is most of a sample's cost. A last partial batch too small to give every rank an item
+        is dropped on every rank, so all ranks take the same number of steps."""
+        if self.batch_size is None or not 0 <= rank < world:
+            raise DataError(f"GraspDataset.share({rank}, {world}): needs batches and 0 <= rank < world")
+        self.rank, self.world = int(rank), int(world)
+
     def object_ids(self) -> list[tuple[str, ...]]:
         """Per sample of the shards (object filter or not), the ids of its scene's objects."""
         return list(self._objects)
@@ -280,7 +290,8 @@ class GraspDataset(torch.utils.data.IterableDataset):
                           f"balanced batches (raise buffer_blocks)", stacklevel=2)
         return order
 
-    def _stream(self, info) -> Iterator[tuple[LabeledSample, tuple]]:
+    def _stream(self, info) -> Iterator[tuple]:
+        """The epoch's items in order, as the arguments of :meth:`_sample` (labelled by the caller)."""
         wid, nw = (info.id, info.num_workers) if info is not None else (0, 1)
         key = self._epoch_key(info)
         rng = np.random.default_rng([self.seed, 0, *key])
@@ -299,23 +310,26 @@ class GraspDataset(torch.utils.data.IterableDataset):
             which, pos, index, var, labels = (np.concatenate(x) for x in zip(*parts))
             for q in self._order(labels, local):
                 w = int(which[q])
-                yield self._sample(window[w], datas[w], int(pos[q]), int(index[q]), int(var[q]))
+                yield window[w], datas[w], int(pos[q]), int(index[q]), int(var[q])
 
     def __iter__(self):
         info = torch.utils.data.get_worker_info()
         stream = self._stream(info)
         if self.batch_size is None:
-            for lab, meta in stream:
-                yield labeled_item(lab, meta, self.image_dtype, self.targets)
+            for args in stream:
+                yield labeled_item(*self._sample(*args), self.image_dtype, self.targets)
             return
-        labs, metas = [], []
-        for lab, meta in stream:
-            labs.append(lab)
-            metas.append(meta)
-            if len(labs) == self.batch_size:
+        labs, metas, place = [], [], 0  # place: position in the global batch
+        for args in stream:
+            if place % self.world == self.rank:
+                lab, meta = self._sample(*args)
+                labs.append(lab)
+                metas.append(meta)
+            place += 1
+            if place == self.batch_size:
                 yield labeled_batch(labs, metas, self.image_dtype, self.targets, shared=info is not None)
-                labs, metas = [], []
-        if labs and not self.drop_last and not self.balanced:
+                labs, metas, place = [], [], 0
+        if place >= self.world and not self.drop_last and not self.balanced:
             yield labeled_batch(labs, metas, self.image_dtype, self.targets, shared=info is not None)
 
 

@@ -25,9 +25,10 @@ DDP: under ``torchrun`` (WORLD_SIZE > 1) every rank iterates the same global bat
 keeps the slice ``batch[rank::world]`` of each global batch, so ``batch`` is the global batch,
 the run's batches are those of a single process, and each rank's share keeps the 8+8 balance;
 gradients are averaged by DDP (batch norm stays per rank on the CPU and is synchronised on
-CUDA). Every rank thus decodes the whole global batch: simple and exact, but world× the
-decoding; a rank split of GraspDataset's blocks would remove that. Rank 0 alone evaluates and
-writes files. The same code runs with the gloo backend on CPU, which is how it is tested.
+CUDA). Every rank walks the whole item order (cheap: block reads) but augments and labels only
+its own slice (``GraspDataset.share``: most of a sample's cost), so the ranks divide the data
+work between them. Rank 0 alone evaluates and writes files. The same code runs with the gloo
+backend on CPU, which is how it is tested.
 """
 
 from __future__ import annotations
@@ -215,8 +216,6 @@ class Trainer:
     # -- steps
 
     def train_step(self, items: dict) -> float:
-        if self.env.world > 1:
-            items = {k: items[k][self.env.rank::self.env.world] for k in ("image", "cls", "weight")}
         x, target, weight = self.data.batch_to(items, self.device)
         self.model.train()
         with torch.autocast(self.device.type, dtype=self.amp, enabled=self.amp is not None):
@@ -233,6 +232,8 @@ class Trainer:
     def _batches(self):
         """This epoch's remaining global batches, after the ``batch_in_epoch`` already trained on."""
         self.data.train.set_epoch(self.epoch)
+        if self.env.world > 1:
+            self.data.train.share(self.env.rank, self.env.world)  # each rank labels only its slice of a batch
         loader = DataLoader(self.data.train, batch_size=None, num_workers=self.cfg.workers,
                             pin_memory=self.device.type == "cuda",
                             generator=seeded_generator(self.cfg.seed, self.epoch, self.env.rank))

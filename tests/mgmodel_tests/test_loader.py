@@ -323,3 +323,23 @@ def test_bad_arguments(data, tmp_path):
     with pytest.raises(TypeError, match="num_samples"):
         len(GraspDataset(data["paths"], batch_size=4))
     assert GraspDataset(data["paths"], batch_size=4).num_samples == 16
+
+
+def test_a_rank_share_is_its_slice_of_every_global_batch(tmp_path):
+    """DDP: share(rank, world) yields exactly batch[rank::world] of the one-process batches, labelling only
+    those items; a last batch too small for every rank is dropped on all of them."""
+    from mgmodel.loader import GraspDataset
+
+    path = tmp_path / "s.zarr"
+    write_shard(path, [synthetic_episode(i, seed=2, size=32, traj_len=2) for i in range(21)], 32)
+    full = list(GraspDataset(str(path), batch_size=4, seed=3, augment="random"))
+    last = sum(len(b["cls"]) for b in full) % 4
+    for rank in (0, 1):
+        part = GraspDataset(str(path), batch_size=4, seed=3, augment="random")
+        part.share(rank, 2)
+        got = list(part)
+        assert len(got) == len(full) - (last == 1)  # a last batch of one item cannot be shared by two ranks
+        for a, b in zip(got, full):
+            assert all(np.array_equal(a[k], b[k][rank::2]) for k in ("image", "cls", "weight"))
+    with pytest.raises(DataError, match="share"):
+        GraspDataset(str(path)).share(0, 2)
