@@ -42,15 +42,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     one_line_errors(p)
 
 
-def _step(title: str, argv: list[str]) -> None:
+def run_step(job: str, title: str, argv: list[str]) -> None:
+    """One step of a multi-verb job (the demo, the recipe): the verb's command line shown, then run in
+    this process; a failed step stops the job with a one-line error that says how to continue."""
+    import shlex
+
     from metagrasp.cli import main
 
-    print(f"\n== {title}\n   metagrasp {' '.join(argv)}", file=sys.stderr, flush=True)
+    print(f"\n== {title}\n   metagrasp {shlex.join(argv)}", file=sys.stderr, flush=True)
     code = main(argv)
     if code:
         from mgdata.errors import DataError
 
-        raise DataError(f"demo step '{title}' failed (exit {code}); fix it and run the demo again to continue")
+        raise DataError(f"{job} step '{title}' failed (exit {code}); fix it and run the {job} again to continue")
+
+
+def _step(title: str, argv: list[str]) -> None:
+    run_step("demo", title, argv)
 
 
 def run_demo(args) -> int:

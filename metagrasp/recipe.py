@@ -1,6 +1,6 @@
 """``metagrasp recipe``: the headline network from a fresh clone — collect, train, export.
 
-collect (CGS; the procedural object set and domain randomization when this build has them) →
+collect (CGS on the procedural object set, random poses, randomized scenes) →
 train (small preset, 22× augmentation on the fly, held-out objects) → ``DIR/metagrasp.pt``, the
 best checkpoint without optimizer state and with its provenance (this command, the data seed, the
 commit): what ``tools/ship_pretrained.py`` turns into the shipped ``--checkpoint pretrained``.
@@ -39,8 +39,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scale", choices=SCALES, default="full",
                    help="full (default: " + ", ".join(f"{k} = {v[0]} episodes / {v[1]} steps"
                                                         for k, v in SCALES.items()) + ")")
-    p.add_argument("--objects", default=None, metavar="SET|DIR",
-                   help="training objects (default: procedural where this build has it, else train)")
+    p.add_argument("--objects", default="procedural", metavar="SET|DIR",
+                   help="training objects (default procedural: the generated set of 2,000)")
     p.add_argument("--samples", type=at_least(16), metavar="N", help="episodes to collect (default: the scale's)")
     p.add_argument("--steps", type=at_least(1), metavar="S", help="training steps of batch 8 (default: the scale's)")
     p.add_argument("--workers", type=at_least(1), default=2, metavar="N", help="collector processes (default 2)")
@@ -51,26 +51,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     one_line_errors(p)
 
 
-def default_objects() -> str:
-    """``procedural`` where the object generator is present, else the embedded train set."""
-    from mgrobot.sim.objects import resolve_objects
-
-    try:
-        resolve_objects("procedural:16")
-    except Exception:  # a build without the generator
-        return "train"
-    return "procedural"
-
-
 def _step(title: str, argv: list[str]) -> None:
-    from metagrasp.cli import main
+    from metagrasp.demo import run_step
 
-    print(f"\n== {title}\n   metagrasp {shlex.join(argv)}", file=sys.stderr, flush=True)
-    code = main(argv)
-    if code:
-        from mgdata.errors import DataError
-
-        raise DataError(f"recipe step '{title}' failed (exit {code}); fix it and run the recipe again to continue")
+    run_step("recipe", title, argv)
 
 
 def run_recipe(args) -> int:
@@ -79,7 +63,7 @@ def run_recipe(args) -> int:
 
     samples, steps, grasps = SCALES[args.scale]
     samples, steps = args.samples or samples, args.steps or steps
-    objects = args.objects or default_objects()
+    objects = args.objects
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     data, run = out / "data", out / "run"

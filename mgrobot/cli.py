@@ -40,6 +40,8 @@ _PROCEDURAL_HELP = (f"{PROCEDURAL}[:N[:SEED]] (generated: N objects, default {PR
 _UNITS_HELP = (f"length unit of mesh files: m, mm, or auto (default): at most {AUTO_METRES_MAX:g} unit across is "
                f"metres, more than {AUTO_MM_MIN:g} millimetres (with a warning), in between refused as ambiguous")
 #: What ``--collision`` says in every verb that reads mesh folders.
+_ADDRESS_HELP = ("--engine ray: the Ray cluster to run on (auto: the one this machine belongs to); default: start a "
+                 "Ray runtime on this machine, bound to 127.0.0.1, for the run")
 _COLLISION_HELP = ("how a mesh file's object collides: auto (default): the file's convex pieces where it holds several "
                    "(an OBJ with several o/g groups, as V-HACD writes), else coacd; coacd: CoACD convex decomposition "
                    "(seconds per mesh, cached on disk under $METAGRASP_CACHE or ~/.cache/metagrasp); parts: the "
@@ -111,9 +113,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--engine", choices=("local", "ray"), default="local",
                    help="local: worker processes on this machine (default); ray: each worker a Ray task on any "
                         "node, retried where a node or process dies (needs pip install 'metagrasp[ray]')")
-    p.add_argument("--address", metavar="auto|HOST:PORT",
-                   help="--engine ray: the Ray cluster to run on (auto: the one this machine belongs to); "
-                        "default: start a Ray runtime on this machine, bound to 127.0.0.1, for the run")
+    p.add_argument("--address", metavar="auto|HOST:PORT", help=_ADDRESS_HELP)
     p.set_defaults(func=_collect)
     one_line_errors(p)
 
@@ -209,9 +209,7 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--engine", choices=("local", "ray"), default="local",
                    help="local: every run in this process (default); ray: each scenario × set × policy run a Ray "
                         "task on any node, same results (needs pip install 'metagrasp[ray]'; no --record)")
-    p.add_argument("--address", metavar="auto|HOST:PORT",
-                   help="--engine ray: the Ray cluster to run on (auto: the one this machine belongs to); "
-                        "default: start a Ray runtime on this machine, bound to 127.0.0.1, for the run")
+    p.add_argument("--address", metavar="auto|HOST:PORT", help=_ADDRESS_HELP)
     p.set_defaults(func=_evaluate)
     one_line_errors(p)
 
