@@ -26,8 +26,9 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 SIZE = 64
 FAST = ["--batch", "4", "--predict-episodes", "1", "--no-progress", "--threads", "1"]
-#: A run long enough to be interrupted, with no checkpoint of its own before step 1,000.
-LONG = ["--steps", "1000", "--eval-every", "1000", "--save-every", "1000"]
+#: A run long enough to be interrupted, with no checkpoint of its own before step 1,000 (1,000 steps of
+#: 64² images take only seconds: a slow test process could see such a run end before its Ctrl-C).
+LONG = ["--steps", "100000", "--eval-every", "1000", "--save-every", "1000"]
 CHILD_TIMEOUT = 120  # s for a child training to get somewhere
 
 
