@@ -62,8 +62,17 @@ def write_log(path, episodes: Iterable, **writer_kw):
     return path
 
 
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def start_python(*argv, **popen_kw) -> subprocess.Popen:
-    """``python ARGV`` (``-c CODE …`` or ``-m MODULE …``) started from the repository root, this checkout importable."""
+    """``python ARGV`` (``-c CODE …`` or ``-m MODULE …``) started from the repository root, this checkout importable.
+
+    The child gets SIGINT's default action, as a program started from a terminal has: where the test run
+    itself ignores it (a job started in the background by a non-interactive shell), a child would inherit
+    that, and a Ctrl-C test would wait forever for a run that cannot be interrupted."""
+    popen_kw.setdefault("preexec_fn", _default_sigint)
     return subprocess.Popen([sys.executable, *map(str, argv)], cwd=REPO, env=python_env(), **popen_kw)
 
 
