@@ -340,7 +340,7 @@ def _evaluate(args) -> int:
     except FieldError as e:
         raise _as_flag(e, _SCENARIO_FLAGS) from None
     if args.engine == "ray":
-        from mgrobot.evaluation import evaluate_all_ray
+        from mgrobot.evaluation.engine_ray import evaluate_all_ray
 
         results = evaluate_all_ray(args.policy, args.scenario, sets, config, checkpoints=paths, address=args.address)
     else:

@@ -3,11 +3,11 @@
 :mod:`~mgrobot.evaluation.policies` (the registry of policies), :mod:`~mgrobot.evaluation.scenarios`
 (scenes, attempts, rounds), :mod:`~mgrobot.evaluation.stats` (rates and Wilson intervals),
 :mod:`~mgrobot.evaluation.report` (table, results.json, plot) and :mod:`~mgrobot.evaluation.evaluate`
-(running them; :mod:`~mgrobot.evaluation.engine_ray` as Ray tasks). None imports SAPIEN at module
-level: a scenario does when it builds its scene.
+(running them; :mod:`~mgrobot.evaluation.engine_ray` as Ray tasks, imported where it is used: it
+pulls in the collection engine). None imports SAPIEN at module level: a scenario does when it
+builds its scene.
 """
 
-from mgrobot.evaluation.engine_ray import evaluate_all_ray
 from mgrobot.evaluation.evaluate import TrialRecorder, evaluate, evaluate_all
 from mgrobot.evaluation.policies import NETWORK_POLICIES, POLICIES, GraspPlan, Policy, PolicyObservation, make_policy
 from mgrobot.evaluation.report import format_table, plot_results, write_results
@@ -16,5 +16,5 @@ from mgrobot.evaluation.stats import EvalResult, Rate, wilson_interval
 
 __all__ = ["NETWORK_POLICIES", "POLICIES", "SCENARIOS", "UNSEEN_TEXTURES", "Attempt", "EvalResult", "GraspPlan",
            "Policy", "PolicyObservation", "Rate", "Round", "ScenarioConfig", "TrialRecorder", "evaluate",
-           "evaluate_all", "evaluate_all_ray", "format_table", "make_policy", "plot_results", "wilson_interval",
+           "evaluate_all", "format_table", "make_policy", "plot_results", "wilson_interval",
            "write_results"]
