@@ -17,10 +17,10 @@ import sys
 import time
 from pathlib import Path
 
-#: The training settings the demo measured (momentum SGD at lr 0.01 without the probability clip:
-#: the official clip stalls training from scratch at 224², see metagrasp/demo.py).
-TRAIN_SETTINGS = ("--preset", "small", "--arch", "metagrasp", "--augment", "random", "--momentum", "0.9",
-                  "--lr", "0.01", "--no-clip")
+from metagrasp.demo import TRAIN_RECIPE, run_step
+
+#: The demo's measured training settings (metagrasp.demo.TRAIN_RECIPE) on the small network.
+TRAIN_SETTINGS = ("--preset", "small", "--arch", "metagrasp", "--augment", "random", *TRAIN_RECIPE)
 #: ``--scale``: (episodes, training steps, evaluation grasps per object). ``full`` fits in
 #: 90 minutes on 2 cores; ``tiny`` is the end-to-end test.
 SCALES = {"full": (20000, 20000, 10), "paper": (6370, 8000, 10), "tiny": (64, 4, 1)}
@@ -52,8 +52,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _step(title: str, argv: list[str]) -> None:
-    from metagrasp.demo import run_step
-
     run_step("recipe", title, argv)
 
 

@@ -3,17 +3,12 @@
 from __future__ import annotations
 
 import logging
-import socket
 
 import pytest
 
+from helpers import free_port
+
 BUCKET = "metagrasp-test"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import s3server
-from helpers import cli, run_python, write_log, write_shard
+from helpers import cli, free_port, run_python, write_log, write_shard
 from metagrasp.cli import main
 from mgdata import remote
 from mgdata.dataset import read_collection
@@ -118,7 +118,7 @@ def test_a_bad_url_or_a_missing_bucket_is_one_line_exit_2(s3, url, said, tmp_pat
 
 
 def test_an_endpoint_that_does_not_answer_is_one_line_exit_2(s3, monkeypatch):
-    monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{s3server.free_port()}")
+    monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{free_port()}")
     proc = cli("validate", f"{s3}/coll", check=2)
     err = proc.stderr.strip()
     assert "\n" not in err and "the storage endpoint (http://127.0.0.1:" in err and "does not answer" in err, err

@@ -14,7 +14,6 @@ import os
 import secrets
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -33,7 +32,7 @@ from mgdata.zarr import COLUMNS, ZarrShard  # noqa: E402
 from mgrobot.collect import COLLECT_FILE  # noqa: E402
 from mgrobot.collect.engine_ray import TASK_NAME  # noqa: E402
 
-from helpers import cli, python_env, run_python, start_python  # noqa: E402
+from helpers import cli, free_port, python_env, run_python, start_python  # noqa: E402
 
 SIZE, BLOCK, SEED = 96, 8, 3
 
@@ -94,12 +93,6 @@ def test_ray_engine_collects_on_a_local_runtime(tmp_path):
 
 # -- a two-node cluster, one task killed ------------------------------------------------------------------------------
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _cluster_processes(root: str) -> list:
     """Every process of the cluster whose files are under ``root``: the daemons naming it and their children."""
     import psutil
@@ -128,7 +121,7 @@ def cluster(monkeypatch):
                         ("RAY_USAGE_STATS_ENABLED", "0")):
         monkeypatch.setenv(name, value)
     ray_cli = str(Path(sys.executable).parent / "ray")
-    address = f"127.0.0.1:{_free_port()}"
+    address = f"127.0.0.1:{free_port()}"
     common = ["--node-ip-address", "127.0.0.1", "--num-cpus", "1", "--temp-dir", f"{root}/r", "--disable-usage-stats"]
     try:
         for argv in ([ray_cli, "start", "--head", "--port", address.split(":")[1], "--include-dashboard", "false"],
