@@ -64,6 +64,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--image-size", type=_positive,
                    help="pad the images (table grey, background) to this square, as the official release pads 200² "
                         "to 288² (default: the shards' size; smaller is refused)")
+    p.add_argument("--crop", type=_nonneg, metavar="PX",
+                   help="train on PX x PX windows, each holding its grasp at a random place at least PX/4 from the "
+                        "window's edges (the network is fully convolutional: validation and inference see whole "
+                        "images); fewer pixels a step, more samples a second (default 0: whole images)")
     p.add_argument("--threads", type=_positive,
                    help="torch CPU threads (default: torch's; more than 4 per CPU is refused)")
     p.add_argument("--workers", type=_nonneg,

@@ -90,8 +90,8 @@ from mgdata.sampler import AUGMENT_MODES
 from mgdata.splits import object_mask, split_by_object
 from mgdata.zarr import ZarrShard
 
-__all__ = ["AUGMENT_MODES", "BUFFER_BLOCKS", "COLLECTION_FILE", "GraspDataset", "Packed", "TrainingData", "expand",
-           "labeled_batch", "labeled_item", "open_training_data", "pad_image", "pad_sample", "resolve_shards"]
+__all__ = ["AUGMENT_MODES", "BUFFER_BLOCKS", "COLLECTION_FILE", "GraspDataset", "Packed", "TrainingData", "crop_batch",
+           "expand", "labeled_batch", "labeled_item", "open_training_data", "pad_image", "pad_sample", "resolve_shards"]
 
 #: Default window, in blocks: episode blocks are worth 22 items each under "all"; augmented ones are not.
 BUFFER_BLOCKS = {"episodes": 4, AUGMENTED_KIND: 16}
@@ -482,6 +482,36 @@ class TrainingData:
             cls = F.pad(cls, pads, value=BACKGROUND)
             weight = F.pad(weight, pads, value=LabelConfig().w_bg)
         return x, cls, weight
+
+    def crop_to(self, items: dict, x: torch.Tensor, cls: torch.Tensor, weight: torch.Tensor,
+                size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:func:`crop_batch` of a :meth:`batch_to` batch around its grasp centres (shifted by the padding)."""
+        centre = items["centre"] + torch.tensor([self.pad[1], self.pad[0]])
+        return crop_batch(x, cls, weight, centre, size)
+
+
+def crop_batch(x: torch.Tensor, cls: torch.Tensor, weight: torch.Tensor, centre: torch.Tensor,
+               size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Each sample's ``size``² window, placed at random (torch's global generator, so a resumed run
+    draws the same windows) with its grasp centre (u, v) at least size/4 from the window's edges
+    where the image allows. The label is a 7-pixel segment and the network fully convolutional, so
+    a window around it trains the same maps at a fraction of the pixels; the identity when
+    ``size`` covers the image."""
+    b, _, h, w = x.shape
+    if size >= h and size >= w:
+        return x, cls, weight
+    sh, sw, margin = min(size, h), min(size, w), size // 4
+    u, v = centre[:, 0].cpu(), centre[:, 1].cpu()
+    starts = []
+    for pos, side, n in ((v, sh, h), (u, sw, w)):
+        lo = (pos - (side - 1 - margin)).clamp(0, n - side)
+        hi = (pos - margin).clamp(0, n - side).maximum(lo)
+        starts.append(lo + (torch.rand(b) * (hi - lo + 1).double()).long().minimum(hi - lo))
+    y0, x0 = (t.tolist() for t in starts)
+    pick = [(slice(y0[i], y0[i] + sh), slice(x0[i], x0[i] + sw)) for i in range(b)]
+    return (torch.stack([x[i, :, r, c] for i, (r, c) in enumerate(pick)]),
+            torch.stack([cls[i, r, c] for i, (r, c) in enumerate(pick)]),
+            torch.stack([weight[i, r, c] for i, (r, c) in enumerate(pick)]))
 
 
 def pad_image(rgb: np.ndarray, size: int, pad: tuple[int, int]) -> np.ndarray:

@@ -217,11 +217,16 @@ class Trainer:
 
     def train_step(self, items: dict) -> float:
         x, target, weight = self.data.batch_to(items, self.device)
+        whole = target.shape[-2] * target.shape[-1]
+        if self.cfg.crop:
+            x, target, weight = self.data.crop_to(items, x, target, weight, self.cfg.crop)
         self.model.train()
         with torch.autocast(self.device.type, dtype=self.amp, enabled=self.amp is not None):
             logits = self.model(x)
         # Every rank's share has the same size, so DDP's average of the ranks' mean losses is the global mean.
         loss = run_loss(self.module, logits, target, weight, self.cfg)
+        if self.cfg.reduction == "official" and target.shape[-2] * target.shape[-1] != whole:
+            loss = loss * (target.shape[-2] * target.shape[-1] / whole)  # per-pixel scale of the whole image
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
         self.scaler.step(self.optimizer)
