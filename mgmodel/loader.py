@@ -485,9 +485,15 @@ class TrainingData:
 
     def crop_to(self, items: dict, x: torch.Tensor, cls: torch.Tensor, weight: torch.Tensor,
                 size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """:func:`crop_batch` of a :meth:`batch_to` batch around its grasp centres (shifted by the padding)."""
+        """:func:`crop_batch` of a :meth:`batch_to` batch around its grasp centres (shifted by the padding),
+        the window's background pixels weighted up by whole/window area: they stand for the whole
+        image's background, whose summed weight would otherwise shrink against the segment's
+        (measured: without it a third of the picks on KIT scans landed on the table)."""
         centre = items["centre"] + torch.tensor([self.pad[1], self.pad[0]])
-        return crop_batch(x, cls, weight, centre, size)
+        whole = cls.shape[-2] * cls.shape[-1]
+        x, cls, weight = crop_batch(x, cls, weight, centre, size)
+        ratio = whole / (cls.shape[-2] * cls.shape[-1])
+        return x, cls, torch.where(cls == BACKGROUND, weight * ratio, weight)
 
 
 def crop_batch(x: torch.Tensor, cls: torch.Tensor, weight: torch.Tensor, centre: torch.Tensor,

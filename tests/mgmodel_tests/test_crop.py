@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from metagrasp.cli import main
-from mgmodel.loader import crop_batch
+from mgdata.labels import BACKGROUND, GRASPABLE, UNGRASPABLE, LabelConfig
+from mgmodel.loader import crop_batch, open_training_data
 
 from runs import one_line, train_run
 
@@ -46,6 +47,19 @@ def test_each_window_holds_its_grasp_away_from_the_edges_where_the_image_allows(
     assert len(offsets) > b // 2  # the place in the window is drawn, not fixed
     same = crop_batch(x, cls, weight, centre, max(h, w))
     assert all(a is b_ for a, b_ in zip(same, (x, cls, weight)))
+
+
+def test_a_window_keeps_the_whole_segment_and_its_background_stands_for_the_images(shards):
+    data = open_training_data(shards, batch=4)
+    items = next(iter(torch.utils.data.DataLoader(data.train, batch_size=None)))
+    x, cls, weight = data.batch_to(items, "cpu")
+    cx, ccls, cw = data.crop_to(items, x, cls, weight, 32)
+    segment = (cls == GRASPABLE) | (cls == UNGRASPABLE)
+    in_window = (ccls == GRASPABLE) | (ccls == UNGRASPABLE)
+    assert torch.equal(segment.sum((1, 2)), in_window.sum((1, 2))) and in_window.any()
+    assert torch.equal(cw[in_window], weight[segment])
+    bg = ccls == BACKGROUND
+    assert torch.allclose(cw[bg], torch.tensor(LabelConfig().w_bg * (64 * 64) / (32 * 32)))
 
 
 def test_a_cropped_run_trains_on_windows_resumes_exactly_and_keeps_its_crop(shards, tmp_path, capsys):
