@@ -2,7 +2,8 @@
 
 collect (CGS, embedded train set) → inspect (contact sheet) → train (small preset, on-the-fly
 22× augmentation, held-out objects) → predict (affordance maps of one held-out image) →
-evaluate on household (network vs random vs antipodal, trials recorded) → Rerun recordings of
+evaluate on household (network vs random vs antipodal, trials recorded), and the shipped
+pretrained network on the same scenes beside it → Rerun recordings of
 the dataset and of the evaluation trials, and the first trials' replays rendered to PNG. Every
 step is resumable: running the demo again continues where a killed run stopped and redoes only
 the evaluation.
@@ -66,7 +67,7 @@ def run_demo(args) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    data, run, ev = out / "data", out / "run", out / "eval"
+    data, run, ev, ev_pre = out / "data", out / "run", out / "eval", out / "eval-pretrained"
     started = time.perf_counter()
     resume = ["--resume"] if (data / "collect.json").exists() else []
     _step("1/6 collect grasp episodes in SAPIEN (corrective grasp strategy)",
@@ -91,14 +92,21 @@ def run_demo(args) -> int:
           ["evaluate", "--policy", "network", "random", "antipodal", "--checkpoint", str(checkpoint),
            "--scenario", "singular", "--objects", "household", "--grasps", str(args.grasps),
            "--seed", str(args.seed), "--out", str(ev), "--record", str(trials), "--force"])
+    _step("   the shipped pretrained network on the same scenes (--checkpoint pretrained)",
+          ["evaluate", "--policy", "network", "--checkpoint", "pretrained", "--scenario", "singular",
+           "--objects", "household", "--grasps", str(args.grasps), "--seed", str(args.seed), "--out", str(ev_pre),
+           "--force"])
     _step("6/6 Rerun recordings: the dataset and the evaluation trials",
           ["view", *shards, "--limit", "200", "--save", str(out / "dataset.rrd"), "--force"])
     _step("   replay", ["replay", str(trials), "--trials", "30", "--save", str(out / "trials.rrd"),
                         "--frames", str(out / "frames"), "--force"])
     minutes = (time.perf_counter() - started) / 60
     table = json.loads((ev / "results.json").read_text())["table"]
+    pretrained = json.loads((ev_pre / "results.json").read_text())["table"]
+    table = (f"Trained here ({args.samples} episodes, {args.steps} steps):\n{table}\n\n"
+             f"The shipped pretrained network, same scenes:\n{pretrained}")
     made = sorted([out / "contact_sheet.png", out / "affordance.png", run / "curves.png", ev / "success_rate.png",
-                   ev / "results.json", out / "dataset.rrd", out / "trials.rrd", out / "frames", data, run])
+                   ev / "results.json", ev_pre / "results.json", out / "dataset.rrd", out / "trials.rrd", out / "frames", data, run])
     listing = "\n".join(f"- `{p.relative_to(out)}`" for p in made if p.exists())
     write_text(out / "REPORT.md", f"# MetaGrasp demo\n\n```\n{table}\n```\n\n{listing}\n")
     print(f"\n{table}\n\ndemo finished in {minutes:.1f} min; everything is in {out}/:")

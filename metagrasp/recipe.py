@@ -1,7 +1,8 @@
 """``metagrasp recipe``: the headline network from a fresh clone — collect, train, export.
 
 collect (CGS on the procedural object set, random poses, randomized scenes) →
-train (small preset, 22× augmentation on the fly, held-out objects) → ``DIR/metagrasp.pt``, the
+train (small preset, 22× augmentation on the fly, on 128² windows around each grasp — 2.7× the
+samples a second of whole images —, held-out objects) → ``DIR/metagrasp.pt``, the
 best checkpoint without optimizer state and with its provenance (this command, the data seed, the
 commit): what ``tools/ship_pretrained.py`` turns into the shipped ``--checkpoint pretrained``.
 Every step resumes: running the recipe again continues a killed run. ``--evaluate`` adds the
@@ -19,11 +20,11 @@ from pathlib import Path
 
 from metagrasp.demo import TRAIN_RECIPE, run_step
 
-#: The demo's measured training settings (metagrasp.demo.TRAIN_RECIPE) on the small network.
-TRAIN_SETTINGS = ("--preset", "small", "--arch", "metagrasp", "--augment", "random", *TRAIN_RECIPE)
+#: The demo's measured training settings (metagrasp.demo.TRAIN_RECIPE) on the small network, on windows.
+TRAIN_SETTINGS = ("--preset", "small", "--arch", "metagrasp", "--augment", "random", "--crop", "128", *TRAIN_RECIPE)
 #: ``--scale``: (episodes, training steps, evaluation grasps per object). ``full`` fits in
 #: 90 minutes on 2 cores; ``tiny`` is the end-to-end test.
-SCALES = {"full": (20000, 20000, 10), "paper": (6370, 8000, 10), "tiny": (64, 4, 1)}
+SCALES = {"full": (20000, 10000, 10), "paper": (6370, 10000, 10), "tiny": (64, 4, 1)}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
