@@ -106,7 +106,8 @@ def run_demo(args) -> int:
     table = (f"Trained here ({args.samples} episodes, {args.steps} steps):\n{table}\n\n"
              f"The shipped pretrained network, same scenes:\n{pretrained}")
     made = sorted([out / "contact_sheet.png", out / "affordance.png", run / "curves.png", ev / "success_rate.png",
-                   ev / "results.json", ev_pre / "results.json", out / "dataset.rrd", out / "trials.rrd", out / "frames", data, run])
+                   ev / "results.json", ev_pre / "results.json", out / "dataset.rrd", out / "trials.rrd",
+                   out / "frames", data, run])
     listing = "\n".join(f"- `{p.relative_to(out)}`" for p in made if p.exists())
     write_text(out / "REPORT.md", f"# MetaGrasp demo\n\n```\n{table}\n```\n\n{listing}\n")
     print(f"\n{table}\n\ndemo finished in {minutes:.1f} min; everything is in {out}/:")

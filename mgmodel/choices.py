@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from mgdata.sampler import AUGMENT_MODES
 
-__all__ = ["AMP_MODES", "ARCHS", "AUGMENT_CHOICES", "DEVICES", "PRESETS", "REDUCTIONS", "SIZE_MISMATCH"]
+__all__ = ["AMP_MODES", "ARCHS", "AUGMENT_CHOICES", "DEVICES", "PRESETS", "REDUCTIONS", "SIZE_MISMATCH", "TTA"]
 
 ARCHS = ("metagrasp", "mag", "mag-bg")
 PRESETS = ("small", "full")
@@ -15,3 +15,6 @@ DEVICES = ("auto", "cpu", "cuda")
 AUGMENT_CHOICES = tuple(mode or "none" for mode in AUGMENT_MODES)
 #: What ``predict`` does with an image of another size than the network was trained on.
 SIZE_MISMATCH = ("refuse", "resize", "native")
+#: Test-time augmentation of 16-rotation inference: none (the paper's), or flip — each rotated image also
+#: upside down, the maps flipped back and averaged (the training's flip augmentation, at inference).
+TTA = ("none", "flip")

@@ -10,7 +10,7 @@ import sys
 from mgdata.cliargs import at_least
 from mgdata.splits import SPLITS
 
-from mgmodel.choices import AMP_MODES, ARCHS, AUGMENT_CHOICES, DEVICES, PRESETS, REDUCTIONS, SIZE_MISMATCH
+from mgmodel.choices import AMP_MODES, ARCHS, AUGMENT_CHOICES, DEVICES, PRESETS, REDUCTIONS, SIZE_MISMATCH, TTA
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -109,6 +109,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--size-mismatch", choices=SIZE_MISMATCH, default="refuse",
                    help="image not at the trained size: refuse (default), resize to it, or run at native size")
     p.add_argument("--device", choices=DEVICES, default="auto")
+    p.add_argument("--tta", choices=TTA, default="none",
+                   help="test-time augmentation: none (default, the paper's) or flip (each rotated image also "
+                        "upside down, the two maps averaged)")
     p.add_argument("--json", action="store_true", help="print the grasp as JSON")
     p.set_defaults(func=_predict)
 
@@ -157,7 +160,7 @@ def _predict(args) -> int:
     from mgmodel.predict import predict_file
 
     result = predict_file(args.image, args.checkpoint, args.out, grid=args.grid, size_mismatch=args.size_mismatch,
-                          device=args.device, force=args.force)
+                          device=args.device, force=args.force, tta=args.tta)
     if args.json:
         import json
 

@@ -9,6 +9,11 @@ image is ``I_k(q) = I(c + R(θ_k)(q − c))`` about the image centre c = ((W−1
 the output maps are turned back with R(−θ_k), so ``maps[k]`` is in the input frame and its
 graspable channel at (v, u) scores "grasp at pixel (u, v), closing along θ_k".
 
+With ``tta="flip"`` every rotated image also goes through upside down (flipped along its rows,
+which keeps the closing direction horizontal) and the two softmax maps are averaged, flipped
+back: the flip the training augmentation applies, used at inference to steady the argmax against
+isolated spurious peaks (measured on the KIT scans: docs/DESIGN.md §6, README Evaluation).
+
 All 16 orientations go through the network as one batch; rotation uses ``affine_grid`` +
 ``grid_sample`` on that batch (bilinear), on whatever device the model is on. Area rotated in
 from outside the image is filled with the table grey, as in training; input-frame pixels that the
@@ -31,6 +36,8 @@ from mgdata.errors import DataError
 from mgdata.inspect import write_png
 from mgdata.labels import TABLE_GREY
 from mgdata.records import N_ANGLES
+
+from mgmodel.choices import TTA
 
 GREEN, RED, BLUE = (0, 255, 0), (255, 0, 0), (0, 0, 255)  # RGB: graspable, ungraspable, background
 
@@ -120,26 +127,34 @@ def _device(model: torch.nn.Module) -> torch.device:
 
 @torch.inference_mode()
 def predict(model: torch.nn.Module, image: np.ndarray, n_angles: int = N_ANGLES, return_maps: bool = True,
-            batch_size: int | None = None, fill=TABLE_GREY, exclude: np.ndarray | None = None) -> Prediction:
+            batch_size: int | None = None, fill=TABLE_GREY, exclude: np.ndarray | None = None,
+            tta: str = "none") -> Prediction:
     """Best grasp over n orientations and all pixels (paper eq. 1), one forward of n images.
 
     ``batch_size`` splits the n rotations into several forwards (memory); None = one batch.
     With ``return_maps=False`` only the graspable channel is turned back, and ``maps`` is None.
     ``exclude``, a bool (n, H, W) array, marks grasps that may not be chosen (a policy's memory of
     grasps that just failed); when it excludes everything the plain best grasp is returned.
+    ``tta``: "none" or "flip" (module docstring; twice the forwards).
     The model runs in eval mode (batch norm on running statistics) and gets its mode back after.
     """
+    if tta not in TTA:
+        raise ValueError(f"tta: {tta!r} is not one of {', '.join(TTA)}")
     was_training = model.training
     model.eval()
     try:
         device = _device(model)
         x = rotated_batch(image, n_angles, device, fill)
         step = batch_size or n_angles
-        if step >= n_angles:
-            logits = model(x)
-        else:
-            logits = torch.cat([model(x[i:i + step]) for i in range(0, n_angles, step)])
-        probs = torch.softmax(logits.float(), dim=1)
+
+        def maps(inputs: torch.Tensor) -> torch.Tensor:
+            logits = model(inputs) if step >= n_angles else \
+                torch.cat([model(inputs[i:i + step]) for i in range(0, n_angles, step)])
+            return torch.softmax(logits.float(), dim=1)
+
+        probs = maps(x)
+        if tta == "flip":
+            probs = probs.add_(maps(x.flip(2)).flip(2)).mul_(0.5)
         grid = _grid(n_angles, x.shape[2], x.shape[3], str(x.device), True)
         back = F.grid_sample(probs if return_maps else probs[:, :1], grid, align_corners=False)
         g = back[:, 0]

@@ -44,7 +44,7 @@ def check_output(out: str, inputs=(), force: bool = False) -> None:
 
 
 def predict_file(image_path: str, checkpoint: str, out: str, grid: bool = False, size_mismatch: str = "refuse",
-                 device: str = "auto", force: bool = False) -> dict:
+                 device: str = "auto", force: bool = False, tta: str = "none") -> dict:
     """Load, check the size, predict, write the picture; the grasp in the original image's pixels.
 
     The trained size is the shards' image size the checkpoint records (the network's input may be
@@ -53,7 +53,8 @@ def predict_file(image_path: str, checkpoint: str, out: str, grid: bool = False,
     resolution), resized to the trained size (``resize``: the grasp pixel and angle are mapped
     back to the original image, the maps are drawn resized back), or run as it is (``native``:
     fully convolutional; right only when the mm per pixel is the same). ``out`` is checked
-    (:func:`check_output`) before the model is loaded and written atomically.
+    (:func:`check_output`) before the model is loaded and written atomically. ``tta``: as
+    :func:`mgmodel.infer.predict`.
     """
     image = load_image(image_path)
     if device == "cuda" and not torch.cuda.is_available():
@@ -76,7 +77,7 @@ def predict_file(image_path: str, checkpoint: str, out: str, grid: bool = False,
     if net_image.shape[:2] == (th, tw) and (th, tw) != (size, size):
         top, left = (size - th) // 2, (size - tw) // 2
         net_image = pad_image(net_image, size, (top, left))
-    pred = predict(model, net_image, return_maps=True)
+    pred = predict(model, net_image, return_maps=True, tta=tta)
     nh, nw = net_image.shape[:2] if (top, left) == (0, 0) else (th, tw)
     if (top, left) != (0, 0):  # the best grasp inside the camera's image, not on the padding
         g = pred.maps[:, 0, top:top + nh, left:left + nw]

@@ -14,6 +14,8 @@ from mgdata.cliargs import at_least, one_line_errors
 from mgdata.errors import DataError
 from mgdata.outputs import claim_output
 
+from mgmodel.choices import TTA
+
 from mgrobot.errors import FieldError
 from mgrobot.evaluation.policies import NETWORK_POLICIES, POLICIES
 from mgrobot.evaluation.report import PLOT_NAME, RESULTS_NAME
@@ -53,7 +55,7 @@ _REST_HELP = ("how each object comes to lie on the table: random (default; the p
               "side down where it keeps rolling or leaves the workspace; broadest: broadest side down with a random "
               "yaw. Clutter piles are dropped in random orientations either way")
 #: ScenarioConfig fields that ``metagrasp evaluate`` sets from a flag of the same name.
-_SCENARIO_FLAGS = ("grasps", "rounds", "textures", "image_size", "profile", "seed", "rest", "randomize")
+_SCENARIO_FLAGS = ("grasps", "rounds", "textures", "image_size", "profile", "seed", "rest", "randomize", "tta")
 
 
 def _as_flag(error: FieldError, flags: tuple[str, ...]) -> DataError:
@@ -194,6 +196,10 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rest", choices=RESTS, default="random", help=_REST_HELP)
     p.add_argument("--randomize", default="none", metavar="PROFILE",
                    help=_RANDOMIZE_HELP + " (default none: the paper's evaluation scenes)")
+    p.add_argument("--tta", choices=TTA, default="none",
+                   help="network/mag test-time augmentation: none (default, the paper's argmax over the 16 maps) "
+                        "or flip: each rotated image also upside down, the two maps averaged (twice the inference; "
+                        "steadier grasps, README Evaluation)")
     p.add_argument("--out", metavar="DIR",
                    help=f"write {RESULTS_NAME} and the plot here (made if missing; results already there are "
                         "replaced only with --force)")
@@ -336,7 +342,7 @@ def _evaluate(args) -> int:
     try:
         config = ScenarioConfig(grasps=args.grasps, rounds=args.rounds, textures=tuple(args.textures),
                                 image_size=image_size, profile=args.profile, seed=args.seed, rest=args.rest,
-                                randomize=args.randomize)
+                                randomize=args.randomize, tta=args.tta)
     except FieldError as e:
         raise _as_flag(e, _SCENARIO_FLAGS) from None
     if args.engine == "ray":

@@ -284,8 +284,9 @@ class NetworkPolicy(Policy):
     _patch_change = 0.10  # ...and the scene there has changed when this share of the patch has
     _max_failed = 16
 
-    def __init__(self, model, name: str = "network", seed: int | list[int] = 0, retry_memory: bool = True):
-        self.retry_memory = retry_memory
+    def __init__(self, model, name: str = "network", seed: int | list[int] = 0, retry_memory: bool = True,
+                 tta: str = "none"):
+        self.retry_memory, self.tta = retry_memory, tta
         self._failed: list[_Failed] = []
         super().__init__(seed)
         if name not in NETWORK_POLICIES:
@@ -299,8 +300,9 @@ class NetworkPolicy(Policy):
         self.last_maps = None
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, name: str = "network", seed: int | list[int] = 0) -> "NetworkPolicy":
-        return cls(load_model(path), name, seed)
+    def from_checkpoint(cls, path: str | Path, name: str = "network", seed: int | list[int] = 0,
+                        tta: str = "none") -> "NetworkPolicy":
+        return cls(load_model(path), name, seed, tta=tta)
 
     def reset(self, seed: int | list[int]) -> None:
         super().reset(seed)
@@ -310,7 +312,7 @@ class NetworkPolicy(Policy):
         from mgmodel.infer import predict
 
         exclude = self._excluded(obs.rgb)
-        pred = predict(self.model, obs.rgb, return_maps=self.keep_maps, exclude=exclude)
+        pred = predict(self.model, obs.rgb, return_maps=self.keep_maps, exclude=exclude, tta=self.tta)
         self.last_maps = pred.maps if self.keep_maps else None
         world = obs.world_point(pred.u, pred.v)
         extras = {"world_point": [float(x) for x in world], "on_object": bool(obs.mask[pred.v, pred.u])}
@@ -357,22 +359,25 @@ def load_model(path: str | Path):
     return model
 
 
-PolicyFactory = Callable[[int | list[int], object], Policy]  # (seed, trained model or None) → policy
+PolicyFactory = Callable[..., Policy]  # (seed, trained model or None, tta) → policy
 
 #: Every policy by name: the CLI's choices and what :func:`make_policy` builds.
 POLICIES: dict[str, PolicyFactory] = {
-    "random": lambda seed, model: RandomPolicy(seed),
-    "antipodal": lambda seed, model: AntipodalPolicy(seed),
-    **{name: (lambda seed, model, name=name: NetworkPolicy(model, name, seed)) for name in NETWORK_POLICIES},
+    "random": lambda seed, model, tta: RandomPolicy(seed),
+    "antipodal": lambda seed, model, tta: AntipodalPolicy(seed),
+    **{name: (lambda seed, model, tta, name=name: NetworkPolicy(model, name, seed, tta=tta))
+       for name in NETWORK_POLICIES},
 }
 
 
-def make_policy(name: str, seed: int | list[int] = 0, checkpoint: str | Path | None = None, model=None) -> Policy:
-    """A policy by name; ``network``/``mag`` need a ``checkpoint`` path or an already built ``model``."""
+def make_policy(name: str, seed: int | list[int] = 0, checkpoint: str | Path | None = None, model=None,
+                tta: str = "none") -> Policy:
+    """A policy by name; ``network``/``mag`` need a ``checkpoint`` path or an already built ``model``;
+    ``tta`` is their test-time augmentation (:data:`mgmodel.choices.TTA`)."""
     if name not in POLICIES:
         raise DataError(f"unknown policy {name!r}; choose one of {', '.join(POLICIES)}")
     if name in NETWORK_POLICIES and model is None:
         if checkpoint is None:
             raise DataError(f"policy {name!r} needs a checkpoint: pass --checkpoint PATH")
         model = load_model(checkpoint)
-    return POLICIES[name](seed, model)
+    return POLICIES[name](seed, model, tta)

@@ -43,6 +43,8 @@ import numpy as np
 from mgdata.errors import DataError
 from mgdata.records import Episode
 
+from mgmodel.choices import TTA
+
 from mgrobot.errors import FieldError
 from mgrobot.evaluation.policies import GraspPlan, Policy, PolicyObservation
 from mgrobot.sim.constants import PROFILES, RESTS, TEXTURES
@@ -76,6 +78,7 @@ class ScenarioConfig:
     seed: int = 0
     rest: str = "random"  # objects dropped from a random orientation and settled, or "broadest" side down
     randomize: str = "none"  # domain randomization per attempt (mgrobot.sim.randomize); the paper's scenes: none
+    tta: str = "none"  # the network policies' test-time augmentation (mgmodel.choices.TTA); the paper's: none
 
     def __post_init__(self):
         object.__setattr__(self, "textures", tuple(self.textures))
@@ -92,6 +95,8 @@ class ScenarioConfig:
         if self.rest not in RESTS:
             raise FieldError("rest", f"{self.rest!r} is not one of {', '.join(RESTS)}")
         parse_randomize(self.randomize)
+        if self.tta not in TTA:
+            raise FieldError("tta", f"{self.tta!r} is not one of {', '.join(TTA)}")
         bad = [t for t in self.textures if t not in TEXTURES]
         if bad or not self.textures:
             raise FieldError("textures", f"{bad or 'none'} not among {', '.join(TEXTURES)}")

@@ -171,6 +171,32 @@ def test_predict_skips_excluded_grasps_and_reports_their_true_score():
         predict(m, img, exclude=np.zeros((16, 8, 8), bool))
 
 
+class UpsideDown(nn.Module):
+    """``model`` seeing each input flipped along its rows, its maps flipped back."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.model = model
+
+    def forward(self, x):
+        return self.model(x.flip(2)).flip(2)
+
+
+def test_flip_tta_averages_each_rotations_maps_with_those_of_the_image_upside_down():
+    torch.manual_seed(0)
+    m = build_model("metagrasp", "small").eval()
+    img = (np.random.default_rng(3).random((32, 32, 3)) * 255).astype(np.uint8)
+    plain, upside_down = predict(m, img), predict(UpsideDown(m), img)
+    flip = predict(m, img, tta="flip")
+    assert not np.allclose(plain.maps, upside_down.maps, atol=1e-3)  # an untrained net is not flip-invariant
+    np.testing.assert_allclose(flip.maps, (plain.maps + upside_down.maps) / 2, atol=1e-5)  # turning back is linear
+    g = flip.maps[:, 0]
+    assert (flip.angle_index, flip.v, flip.u) == np.unravel_index(int(np.argmax(g)), g.shape)
+    np.testing.assert_allclose(predict(m, img, tta="flip", batch_size=4).maps, flip.maps, atol=1e-6)
+    with pytest.raises(ValueError, match="tta"):
+        predict(m, img, tta="mirror")
+
+
 # ---------------------------------------------------------------- pictures
 
 def test_draw_affordance_uses_the_paper_colours_and_draws_the_grasp():
