@@ -123,3 +123,31 @@ def test_make_fixtures_makes_the_committed_fixtures(tmp_path):
     assert sorted(made.array_keys()) == sorted(kept.array_keys())
     for name in made.array_keys():
         np.testing.assert_array_equal(made[name][:], kept[name][:], err_msg=name)
+
+
+@pytest.mark.sim
+@pytest.mark.timeout(600)
+def test_bench_crop_and_the_data_efficiency_curve_run_real_trainings_and_evaluations(tmp_path):
+    from helpers import cli
+
+    sizes = (24, 40)
+    for n in sizes:
+        cli("collect", "--objects", "train", "--samples", n, "--workers", 1, "--seed", n, "--profile", "fast",
+            "--out", tmp_path / f"d{n}", check=0)
+    out = tool("bench_crop.py", "--data", str(tmp_path / "d40"), "--crops", "0", "64", "--steps", "4", "--reps", "1")
+    assert "| whole image |" in out and "| 64² |" in out and "1.00×" in out
+    curve = tmp_path / "curve"
+    out = tool("data_efficiency.py", "--data", *(f"{n}={tmp_path / f'd{n}'}" for n in sizes), "--steps", "2",
+               "--crop", "64", "--objects", "blocks", "--grasps", "1", "--parallel", "1", "--out", str(curve),
+               timeout=540)
+    table = (curve / "curve.md").read_text()
+    assert "| 24 |" in table and "| 40 |" in table and "antipodal" in table and table in out + "\n"
+    results = json.loads((curve / "curve.json").read_text())
+    assert set(results["network"]) == {"24", "40"} and results["antipodal"]["blocks"]["attempts"] == 8
+    import cv2
+
+    png = cv2.imread(str(curve / "curve.png"))
+    assert png is not None and png.shape[1] >= 300
+    again = tool("data_efficiency.py", "--data", *(f"{n}={tmp_path / f'd{n}'}" for n in sizes), "--steps", "2",
+                 "--crop", "64", "--objects", "blocks", "--grasps", "1", "--parallel", "1", "--out", str(curve))
+    assert again == out  # a finished curve is reused, not redone

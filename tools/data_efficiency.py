@@ -1,0 +1,154 @@
+"""The data-efficiency curve: grasp success against training-set size at one fixed training budget.
+
+For each ``SIZE=COLLECTION`` it trains the same network with the same options and the same number
+of steps (``metagrasp train``, ``--parallel`` runs side by side, one thread each), then evaluates
+each run's ``best.pt`` with ``metagrasp evaluate`` on the same object sets and seed, and the
+antipodal baseline once beside them. Writes OUT/curve.png (success with 95 % Wilson intervals
+against size, log scale, the baseline as a band), OUT/curve.md (the table) and OUT/curve.json.
+A run or an evaluation already complete in OUT is reused, so a stopped curve continues.
+
+    python tools/data_efficiency.py --data 1000=data/p1k 3000=data/p3k 6370=data/p6k 20000=data/p20k \\
+        --steps 10000 --crop 128 --objects household ../shared/objects/kit --grasps 3 --out curve
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from metagrasp.demo import TRAIN_RECIPE  # noqa: E402
+
+ONE_THREAD = {**os.environ, "OMP_NUM_THREADS": "1", "METAGRASP_PROGRESS_SECONDS": "120"}
+
+
+def _metagrasp(args: list[str], log: Path) -> None:
+    with log.open("a") as f:
+        rc = subprocess.call([sys.executable, "-m", "metagrasp.cli", *args], stdout=f, stderr=subprocess.STDOUT,
+                             env=ONE_THREAD)
+    if rc:
+        raise SystemExit(f"data_efficiency: `metagrasp {' '.join(args)}` failed ({rc}); see {log}")
+
+
+def train(size: int, data: str, out: Path, args) -> Path:
+    run = out / f"run-{size}"
+    log = run / "metrics.jsonl"
+    if (run / "best.pt").is_file() and json.loads(log.read_text().splitlines()[-1])["step"] >= args.steps:
+        return run
+    resume = ["--resume"] if (run / "last.pt").is_file() else []
+    _metagrasp(["train", "--data", data, "--out", str(run), "--steps", str(args.steps), "--eval-every",
+                str(args.eval_every), "--threads", "1", *resume,
+                *([] if resume else [*TRAIN_RECIPE, "--preset", "small", "--arch", "metagrasp", "--augment", "random",
+                                    "--crop", str(args.crop)])], out / f"train-{size}.log")
+    return run
+
+
+def evaluate(policy: str, checkpoint: Path | None, out: Path, args) -> list[dict]:
+    if not (out / "results.json").is_file():
+        extra = ["--checkpoint", str(checkpoint), "--tta", args.tta] if checkpoint else []
+        _metagrasp(["evaluate", "--policy", policy, *extra, "--objects", *args.objects, "--grasps", str(args.grasps),
+                    "--seed", str(args.seed), "--out", str(out), "--force"], out.with_suffix(".log"))
+    return json.loads((out / "results.json").read_text())["results"]
+
+
+def plot(rows: dict, baseline: dict, path: Path) -> None:
+    """Success against size per object set, intervals as bars, the baseline's interval as a band."""
+    sets = list(baseline)
+    w, h, m = 360 * len(sets), 380, 60
+    img = np.full((h, w, 3), 255, np.uint8)
+    sizes = sorted(rows)
+    lx = np.log10(sizes)
+    x_lo, x_hi = lx.min() - 0.15, lx.max() + 0.15
+    for j, name in enumerate(sets):
+        x0, x1, y0, y1 = j * 360 + m, (j + 1) * 360 - 20, 40, h - m
+
+        def X(v):
+            return int(x0 + (np.log10(v) - x_lo) / (x_hi - x_lo) * (x1 - x0))
+
+        def Y(r):
+            return int(y1 - r * (y1 - y0))
+
+        b = baseline[name]
+        cv2.rectangle(img, (x0, Y(b["ci95"][1])), (x1, Y(b["ci95"][0])), (255, 225, 200), -1)
+        cv2.line(img, (x0, Y(b["rate"])), (x1, Y(b["rate"])), (200, 120, 40), 2, cv2.LINE_AA)
+        for r in range(0, 11, 2):
+            cv2.line(img, (x0 - 4, Y(r / 10)), (x0, Y(r / 10)), (0, 0, 0), 1)
+            cv2.putText(img, f"{r * 10}", (x0 - 30, Y(r / 10) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1,
+                        cv2.LINE_AA)
+        cv2.rectangle(img, (x0, y0), (x1, y1), (0, 0, 0), 1)
+        pts = []
+        for s in sizes:
+            r = rows[s][name]
+            cv2.line(img, (X(s), Y(r["ci95"][0])), (X(s), Y(r["ci95"][1])), (60, 60, 200), 1, cv2.LINE_AA)
+            pts.append((X(s), Y(r["rate"])))
+            label = f"{s / 1000:g}k" if s >= 1000 else str(s)
+            cv2.putText(img, label, (X(s) - 12, y1 + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.polylines(img, [np.array(pts, np.int32)], False, (40, 40, 200), 2, cv2.LINE_AA)
+        for p in pts:
+            cv2.circle(img, p, 4, (40, 40, 200), -1, cv2.LINE_AA)
+        cv2.putText(img, f"{name}: success % vs training episodes", (x0, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                    (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, "network (blue, 95% CI) / antipodal (orange band)", (x0, h - 18), cv2.FONT_HERSHEY_SIMPLEX, 0.38,
+                    (90, 90, 90), 1, cv2.LINE_AA)
+    cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", nargs="+", required=True, metavar="SIZE=COLLECTION",
+                   help="training-set size and the collection folder (or shard) of that many episodes")
+    p.add_argument("--steps", type=int, default=10000, help="the fixed budget: steps of 8 per run (default 10000)")
+    p.add_argument("--crop", type=int, default=128, help="train --crop (default 128; 0 whole images)")
+    p.add_argument("--eval-every", type=int, default=2000, help="validation every N steps (best.pt; default 2000)")
+    p.add_argument("--objects", nargs="+", default=["household"], help="evaluation sets (default household)")
+    p.add_argument("--grasps", type=int, default=3, help="attempts per object (default 3)")
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed (default 0)")
+    p.add_argument("--tta", choices=("none", "flip"), default="flip",
+                   help="the network's test-time augmentation in evaluation (default flip, as the headline table)")
+    p.add_argument("--parallel", type=int, default=2, help="trainings side by side, one thread each (default 2)")
+    p.add_argument("--out", required=True, help="folder for runs, evaluations and the curve")
+    args = p.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    pairs = {}
+    for item in args.data:
+        size, _, data = item.partition("=")
+        if not size.isdigit() or not data:
+            p.error(f"--data {item}: expected SIZE=COLLECTION")
+        pairs[int(size)] = data
+    with ThreadPoolExecutor(args.parallel) as pool:
+        runs = dict(zip(pairs, pool.map(lambda kv: train(kv[0], kv[1], out, args), pairs.items())))
+        evals = dict(zip(runs, pool.map(lambda kv: evaluate("network", kv[1] / "best.pt", out / f"eval-{kv[0]}", args),
+                                        runs.items())))
+        base = evaluate("antipodal", None, out / "eval-antipodal", args)
+    rows = {s: {r["set"]: r["success"] for r in res} for s, res in evals.items()}
+    baseline = {r["set"]: r["success"] for r in base}
+    sets = list(baseline)
+
+    def cell(c):
+        lo, hi = c["ci95"]
+        return f"{100 * c['rate']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] ({c['successes']}/{c['attempts']})"
+
+    lines = [f"| training episodes | {' | '.join(sets)} |", "|---|" + "---|" * len(sets)]
+    lines += [f"| {s:,} | {' | '.join(cell(rows[s][n]) for n in sets)} |" for s in sorted(rows)]
+    lines += [f"| antipodal (no training) | {' | '.join(cell(baseline[n]) for n in sets)} |"]
+    (out / "curve.md").write_text("\n".join(lines) + "\n")
+    (out / "curve.json").write_text(json.dumps({"options": vars(args), "network": rows, "antipodal": baseline},
+                                               indent=1))
+    plot(rows, baseline, out / "curve.png")
+    print("\n".join(lines))
+    print(f"wrote {out / 'curve.png'}, {out / 'curve.md'}, {out / 'curve.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
