@@ -97,8 +97,8 @@ def plot(rows: dict, baseline: dict, path: Path) -> None:
             cv2.circle(img, p, 4, (40, 40, 200), -1, cv2.LINE_AA)
         cv2.putText(img, f"{name}: success % vs training episodes", (x0, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
                     (0, 0, 0), 1, cv2.LINE_AA)
-        cv2.putText(img, "network (blue, 95% CI) / antipodal (orange band)", (x0, h - 18), cv2.FONT_HERSHEY_SIMPLEX, 0.38,
-                    (90, 90, 90), 1, cv2.LINE_AA)
+        cv2.putText(img, "network (blue, 95% CI) / antipodal (orange band)", (x0, h - 18),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.38, (90, 90, 90), 1, cv2.LINE_AA)
     cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
 
 
