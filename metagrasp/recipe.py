@@ -20,8 +20,17 @@ from pathlib import Path
 
 from metagrasp.demo import TRAIN_RECIPE, run_step
 
-#: The demo's measured training settings (metagrasp.demo.TRAIN_RECIPE) on the small network, on windows.
-TRAIN_SETTINGS = ("--preset", "small", "--arch", "metagrasp", "--augment", "random", "--crop", "128", *TRAIN_RECIPE)
+#: The window side the recipe trains on (``train --crop``): 2.7x the samples/s of whole 224² images.
+CROP = 128
+
+
+def train_settings(crop: int = CROP) -> tuple[str, ...]:
+    """The demo's measured training settings (metagrasp.demo.TRAIN_RECIPE) on the small network, on
+    ``crop``-px windows: what the recipe trains with, and the data-efficiency curve at each size."""
+    return ("--preset", "small", "--arch", "metagrasp", "--augment", "random", "--crop", str(crop), *TRAIN_RECIPE)
+
+
+TRAIN_SETTINGS = train_settings()
 #: ``--scale``: (episodes, training steps, evaluation grasps per object). ``full`` fits in
 #: 90 minutes on 2 cores; ``tiny`` is the end-to-end test.
 SCALES = {"full": (20000, 10000, 10), "paper": (6370, 10000, 10), "tiny": (64, 4, 1)}

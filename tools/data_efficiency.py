@@ -26,7 +26,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from metagrasp.demo import TRAIN_RECIPE  # noqa: E402
+from metagrasp.recipe import CROP, train_settings  # noqa: E402
+from mgdata.atomic import write_json, write_text  # noqa: E402
+from mgdata.inspect import write_png  # noqa: E402
 
 ONE_THREAD = {**os.environ, "OMP_NUM_THREADS": "1", "METAGRASP_PROGRESS_SECONDS": "120"}
 
@@ -47,8 +49,7 @@ def train(size: int, data: str, out: Path, args) -> Path:
     resume = ["--resume"] if (run / "last.pt").is_file() else []
     _metagrasp(["train", "--data", data, "--out", str(run), "--steps", str(args.steps), "--eval-every",
                 str(args.eval_every), "--threads", "1", *resume,
-                *([] if resume else [*TRAIN_RECIPE, "--preset", "small", "--arch", "metagrasp", "--augment", "random",
-                                    "--crop", str(args.crop)])], out / f"train-{size}.log")
+                *([] if resume else train_settings(args.crop))], out / f"train-{size}.log")
     return run
 
 
@@ -99,7 +100,7 @@ def plot(rows: dict, baseline: dict, path: Path) -> None:
                     (0, 0, 0), 1, cv2.LINE_AA)
         cv2.putText(img, "network (blue, 95% CI) / antipodal (orange band)", (x0, h - 18),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.38, (90, 90, 90), 1, cv2.LINE_AA)
-    cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    write_png(path, img)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -107,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", nargs="+", required=True, metavar="SIZE=COLLECTION",
                    help="training-set size and the collection folder (or shard) of that many episodes")
     p.add_argument("--steps", type=int, default=10000, help="the fixed budget: steps of 8 per run (default 10000)")
-    p.add_argument("--crop", type=int, default=128, help="train --crop (default 128; 0 whole images)")
+    p.add_argument("--crop", type=int, default=CROP,
+                   help=f"train --crop (default {CROP}, the recipe's; 0 whole images)")
     p.add_argument("--eval-every", type=int, default=2000, help="validation every N steps (best.pt; default 2000)")
     p.add_argument("--objects", nargs="+", default=["household"], help="evaluation sets (default household)")
     p.add_argument("--grasps", type=int, default=3, help="attempts per object (default 3)")
@@ -141,9 +143,8 @@ def main(argv: list[str] | None = None) -> int:
     lines = [f"| training episodes | {' | '.join(sets)} |", "|---|" + "---|" * len(sets)]
     lines += [f"| {s:,} | {' | '.join(cell(rows[s][n]) for n in sets)} |" for s in sorted(rows)]
     lines += [f"| antipodal (no training) | {' | '.join(cell(baseline[n]) for n in sets)} |"]
-    (out / "curve.md").write_text("\n".join(lines) + "\n")
-    (out / "curve.json").write_text(json.dumps({"options": vars(args), "network": rows, "antipodal": baseline},
-                                               indent=1))
+    write_text(out / "curve.md", "\n".join(lines) + "\n")
+    write_json(out / "curve.json", {"options": vars(args), "network": rows, "antipodal": baseline})
     plot(rows, baseline, out / "curve.png")
     print("\n".join(lines))
     print(f"wrote {out / 'curve.png'}, {out / 'curve.md'}, {out / 'curve.json'}")
