@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from helpers import write_shard
@@ -26,6 +27,11 @@ def make_shards(root: Path) -> list[str]:
 def train_run(shards, out, *extra) -> int:
     """``metagrasp train`` in this process at test size; its exit code."""
     return main(["train", "--data", *shards, "--out", str(out), *FAST, *extra])
+
+
+def records(run: Path, kind: str = "train") -> list[dict]:
+    """The ``kind`` lines ("train" or "val") of a run's metrics.jsonl."""
+    return [r for r in map(json.loads, (run / "metrics.jsonl").read_text().splitlines()) if r["kind"] == kind]
 
 
 def one_line(capsys) -> str:

@@ -1,7 +1,5 @@
 """Training on windows around the grasp (``metagrasp train --crop``): the windows and the runs."""
 
-import json
-
 import pytest
 import torch
 
@@ -9,14 +7,13 @@ from metagrasp.cli import main
 from mgdata.labels import BACKGROUND, GRASPABLE, UNGRASPABLE, LabelConfig
 from mgmodel.loader import crop_batch, open_training_data
 
-from runs import one_line, train_run
+from runs import one_line, records, train_run
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _losses(run):
-    records = map(json.loads, (run / "metrics.jsonl").read_text().splitlines())
-    return [r["loss"] for r in records if r["kind"] == "train"]
+    return [r["loss"] for r in records(run)]
 
 
 def test_each_window_holds_its_grasp_away_from_the_edges_where_the_image_allows():

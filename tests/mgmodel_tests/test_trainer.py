@@ -22,13 +22,9 @@ from mgmodel.nets import ModelConfig
 from mgmodel.trainer import amp_dtype, grasp_score, pick_device, segment_distance, DistEnv
 
 from helpers import write_shard
-from runs import FAST, SIZE, one_line, train_run
+from runs import FAST, SIZE, one_line, records as _records, train_run
 
 pytestmark = pytest.mark.usefixtures("one_thread")
-
-def _records(run, kind="train"):
-    return [r for r in map(json.loads, (run / "metrics.jsonl").read_text().splitlines()) if r["kind"] == kind]
-
 
 # ---------------------------------------------------------------- train verb, checkpoint contents
 
