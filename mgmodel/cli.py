@@ -68,6 +68,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="train on PX x PX windows, each holding its grasp at a random place at least PX/4 from the "
                         "window's edges (the network is fully convolutional: validation and inference see whole "
                         "images); fewer pixels a step, more samples a second (default 0: whole images)")
+    p.add_argument("--init", metavar="CKPT",
+                   help="start from the network weights of checkpoint CKPT ('pretrained': the shipped network) of "
+                        "the same --arch and --preset, with a fresh optimizer and schedule: fine-tuning, e.g. on "
+                        "added on-policy data (default: a fresh initialisation)")
     p.add_argument("--threads", type=_positive,
                    help="torch CPU threads (default: torch's; more than 4 per CPU is refused)")
     p.add_argument("--workers", type=_nonneg,

@@ -16,6 +16,7 @@ from mgdata.outputs import claim_output
 
 from mgmodel.choices import TTA
 
+from mgrobot.collect.config import COLLECT_POLICIES
 from mgrobot.errors import FieldError
 from mgrobot.evaluation.policies import NETWORK_POLICIES, POLICIES
 from mgrobot.evaluation.report import PLOT_NAME, RESULTS_NAME
@@ -27,7 +28,7 @@ __all__ = ["register", "register_evaluate"]
 
 #: Flags that shape the dataset; with --resume they default to what the folder was collected with.
 _CONFIG_FLAGS = ("objects", "samples", "workers", "collector", "seed", "confirm", "image_size", "profile",
-                 "continuous_angle", "block", "pile", "units", "collision", "rest", "randomize")
+                 "continuous_angle", "block", "pile", "units", "collision", "rest", "randomize", "policy", "checkpoint")
 #: What ``--randomize`` says in collect and evaluate (mgrobot.sim.randomize).
 _RANDOMIZE_HELP = ("domain randomization, drawn per trial and recorded in each episode's scene.randomization: none "
                    "(the paper's plain grey workspace and fixed light), or standard (procedural table textures and "
@@ -109,6 +110,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--collision", choices=COLLISIONS, help=_COLLISION_HELP)
     p.add_argument("--rest", choices=RESTS, help=_REST_HELP)
     p.add_argument("--randomize", metavar="PROFILE", help=_RANDOMIZE_HELP + " (default standard)")
+    p.add_argument("--policy", choices=COLLECT_POLICIES,
+                   help="who picks each trial's grasp: random (default: a random object pixel and angle bin, the "
+                        "paper's), or network: the --checkpoint network's best grasp, labelled by the same "
+                        "--collector rule (on-policy data: the grasps it would make, and gets wrong)")
+    p.add_argument("--checkpoint", metavar="PATH",
+                   help="with --policy network: its checkpoint ('pretrained': the shipped network)")
     p.add_argument("--resume", action="store_true",
                    help="continue the collection in DIR (recovering episodes a killed run logged, and "
                         "rewriting its cut MCAP parts closed), with the settings it was started with")
@@ -247,6 +254,8 @@ def _collect_into(args, out: str, stage) -> int:
         print(f"metagrasp collect: warning: {text}", file=sys.stderr)
 
     given = {name: getattr(args, name) for name in _CONFIG_FLAGS if getattr(args, name) is not None}
+    if args.checkpoint is not None:
+        given["checkpoint"] = _collect_checkpoint(args.checkpoint)
     base = stored_config(out) if args.resume else None
     try:
         config = CollectConfig(**{**(base.to_dict() if base else {}), **given, "out": out})
@@ -270,6 +279,21 @@ def _collect_into(args, out: str, stage) -> int:
     if stage is not None:
         print(f"  uploaded {files} files ({sent / 2**20:.1f} MiB) to {args.out} in {seconds:.1f} s")
     return 0
+
+
+def _collect_checkpoint(path: str) -> str:
+    """``collect --checkpoint``: the resolved path of a network checkpoint that loads, checked before any trial."""
+    from mgmodel.pretrained import PRETRAINED, resolve as resolve_checkpoint
+    from mgrobot.evaluation.policies import load_model
+
+    if path != PRETRAINED and not Path(path).is_file():
+        raise DataError(f"--checkpoint {path}: no such file")
+    resolved = resolve_checkpoint(path).resolve()
+    arch = getattr(getattr(load_model(resolved), "config", None), "arch", None)
+    if arch not in NETWORK_POLICIES["network"]:
+        raise DataError(f"--checkpoint {path}: a {arch!r} network; --policy network takes a "
+                        f"{' or '.join(NETWORK_POLICIES['network'])} checkpoint")
+    return str(resolved)
 
 
 def _checkpoints(policies: list[str], given: list[str]) -> dict[str, str]:

@@ -22,14 +22,15 @@ __all__ = ["DEFAULTS", "MAX_EPOCHS", "MAX_STEPS", "PER_CPU", "RUN_FIELDS", "SESS
 #: What decides a run's results; on ``resume`` these come from the checkpoint, and a different
 #: explicit value is refused.
 RUN_FIELDS = ("data", "arch", "preset", "input_noise", "batch", "balanced", "augment", "lr", "momentum", "decay",
-              "decay_steps", "reduction", "clip", "val_fraction", "split", "seed", "image_size", "crop")
+              "decay_steps", "reduction", "clip", "val_fraction", "split", "seed", "image_size", "crop",
+              "init")
 #: How this session runs and reports; on ``resume`` left-out ones come from the checkpoint, given ones win.
 SESSION_FIELDS = ("threads", "workers", "device", "amp", "eval_every", "save_every", "checkpoint_minutes", "log_every",
                   "predict_episodes", "radius")
 DEFAULTS = dict(arch="metagrasp", preset="small", input_noise=0.0, batch=8, balanced=False, augment="none", lr=1e-3,
                 momentum=0.0, decay=0.77, decay_steps=200_000, reduction="official", clip=True, val_fraction=0.15,
-                split="scene", seed=0, crop=0, workers=0, device="auto", amp="auto", eval_every=0, save_every=500,
-                checkpoint_minutes=10.0, log_every=50, predict_episodes=16, radius=3)
+                split="scene", seed=0, crop=0, init="", workers=0, device="auto", amp="auto", eval_every=0,
+                save_every=500, checkpoint_minutes=10.0, log_every=50, predict_episodes=16, radius=3)
 #: Per CPU, the most ``workers`` or ``threads`` a run may ask for: past it, processes or threads only
 #: contend (and thousands of workers exhaust the machine), so a larger count is taken for a typo.
 PER_CPU = 4
@@ -64,6 +65,7 @@ class TrainConfig:
     seed: int | None = None
     image_size: int | None = None
     crop: int | None = None  # train on crop² windows holding each grasp (0: whole images); validation sees whole ones
+    init: str | None = None  # start from this checkpoint's network weights (fine-tuning; fresh optimizer); "": none
     threads: int | None = None
     workers: int | None = None
     device: str | None = None

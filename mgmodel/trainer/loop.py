@@ -58,6 +58,7 @@ from mgdata.progress import Progress
 from mgmodel.checkpoint import load_checkpoint, make_checkpoint, rng_state, save_checkpoint, set_rng_state
 from mgmodel.loader import TrainingData, open_training_data, resolve_shards
 from mgmodel.nets import ModelConfig
+from mgmodel.pretrained import resolve as resolve_checkpoint
 from mgmodel.trainer.config import TrainConfig
 from mgmodel.trainer.curves import write_curves
 from mgmodel.trainer.distributed import (DistEnv, agree, amp_dtype, average, gather, pick_device, process_group,
@@ -116,6 +117,9 @@ class Trainer:
         check_memory(mcfg, data.image_size, cfg.batch, self.device, self.amp, self.env.world)
         torch.manual_seed(cfg.seed)
         model = mcfg.build().to(self.device)
+        if cfg.init and checkpoint is None:
+            init = load_checkpoint(cfg.init, arch=cfg.arch, preset=cfg.preset, map_location=self.device)
+            model.load_state_dict(init["model_state"])
         if self.env.world > 1 and self.device.type == "cuda":
             model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
         self.module = model
@@ -336,6 +340,10 @@ def train(cfg: TrainConfig, data: TrainingData | None = None) -> dict:
     out = Path(cfg.out)
     if cfg.data:
         cfg = replace(cfg, data=tuple(resolve_shards(cfg.data)))
+    if cfg.init:  # recorded as the file it was, and checked before any work
+        cfg = replace(cfg, init=str(resolve_checkpoint(cfg.init).resolve()))
+        if not Path(cfg.init).is_file():
+            raise DataError(f"--init {cfg.init}: no such checkpoint")
     if not cfg.resume:  # a resumed run's options are checked once the checkpoint has filled them in
         cfg = cfg.resolved()
     claim_output(out, _stores(cfg.data), force=True, folder=True)

@@ -26,11 +26,13 @@ from mgrobot.errors import FieldError
 from mgrobot.sim.randomize import parse_randomize
 from mgrobot.sim.constants import COLLECTORS, COLLISIONS, PROFILES, RESTS, UNITS
 
-__all__ = ["COLLECT_FILE", "MAX_PILE", "CollectConfig", "check_run", "prepare_run", "shard_name", "stored_config",
-           "write_record"]
+__all__ = ["COLLECT_FILE", "COLLECT_POLICIES", "MAX_PILE", "CollectConfig", "check_run", "prepare_run", "shard_name",
+           "stored_config", "write_record"]
 
 COLLECT_FILE = MANIFEST  # the collection manifest every reader expands a folder by
 MAX_PILE = 20
+#: Who picks a collection trial's grasp: the paper's random mask pixel and bin, or a trained network (on-policy).
+COLLECT_POLICIES = ("random", "network")
 
 
 @dataclass(frozen=True)
@@ -52,6 +54,8 @@ class CollectConfig:
     collision: str = "auto"  # how a mesh folder's objects collide (mgrobot.sim.collision)
     rest: str = "random"  # dropped from a random orientation and settled, or "broadest" side down
     randomize: str = "standard"  # domain randomization profile (mgrobot.sim.randomize); "none": the paper's grey
+    policy: str = "random"  # who picks each grasp: a random mask pixel and bin (the paper), or "network" (on-policy)
+    checkpoint: str = ""  # the network policy's checkpoint (a resolved path)
     out: str = ""
 
     def __post_init__(self):
@@ -70,6 +74,10 @@ class CollectConfig:
             (self.units in UNITS, "units", f"{self.units!r} is not one of {', '.join(UNITS)}"),
             (self.collision in COLLISIONS, "collision", f"{self.collision!r} is not one of {', '.join(COLLISIONS)}"),
             (self.rest in RESTS, "rest", f"{self.rest!r} is not one of {', '.join(RESTS)}"),
+            (self.policy in COLLECT_POLICIES, "policy", f"{self.policy!r} is not one of {', '.join(COLLECT_POLICIES)}"),
+            (self.policy != "network" or bool(self.checkpoint), "checkpoint",
+             "the network policy needs one (a path, or pretrained)"),
+            (self.policy == "network" or not self.checkpoint, "checkpoint", "only with --policy network"),
         ]
         for ok, name, problem in checks:
             if not ok:

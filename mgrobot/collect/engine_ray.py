@@ -166,7 +166,8 @@ def _run_tasks(ray, config: CollectConfig, show_progress: bool, max_retries: int
     task = ray.remote(_collect_range)
     pending = {}
     for w in range(config.workers):
-        ref = task.options(name=f"{TASK_NAME}-{w:03d}", num_cpus=1, memory=worker_bytes(config.image_size),
+        ref = task.options(name=f"{TASK_NAME}-{w:03d}", num_cpus=1,
+                           memory=worker_bytes(config.image_size, config.policy),
                            max_retries=max_retries, retry_exceptions=False).remote(
             config.to_dict(), w, config.worker_ids(w), config.out, events)
         pending[ref] = w

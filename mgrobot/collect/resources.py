@@ -3,7 +3,8 @@
 Every worker is a process with its own SAPIEN scene; measured here (2 CPUs, lavapipe, peak RSS of
 the worker process over a whole run): 335 MiB at 96², 354 MiB at 224², 716 MiB at 1024², i.e.
 ≈ 332 MiB + 384 bytes per image pixel (the estimate takes 340 MiB, above all three); the parent
-adds ≈ 180 MiB. A collection on disk (Zarr
+adds ≈ 180 MiB. An on-policy worker (``--policy network``) also holds torch and the network:
+measured 710–755 MiB at 224² with the small preset, so it counts :data:`NETWORK_BYTES` more. A collection on disk (Zarr
 shard + MCAP log) took 14.8 kB per episode at 224² and 66.6 kB at 1024² (≈ 12 kB + 0.052 bytes
 per pixel); the estimate doubles that, for busier scenes (piles) than the measured ones.
 
@@ -28,16 +29,17 @@ from mgrobot.collect.config import CollectConfig
 from mgrobot.errors import FieldError
 from mgrobot.sim.constants import WORKERS_PER_CPU
 
-__all__ = ["PARENT_BYTES", "WORKERS_PER_CPU", "available_memory", "check_resources", "cpu_count", "episode_bytes",
-           "worker_bytes"]
+__all__ = ["NETWORK_BYTES", "PARENT_BYTES", "WORKERS_PER_CPU", "available_memory", "check_resources", "cpu_count",
+           "episode_bytes", "worker_bytes"]
 
 PARENT_BYTES = 200 * 2**20
 _MiB = 2**20
+NETWORK_BYTES = 450 * _MiB
 
 
-def worker_bytes(image_size: int) -> int:
+def worker_bytes(image_size: int, policy: str = "random") -> int:
     """Estimated peak resident memory of one worker process at ``image_size``² images (measured, see above)."""
-    return 340 * _MiB + 384 * image_size * image_size
+    return 340 * _MiB + 384 * image_size * image_size + (NETWORK_BYTES if policy == "network" else 0)
 
 
 def episode_bytes(image_size: int) -> int:
@@ -78,7 +80,7 @@ def _free_bytes(folder: Path) -> int | None:
 def check_resources(config: CollectConfig, resume: bool = False) -> list[str]:
     """Refuse (:class:`FieldError` on ``workers`` or ``samples``) what this machine cannot hold; returns warnings."""
     notes = []
-    cpus, per_worker = cpu_count(), worker_bytes(config.image_size)
+    cpus, per_worker = cpu_count(), worker_bytes(config.image_size, config.policy)
     cpu_bound = WORKERS_PER_CPU * cpus
     if config.workers > cpu_bound:
         why = f"{config.workers} is more than {WORKERS_PER_CPU} per CPU ({cpus} CPUs here: at most {cpu_bound})"

@@ -54,6 +54,7 @@ class Collector:
         _, self.models = resolve_objects(config.objects, units=config.units, collision=config.collision)
         self.scene, self.gripper = build_workspace(config.image_size, config.profile, rest=config.rest)
         self.randomization = parse_randomize(config.randomize)
+        self.choose = _network_chooser(config.checkpoint) if config.policy == "network" else None
         self._base = replace(self.scene.stats)
 
     def warm_up(self) -> float:
@@ -97,7 +98,8 @@ class Collector:
         # its own stream (spawn draws nothing from rng): the objects and poses do not depend on the profile
         randomize(self.scene, self.randomization, rng.spawn(1)[0])
         return run_trial(self.scene, self.gripper, obj, rng, c.collector, c.confirm, episode_id=episode_id,
-                         shard=self.shard, seed=c.seed, continuous_angle=c.continuous_angle, replace=False)
+                         shard=self.shard, seed=c.seed, continuous_angle=c.continuous_angle, replace=False,
+                         choose=self.choose)
 
     def episode(self, episode_id: int, stats: WorkerStats, progress: Progress | None = None):
         """The first trainable trial for ``episode_id``; unconfirmed first successes are dropped and counted."""
@@ -119,6 +121,24 @@ class Collector:
         cam = self.scene.camera_record()
         return {"K": cam.K.tolist(), "world_T_camera": cam.world_T_camera.tolist(),
                 "width": cam.width, "height": cam.height}
+
+
+def _network_chooser(checkpoint: str):
+    """The on-policy grasp choice: the network's best grasp over the 16 maps (the evaluation's
+    argmax, without retry memory: every trial is a fresh scene), on one torch thread per worker."""
+    import torch
+
+    from mgmodel.infer import predict
+    from mgrobot.evaluation.policies import load_model
+
+    torch.set_num_threads(1)
+    model = load_model(checkpoint)
+
+    def choose(rgb):
+        pred = predict(model, rgb, return_maps=False)
+        return pred.u, pred.v, pred.angle_index
+
+    return choose
 
 
 def fill(collector: Collector, sink: ShardSink, stats: WorkerStats, progress: Progress | None = None,

@@ -13,13 +13,18 @@ the object is dropped at a new random pose; its image is rendered lazily by the 
 In a pile (``obj=None``) the pixel is drawn on every object in play, masks are their union, and
 the object under the pixel is the one tracked and listed first; a grasp counts whichever object
 it lifts, as the clutter scenario does.
+
+On-policy collection (``choose``): a policy picks the pixel and angle bin from the pre-grasp
+colour image instead of the random draw — its own attempts, labelled by the same strategy, so
+the data holds exactly the grasps the policy would make (and the ones it gets wrong). Its pixel
+may lie off the mask: the segment is then labelled on the table, which is what it tried.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
@@ -33,7 +38,10 @@ if TYPE_CHECKING:
     from mgrobot.sim.gripper import GraspOutcome, Gripper
     from mgrobot.sim.scene import GraspScene, PlacedObject
 
-__all__ = ["grasp_episode", "run_trial"]
+__all__ = ["Chooser", "grasp_episode", "run_trial"]
+
+#: An on-policy grasp choice: pre-grasp RGB image → (u, v, angle bin).
+Chooser = Callable[[np.ndarray], tuple[int, int, int]]
 
 
 def _chain(first: Trajectory, second: Trajectory, offset_ns: int) -> Trajectory:
@@ -65,14 +73,24 @@ def grasp_episode(scene: GraspScene, outcome: GraspOutcome, u: int, v: int, angl
     )
 
 
+def _tracked(scene: GraspScene, obs, mask: np.ndarray, u: int, v: int) -> PlacedObject:
+    """The pile object under (u, v), or the one nearest to it where the pixel is on the table."""
+    if mask[v, u]:
+        return next(o for o in scene.objects if o.seg_id == obs.seg[v, u])
+    vs, us = np.nonzero(mask)
+    k = int(np.argmin((us - u) ** 2 + (vs - v) ** 2))
+    return next(o for o in scene.objects if o.seg_id == obs.seg[vs[k], us[k]])
+
+
 def run_trial(scene: GraspScene, gripper: Gripper, obj: PlacedObject | None, rng: np.random.Generator,
               collector: str = "cgs", confirm: bool = True, *, episode_id: int = 0, shard: str = "",
               seed: int = 0, continuous_angle: bool = False, with_depth: bool = False,
-              stamp_ns: int | None = None, replace: bool = True) -> Episode:
+              stamp_ns: int | None = None, replace: bool = True, choose: Chooser | None = None) -> Episode:
     """Run one trial on ``obj`` (already in ``scene``; None: on the pile in play) and return its episode.
 
     ``continuous_angle`` draws φ uniformly in [0, 2π) instead of the 16 bins (the bin index is then
-    the nearest one). ``replace`` drops the object at a new random pose afterwards.
+    the nearest one). ``replace`` drops the object at a new random pose afterwards. ``choose``
+    picks the grasp instead of the random draw (module docstring).
     """
     if collector not in COLLECTORS:
         raise DataError(f"collector {collector!r}: expected one of {', '.join(COLLECTORS)}")
@@ -84,17 +102,23 @@ def run_trial(scene: GraspScene, gripper: Gripper, obj: PlacedObject | None, rng
     else:
         obs, _ = keep_in_view(scene, obj, rng)
         pre_mask = obs.mask(obj)
-    vs, us = np.nonzero(pre_mask)
-    k = int(rng.integers(len(us)))
-    u, v = int(us[k]), int(vs[k])
-    track = obj if obj is not None else next(o for o in scene.objects if o.seg_id == obs.seg[v, u])
-    pre_objects = scene.records(first=track)
-    if continuous_angle:
-        angle = float(rng.uniform(0.0, 2 * math.pi)) % (2 * math.pi)
-        index = index_of_angle(angle)
-    else:
-        index = int(rng.integers(N_ANGLES))
+    if choose is not None:
+        u, v, index = choose(obs.rgb)
+        if not (0 <= u < pre_mask.shape[1] and 0 <= v < pre_mask.shape[0] and 0 <= index < N_ANGLES):
+            raise DataError(f"on-policy trial: the policy chose ({u}, {v}, bin {index}) outside the image or bins")
         angle = angle_of_index(index)
+    else:
+        vs, us = np.nonzero(pre_mask)
+        k = int(rng.integers(len(us)))
+        u, v = int(us[k]), int(vs[k])
+        if continuous_angle:
+            angle = float(rng.uniform(0.0, 2 * math.pi)) % (2 * math.pi)
+            index = index_of_angle(angle)
+        else:
+            index = int(rng.integers(N_ANGLES))
+            angle = angle_of_index(index)
+    track = obj if obj is not None else _tracked(scene, obs, pre_mask, u, v)
+    pre_objects = scene.records(first=track)
 
     first = gripper.execute_grasp(u, v, angle, track=track)
     success, reason, trajectory = first.success, first.reason, first.trajectory

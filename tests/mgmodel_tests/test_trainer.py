@@ -193,6 +193,27 @@ def test_resume_refuses_another_arch_a_newer_format_or_changed_options(run, tmp_
 
 # ---------------------------------------------------------------- bad input: one line, exit 2
 
+# ---------------------------------------------------------------- --init (fine-tuning)
+
+def test_init_starts_from_the_checkpoints_weights_with_a_fresh_optimizer(run, shards, tmp_path, capsys):
+    """--init: the first step's weights are the checkpoint's (a learning rate of ~0 keeps them), the
+    step count and schedule start at 0, and the resolved path is recorded; a fresh run differs."""
+    tuned, fresh = tmp_path / "tuned", tmp_path / "fresh"
+    still = ["--steps", "2", "--lr", "1e-12", "--seed", "9"]
+    assert train_run(shards, tuned, *still, "--init", str(run / "best.pt")) == 0
+    assert train_run(shards, fresh, *still) == 0
+    source = torch.load(run / "best.pt", weights_only=True)
+    got, other = (torch.load(p / "last.pt", weights_only=True) for p in (tuned, fresh))
+    assert got["step"] == 2 and got["train_config"]["init"] == str((run / "best.pt").resolve())
+    floats = [k for k, t in source["model_state"].items() if t.is_floating_point() and "running" not in k]
+    assert all(torch.allclose(got["model_state"][k], source["model_state"][k], atol=1e-6) for k in floats)
+    assert not all(torch.allclose(other["model_state"][k], source["model_state"][k], atol=1e-6) for k in floats)
+    assert train_run(shards, tmp_path / "x", "--init", str(tmp_path / "no.pt")) == 2
+    assert "--init" in one_line(capsys) and not (tmp_path / "x").exists()
+    assert train_run(shards, tmp_path / "y", "--steps", "1", "--preset", "full", "--init", str(run / "best.pt")) == 2
+    assert "preset" in one_line(capsys)
+
+
 @pytest.mark.parametrize("case", ["no-shard", "not-a-shard", "odd-balanced", "run-exists", "no-run", "one-object"])
 def test_bad_train_input_isone_line(case, shards, run, tmp_path, capsys):
     fresh = str(tmp_path / "new")

@@ -174,6 +174,9 @@ def test_existing_folder_needs_resume(runs):
     (["--image-size", "8"], "--image-size"),
     (["--objects", "no-such-set"], "no-such-set"),
     (["--pile", "1"], "--pile"),
+    (["--policy", "network"], "--checkpoint"),
+    (["--policy", "network", "--checkpoint", "no-such.pt"], "no-such.pt"),
+    (["--checkpoint", "pretrained"], "only with --policy network"),
     ([], "--out"),
 ])
 def test_bad_flags_are_one_line_errors(tmp_path, capsys, args, says):
@@ -234,3 +237,31 @@ def test_pile_episodes_are_valid_deterministic_clutter(tmp_path):
     for a, b in zip(episodes, shards[1].iter_episodes(), strict=True):
         assert np.array_equal(a.pre_rgb, b.pre_rgb)
         assert (a.grasp.u, a.grasp.v, a.label) == (b.grasp.u, b.grasp.v, b.label)
+
+
+def test_on_policy_collection_grasps_where_the_network_points(tmp_path):
+    """--policy network: every trial's grasp is the network's best on the image it saw (the shipped
+    network, re-run here on the recorded pre-grasp image), labelled by CGS as usual, and the run
+    records the policy and the checkpoint it ran."""
+    import torch
+
+    from mgmodel.infer import predict
+    from mgmodel.pretrained import resolve
+    from mgrobot.evaluation.policies import load_model
+
+    out = tmp_path / "on-policy"
+    checkpoint = str(resolve("pretrained").resolve())
+    cfg = CollectConfig(samples=6, image_size=SIZE, block=4, seed=SEED, policy="network", checkpoint=checkpoint,
+                        out=str(out))
+    assert collect(cfg, show_progress=False).total("episodes") == 6
+    model, threads = load_model("pretrained"), torch.get_num_threads()
+    torch.set_num_threads(1)  # the workers' thread count: the same sums, so the same argmax
+    try:
+        for e in ZarrShard(out / "shard-000.zarr").iter_episodes():
+            pred = predict(model, e.pre_rgb, return_maps=False)
+            assert (e.grasp.u, e.grasp.v, e.grasp.angle_index) == (pred.u, pred.v, pred.angle_index)
+            assert e.trainable and e.collector == "cgs"
+    finally:
+        torch.set_num_threads(threads)
+    recorded = json.loads((out / COLLECT_FILE).read_text())["config"]
+    assert (recorded["policy"], recorded["checkpoint"]) == ("network", checkpoint)
