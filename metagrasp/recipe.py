@@ -1,12 +1,16 @@
-"""``metagrasp recipe``: the headline network from a fresh clone — collect, train, export.
+"""``metagrasp recipe``: the headline network from a fresh clone — collect, train, improve on-policy, export.
 
 collect (CGS on the procedural object set, random poses, randomized scenes) →
 train (small preset, 22× augmentation on the fly, on 128² windows around each grasp — 2.7× the
-samples a second of whole images —, held-out objects) → ``DIR/metagrasp.pt``, the
-best checkpoint without optimizer state and with its provenance (this command, the data seed, the
-commit): what ``tools/ship_pretrained.py`` turns into the shipped ``--checkpoint pretrained``.
-Every step resumes: running the recipe again continues a killed run. ``--evaluate`` adds the
-development yardstick (network against antipodal on household, singular).
+samples a second of whole images —, held-out objects) →
+on-policy rounds (DAgger-like): the network itself picks every grasp of a new collection
+(``collect --policy network``), labelled by the same CGS rule, and is fine-tuned on all the data
+so far (``train --init``) — it learns from the grasps it actually makes, and where they fail →
+``DIR/metagrasp.pt``, the last network's best checkpoint without optimizer state and with its
+provenance (this command, the data seed, the commit): what ``tools/ship_pretrained.py`` turns
+into the shipped ``--checkpoint pretrained``. Every step resumes: running the recipe again
+continues a killed run. ``--evaluate`` adds the development yardstick (network against antipodal
+on household, singular). ``--rounds 0`` is the paper's method alone.
 """
 
 from __future__ import annotations
@@ -17,23 +21,41 @@ import shlex
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 from metagrasp.demo import TRAIN_RECIPE, run_step
 
 #: The window side the recipe trains on (``train --crop``): 2.7x the samples/s of whole 224² images.
 CROP = 128
+#: The fine-tuning learning rate of an on-policy round: half the training's.
+TUNE_LR = "0.005"
 
 
-def train_settings(crop: int = CROP) -> tuple[str, ...]:
+def train_settings(crop: int = CROP, lr: str | None = None) -> tuple[str, ...]:
     """The demo's measured training settings (metagrasp.demo.TRAIN_RECIPE) on the small network, on
-    ``crop``-px windows: what the recipe trains with, and the data-efficiency curve at each size."""
-    return ("--preset", "small", "--arch", "metagrasp", "--augment", "random", "--crop", str(crop), *TRAIN_RECIPE)
+    ``crop``-px windows: what the recipe trains with, and the data-efficiency curve at each size;
+    ``lr`` replaces the learning rate (an on-policy round's fine-tuning)."""
+    recipe = list(TRAIN_RECIPE)
+    if lr is not None:
+        recipe[recipe.index("--lr") + 1] = lr
+    return ("--preset", "small", "--arch", "metagrasp", "--augment", "random", "--crop", str(crop), *recipe)
 
 
 TRAIN_SETTINGS = train_settings()
-#: ``--scale``: (episodes, training steps, evaluation grasps per object). ``full`` fits in
-#: 90 minutes on 2 cores; ``tiny`` is the end-to-end test.
-SCALES = {"full": (20000, 10000, 10), "paper": (6370, 10000, 10), "tiny": (64, 4, 1)}
+
+
+class Scale(NamedTuple):
+    samples: int  # CGS episodes of the first collection
+    steps: int  # training steps of batch 8
+    grasps: int  # --evaluate: attempts per object
+    rounds: int  # on-policy rounds
+    round_samples: int  # episodes each round collects with the network picking the grasps
+    round_steps: int  # fine-tuning steps of each round
+
+
+#: ``--scale``: ``full`` fits in 90 minutes on 2 cores; ``tiny`` is the end-to-end test.
+SCALES = {"full": Scale(20000, 10000, 10, 2, 3000, 3000), "paper": Scale(6370, 10000, 10, 0, 0, 0),
+          "tiny": Scale(64, 4, 1, 1, 16, 2)}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -47,12 +69,16 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "pretrained. Running it again continues a killed run.")
     p.add_argument("--out", default="metagrasp-recipe", metavar="DIR", help="run folder (default ./metagrasp-recipe)")
     p.add_argument("--scale", choices=SCALES, default="full",
-                   help="full (default: " + ", ".join(f"{k} = {v[0]} episodes / {v[1]} steps"
+                   help="full (default: " + ", ".join(f"{k} = {v.samples} episodes / {v.steps} steps, {v.rounds} "
+                                                        f"on-policy round(s) of {v.round_samples} / {v.round_steps}"
                                                         for k, v in SCALES.items()) + ")")
     p.add_argument("--objects", default="procedural", metavar="SET|DIR",
                    help="training objects (default procedural: the generated set of 2,000)")
     p.add_argument("--samples", type=at_least(16), metavar="N", help="episodes to collect (default: the scale's)")
     p.add_argument("--steps", type=at_least(1), metavar="S", help="training steps of batch 8 (default: the scale's)")
+    p.add_argument("--rounds", type=at_least(0), metavar="R",
+                   help="on-policy rounds after the training: the network picks the grasps of a new collection, "
+                        "then is fine-tuned on all the data (default: the scale's; 0: the paper's method alone)")
     p.add_argument("--workers", type=at_least(1), default=2, metavar="N", help="collector processes (default 2)")
     p.add_argument("--seed", type=at_least(0), default=0, metavar="S", help="seed of every step (default 0)")
     p.add_argument("--evaluate", action="store_true",
@@ -65,37 +91,60 @@ def _step(title: str, argv: list[str]) -> None:
     run_step("recipe", title, argv)
 
 
+def _best(run: Path) -> Path:
+    return run / "best.pt" if (run / "best.pt").exists() else run / "last.pt"
+
+
+def _resume(done: Path) -> list[str]:
+    return ["--resume"] if done.exists() else []
+
+
 def run_recipe(args) -> int:
     from mgdata import __version__
     from mgmodel.pretrained import current_commit, export_weights
 
-    samples, steps, grasps = SCALES[args.scale]
-    samples, steps = args.samples or samples, args.steps or steps
+    scale = SCALES[args.scale]
+    samples, steps = args.samples or scale.samples, args.steps or scale.steps
+    rounds = scale.rounds if args.rounds is None else args.rounds
     objects = args.objects
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     data, run = out / "data", out / "run"
+    total = 3 + 2 * rounds
     started = time.perf_counter()
-    resume = ["--resume"] if (data / "collect.json").exists() else []
-    _step("1/3 collect grasp episodes (corrective grasp strategy)",
+    _step(f"1/{total} collect grasp episodes (corrective grasp strategy)",
           ["collect", "--objects", objects, "--samples", str(samples), "--workers", str(args.workers),
-           "--seed", str(args.seed), "--out", str(data), *resume])
-    resume = ["--resume"] if (run / "last.pt").exists() else []
-    _step("2/3 train the affordance interpreter network",
+           "--seed", str(args.seed), "--out", str(data), *_resume(data / "collect.json")])
+    _step(f"2/{total} train the affordance interpreter network",
           ["train", "--data", str(data), "--out", str(run), "--steps", str(steps), "--seed", str(args.seed),
-           *TRAIN_SETTINGS, *resume])
-    best = run / "best.pt" if (run / "best.pt").exists() else run / "last.pt"
+           *TRAIN_SETTINGS, *_resume(run / "last.pt")])
+    collected = [data]
+    for r in range(1, rounds + 1):
+        policy_data, tuned = out / f"on-policy-{r}", out / f"tuned-{r}"
+        _step(f"{2 * r + 1}/{total} on-policy round {r}: the network picks every grasp of a new collection",
+              ["collect", "--objects", objects, "--samples", str(scale.round_samples), "--workers", str(args.workers),
+               "--seed", str(args.seed + r), "--policy", "network", "--checkpoint", str(_best(run)),
+               "--out", str(policy_data), *_resume(policy_data / "collect.json")])
+        collected.append(policy_data)
+        _step(f"{2 * r + 2}/{total} on-policy round {r}: fine-tune it on all the data so far",
+              ["train", "--data", *map(str, collected), "--out", str(tuned), "--init", str(_best(run)),
+               "--steps", str(scale.round_steps), "--seed", str(args.seed), "--eval-every",
+               str(max(1, scale.round_steps // 3)), *train_settings(CROP, TUNE_LR), *_resume(tuned / "last.pt")])
+        run = tuned
+    best = _best(run)
     command = (f"metagrasp recipe --scale {args.scale} --objects {shlex.quote(objects)} --samples {samples} "
-               f"--steps {steps} --workers {args.workers} --seed {args.seed}")
+               f"--steps {steps} --rounds {rounds} --workers {args.workers} --seed {args.seed}")
     provenance = {"command": command, "data_seed": args.seed, "commit": current_commit(),
                   "software_version": __version__, "created": datetime.date.today().isoformat(),
-                  "objects": objects, "samples": samples, "steps": steps, "checkpoint": best.name}
+                  "objects": objects, "samples": samples, "steps": steps, "checkpoint": str(best.relative_to(out)),
+                  "on_policy_rounds": rounds, "on_policy_samples": scale.round_samples * rounds,
+                  "on_policy_steps": scale.round_steps * rounds}
     weights = export_weights(best, out / "metagrasp.pt", provenance)
-    print(f"\n== 3/3 exported {weights} ({weights.stat().st_size / 2**20:.1f} MB)", file=sys.stderr)
+    print(f"\n== {total}/{total} exported {weights} ({weights.stat().st_size / 2**20:.1f} MB)", file=sys.stderr)
     if args.evaluate:
         _step("evaluate: network against antipodal on household (singular)",
               ["evaluate", "--policy", "network", "antipodal", "--checkpoint", str(weights), "--objects",
-               "household", "--grasps", str(grasps), "--seed", str(args.seed), "--out", str(out / "eval"),
+               "household", "--grasps", str(scale.grasps), "--seed", str(args.seed), "--out", str(out / "eval"),
                "--force"])
     minutes = (time.perf_counter() - started) / 60
     print(f"recipe finished in {minutes:.1f} min: {weights}; ship it with "

@@ -1,6 +1,11 @@
-"""``metagrasp recipe`` at tiny scale, end to end: collect, train, export with provenance, ship."""
+"""``metagrasp recipe`` at tiny scale, end to end: collect, train, an on-policy round, export with
+provenance, ship."""
+
+import json
+from pathlib import Path
 
 import pytest
+import torch
 
 from helpers import REPO, cli, run_python
 from mgmodel.checkpoint import load_model
@@ -17,11 +22,20 @@ def test_tiny_recipe_collects_trains_and_exports_a_network_with_its_provenance(t
     assert all(prov.get(k) not in (None, "") for k in REQUIRED_PROVENANCE), prov
     assert prov["command"].startswith("metagrasp recipe --scale tiny --objects train --samples 64 --steps 4")
     assert prov["samples"] == 64 and prov["data_seed"] == 0
+    assert "--rounds 1" in prov["command"] and prov["on_policy_rounds"] == 1
+    assert prov["checkpoint"].startswith("tuned-1/")  # the fine-tuned network is the one exported
+    on_policy = json.loads((out / "on-policy-1" / "collect.json").read_text())["config"]
+    first = out / "run" / ("best.pt" if (out / "run" / "best.pt").exists() else "last.pt")
+    assert (on_policy["policy"], on_policy["checkpoint"], on_policy["seed"]) == ("network", str(first.resolve()), 1)
+    tuned = torch.load(out / "tuned-1" / "last.pt", weights_only=True)
+    assert tuned["train_config"]["init"] == str(first.resolve()) and tuned["step"] == 2
+    assert sorted(Path(p).resolve() for p in tuned["train_config"]["data"]) == sorted(
+        p.resolve() for d in ("data", "on-policy-1") for p in (out / d).glob("shard-*.zarr"))
     shipped = tmp_path / "shipped.pt"
     run_python(REPO / "tools" / "ship_pretrained.py", weights, "--dest", shipped, check=0)
     monkeypatch.setenv("METAGRASP_PRETRAINED", str(shipped))
     assert provenance()["command"] == prov["command"]
     model, ckpt = load_model("pretrained")
-    assert ckpt["step"] == 4
+    assert ckpt["step"] == 2  # the fine-tuning's steps
     again = cli("recipe", "--scale", "tiny", "--out", str(out), "--objects", "train", "--workers", "1", check=0)
     assert "--resume" in again.stderr  # a second run continues, it does not start over
