@@ -10,7 +10,8 @@ so far (``train --init``) — it learns from the grasps it actually makes, and w
 provenance (this command, the data seed, the commit): what ``tools/ship_pretrained.py`` turns
 into the shipped ``--checkpoint pretrained``. Every step resumes: running the recipe again
 continues a killed run. ``--evaluate`` adds the development yardstick (network against antipodal
-on household, singular). ``--rounds 0`` is the paper's method alone.
+on household, singular). The ``full`` scale runs no round (the paper's method alone) unless
+``--rounds R`` asks for them.
 """
 
 from __future__ import annotations
@@ -53,8 +54,10 @@ class Scale(NamedTuple):
     round_steps: int  # fine-tuning steps of each round
 
 
-#: ``--scale``: ``full`` fits in 90 minutes on 2 cores; ``tiny`` is the end-to-end test.
-SCALES = {"full": Scale(20000, 10000, 10, 2, 3000, 3000), "paper": Scale(6370, 10000, 10, 0, 0, 0),
+#: ``--scale``: ``full`` fits in 90 minutes on 2 cores, also with 2 ``--rounds`` (measured 34 + 26 min);
+#: ``tiny`` is the end-to-end test, with one round. Rounds are off by default: measured on the yardstick
+#: they stayed inside the noise on single objects and lost in clutter (README, "On-policy rounds").
+SCALES = {"full": Scale(20000, 10000, 10, 0, 3000, 3000), "paper": Scale(6370, 10000, 10, 0, 3000, 3000),
           "tiny": Scale(64, 4, 1, 1, 16, 2)}
 
 
@@ -69,8 +72,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "pretrained. Running it again continues a killed run.")
     p.add_argument("--out", default="metagrasp-recipe", metavar="DIR", help="run folder (default ./metagrasp-recipe)")
     p.add_argument("--scale", choices=SCALES, default="full",
-                   help="full (default: " + ", ".join(f"{k} = {v.samples} episodes / {v.steps} steps, {v.rounds} "
-                                                        f"on-policy round(s) of {v.round_samples} / {v.round_steps}"
+                   help="full (default: " + "; ".join(f"{k} = {v.samples} episodes / {v.steps} steps, rounds of "
+                                                        f"{v.round_samples} episodes / {v.round_steps} steps"
                                                         for k, v in SCALES.items()) + ")")
     p.add_argument("--objects", default="procedural", metavar="SET|DIR",
                    help="training objects (default procedural: the generated set of 2,000)")
@@ -78,7 +81,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=at_least(1), metavar="S", help="training steps of batch 8 (default: the scale's)")
     p.add_argument("--rounds", type=at_least(0), metavar="R",
                    help="on-policy rounds after the training: the network picks the grasps of a new collection, "
-                        "then is fine-tuned on all the data (default: the scale's; 0: the paper's method alone)")
+                        "then is fine-tuned on all the data (default: the scale's — none at full and paper, one at "
+                        "tiny; 0: the paper's method alone)")
     p.add_argument("--workers", type=at_least(1), default=2, metavar="N", help="collector processes (default 2)")
     p.add_argument("--seed", type=at_least(0), default=0, metavar="S", help="seed of every step (default 0)")
     p.add_argument("--evaluate", action="store_true",
