@@ -81,6 +81,16 @@ def test_bench_collect_times_the_bare_loop_and_the_full_collector():
     assert re.search(r"^load average [\d.]+ at the end", out, re.M)
 
 
+@pytest.mark.sim
+def test_bench_collect_compares_on_policy_collection_with_the_random_rule():
+    out = tool("bench_collect.py", "--policy-vs-random", "--workers", 1, "--trials", 2, "--rounds", 2,
+               "--image-size", 64, "--profile", "fast", "--objects", "blocks")
+    network, random = row(out, "1   network"), row(out, "1    random")
+    assert network[0] == random[0] == "4"  # trials each, over two rounds
+    assert len(network) == 8 and len(random) == 6 and network[-2].endswith("x")
+    assert positive(network[2]) and positive(random[2])  # trials/s
+
+
 def _messages(path) -> dict[str, list[bytes]]:
     """Each topic's messages in file order, their times left out: the committed file predates the writer's
     time model (docs/DESIGN.md §4), so its log times and Foxglove timestamps differ by design."""

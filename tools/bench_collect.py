@@ -18,6 +18,11 @@ round on the same episode ids; every model's bodies are cooked before the first 
 
     .venv/bin/python tools/bench_collect.py --collision-vs-hull --workers 2 --trials 48 --rounds 4
 
+``--policy-vs-random`` compares on-policy collection (``collect --policy network``: the shipped
+network, or ``--checkpoint``, picks every grasp) with the random rule the same way.
+
+    .venv/bin/python tools/bench_collect.py --policy-vs-random --objects procedural --workers 2 --trials 48 --rounds 4
+
 ``--engine ray`` compares engines instead: whole collections (``collect`` and ``collect_ray`` on
 one local Ray runtime started once, as a cluster would be), alternated round by round on the same
 seed, so both run the very same trials. "steady" is trials over the slowest worker's collecting
@@ -115,12 +120,18 @@ def main(argv: list[str] | None = None) -> int:
                          "against hull instead")
     ap.add_argument("--collision", choices=COLLISIONS, default="auto",
                     help="--collision-vs-hull: the collision compared with hull (default auto)")
+    ap.add_argument("--policy-vs-random", action="store_true",
+                    help="compare on-policy collection (collect --policy network, --checkpoint) with the random rule")
+    ap.add_argument("--checkpoint", default="pretrained",
+                    help="--policy-vs-random: the network (default pretrained, the shipped one)")
     args = ap.parse_args(argv)
     counts = sorted({int(x) for x in args.workers.split(",")})
     if args.engine == "ray":
         return _engines(args, counts)
     if args.collision_vs_hull:
         return _collisions(args, counts)
+    if args.policy_vs_random:
+        return _policies(args, counts)
     config = CollectConfig(objects=args.objects, samples=10**9, workers=max(counts), collector=args.collector,
                            image_size=args.image_size, profile=args.profile, block=args.block).to_dict()
 
@@ -240,29 +251,17 @@ def _engines(args, counts: list[int]) -> int:
     return 0
 
 
-def _collisions(args, counts: list[int]) -> int:
-    """Full collection from a mesh folder with ``args.collision`` against ``hull``: one set of warm workers
-    per collision, alternated round by round on the same episode ids; trials/s and physics per trial."""
-    from mgrobot.sim.objects import resolve_objects
-
-    objects = str(KIT) if args.objects == "train" else args.objects
-    if objects in SET_NAMES:
-        print(f"--collision-vs-hull: {objects} is an embedded set (exact convex parts); give a mesh folder",
-              file=sys.stderr)
-        return 2
-    variants = (args.collision, "hull")
-    t = time.perf_counter()
-    parts = [len(m.parts) for m in resolve_objects(objects, collision=args.collision)[1]]
-    warm_s = time.perf_counter() - t  # CoACD for the cache's misses, or reading its hits
+def _paired(args, counts: list[int], configs: dict[str, dict], precook: bool) -> list:
+    """One set of warm workers per variant (``configs``: name → CollectConfig dict), alternated round
+    by round on the same episode ids (A B, then B A, ...); per worker count the totals per variant and
+    each round's (trials/s, physics ms per trial) of the first variant over the second's."""
+    variants = list(configs)
     ctx = mp.get_context("spawn")
-    out = Path(tempfile.mkdtemp(prefix="bench-collision-"))
+    out = Path(tempfile.mkdtemp(prefix="bench-paired-"))
     conns, procs = {}, []
-    for v in variants:
-        config = CollectConfig(objects=objects, samples=10**9, workers=max(counts), collector=args.collector,
-                               image_size=args.image_size, profile=args.profile, block=args.block,
-                               collision=v).to_dict()
+    for v, config in configs.items():
         pipes = [ctx.Pipe() for _ in range(max(counts))]
-        procs += [ctx.Process(target=_worker, args=(child, config, w, str(out / v), True), daemon=True)
+        procs += [ctx.Process(target=_worker, args=(child, config, w, str(out / v), precook), daemon=True)
                   for w, (_, child) in enumerate(pipes)]
         conns[v] = [parent for parent, _ in pipes]
     for p in procs:
@@ -270,11 +269,6 @@ def _collisions(args, counts: list[int]) -> int:
     for v in variants:
         for conn in conns[v]:
             conn.recv()
-    load0 = os.getloadavg()
-    print(f"{os.cpu_count()} cores, load average {load0[0]:.2f} at start; {objects}: {len(parts)} meshes, "
-          f"{args.collision}: {statistics.median(parts):.0f} parts median, {max(parts)} max, {sum(parts)} in all "
-          f"(loaded in {warm_s:.1f} s, cache warmed, not counted); image {args.image_size} px, profile "
-          f"{args.profile}, collector {args.collector}")
     rows = []
     try:
         for n in counts:
@@ -295,25 +289,69 @@ def _collisions(args, counts: list[int]) -> int:
         for p in procs:
             p.join()
         shutil.rmtree(out, ignore_errors=True)
+    return rows
 
-    head = (f"{'workers':>7} {'collision':>9} {'trials':>6} {'wall s':>7} {'trials/s':>8} {'cpu ms':>7} "
-            f"{'physics':>7} {'render':>7} {'rate vs hull':>12} {'physics vs hull':>15}")
+
+def _print_paired(rows: list, label: str, baseline: str, note: str) -> None:
+    head = (f"{'workers':>7} {label:>9} {'trials':>6} {'wall s':>7} {'trials/s':>8} {'cpu ms':>7} "
+            f"{'physics':>7} {'render':>7} {'rate vs ' + baseline:>14} {'physics vs ' + baseline:>17}")
     print(head)
     print("-" * len(head))
     for n, totals, ratios in rows:
-        for v in variants:
-            t = totals[v]
+        for v, t in totals.items():
             per = 1e3 / t["trials"]
             rel = ["", ""]
-            if v != "hull":
+            if v != baseline:
                 rel = [f"{statistics.median(r[k] for r in ratios):.2f}x" for k in (0, 1)]
             print(f"{n:>7} {v:>9} {t['trials']:>6} {t['round_wall_s']:>7.1f} {t['trials'] / t['round_wall_s']:>8.1f} "
                   f"{t['cpu_s'] * per:>7.1f} {t['physics_s'] * per:>7.1f} {t['render_s'] * per:>7.1f} "
-                  f"{rel[0]:>12} {rel[1]:>15}")
-    print("ms per trial: cpu = worker process CPU, physics/render = GraspScene.stats. rate vs hull: trials/s over "
-          "hull's, physics vs hull: physics ms per trial over hull's, medians over the rounds (target rate >= 0.8x)")
+                  f"{rel[0]:>14} {rel[1]:>17}")
+    print(f"ms per trial: cpu = worker process CPU, physics/render = GraspScene.stats. rate vs {baseline}: trials/s "
+          f"over {baseline}'s, physics vs {baseline}: physics ms per trial over {baseline}'s, medians over the "
+          f"rounds{note}")
     load1 = os.getloadavg()
     print(f"load average {load1[0]:.2f} at the end (1 min), {load1[1]:.2f} (5 min)")
+
+
+def _collisions(args, counts: list[int]) -> int:
+    """Full collection from a mesh folder with ``args.collision`` against ``hull``: one set of warm workers
+    per collision, alternated round by round on the same episode ids; trials/s and physics per trial."""
+    from mgrobot.sim.objects import resolve_objects
+
+    objects = str(KIT) if args.objects == "train" else args.objects
+    if objects in SET_NAMES:
+        print(f"--collision-vs-hull: {objects} is an embedded set (exact convex parts); give a mesh folder",
+              file=sys.stderr)
+        return 2
+    t = time.perf_counter()
+    parts = [len(m.parts) for m in resolve_objects(objects, collision=args.collision)[1]]
+    warm_s = time.perf_counter() - t  # CoACD for the cache's misses, or reading its hits
+    configs = {v: CollectConfig(objects=objects, samples=10**9, workers=max(counts), collector=args.collector,
+                                image_size=args.image_size, profile=args.profile, block=args.block,
+                                collision=v).to_dict() for v in (args.collision, "hull")}
+    load0 = os.getloadavg()
+    print(f"{os.cpu_count()} cores, load average {load0[0]:.2f} at start; {objects}: {len(parts)} meshes, "
+          f"{args.collision}: {statistics.median(parts):.0f} parts median, {max(parts)} max, {sum(parts)} in all "
+          f"(loaded in {warm_s:.1f} s, cache warmed, not counted); image {args.image_size} px, profile "
+          f"{args.profile}, collector {args.collector}")
+    _print_paired(_paired(args, counts, configs, precook=True), "collision", "hull", " (target rate >= 0.8x)")
+    return 0
+
+
+def _policies(args, counts: list[int]) -> int:
+    """On-policy collection (the network picks every grasp) against the random rule: one set of warm
+    workers per policy, alternated round by round on the same episode ids."""
+    from mgmodel.pretrained import resolve
+
+    checkpoint = str(resolve(args.checkpoint).resolve())
+    configs = {p: CollectConfig(objects=args.objects, samples=10**9, workers=max(counts), collector=args.collector,
+                                image_size=args.image_size, profile=args.profile, block=args.block, policy=p,
+                                checkpoint=checkpoint if p == "network" else "").to_dict()
+               for p in ("network", "random")}
+    load0 = os.getloadavg()
+    print(f"{os.cpu_count()} cores, load average {load0[0]:.2f} at start; objects {args.objects}, network "
+          f"{checkpoint}; image {args.image_size} px, profile {args.profile}, collector {args.collector}")
+    _print_paired(_paired(args, counts, configs, precook=False), "policy", "random", "")
     return 0
 
 
