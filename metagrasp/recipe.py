@@ -1,4 +1,4 @@
-"""``metagrasp recipe``: the headline network from a fresh clone — collect, train, improve on-policy, export.
+"""``metagrasp recipe``: the headline network from a fresh clone — collect, train, [on-policy rounds,] export.
 
 collect (CGS on the procedural object set, random poses, randomized scenes) →
 train (small preset, 22× augmentation on the fly, on 128² windows around each grasp — 2.7× the

@@ -4,9 +4,10 @@ Every worker is a process with its own SAPIEN scene; measured here (2 CPUs, lava
 the worker process over a whole run): 335 MiB at 96², 354 MiB at 224², 716 MiB at 1024², i.e.
 ≈ 332 MiB + 384 bytes per image pixel (the estimate takes 340 MiB, above all three); the parent
 adds ≈ 180 MiB. An on-policy worker (``--policy network``) also holds torch and the network:
-measured 710–755 MiB at 224² with the small preset, so it counts :data:`NETWORK_BYTES` more. A collection on disk (Zarr
-shard + MCAP log) took 14.8 kB per episode at 224² and 66.6 kB at 1024² (≈ 12 kB + 0.052 bytes
-per pixel); the estimate doubles that, for busier scenes (piles) than the measured ones.
+measured 710–755 MiB at 224² with the small preset, so it counts :data:`NETWORK_BYTES` more.
+A collection on disk (Zarr shard + MCAP log) took 14.8 kB per episode at 224² and 66.6 kB at
+1024² (≈ 12 kB + 0.052 bytes per pixel); the estimate doubles that, for busier scenes (piles)
+than the measured ones.
 
 Bounds: at most :data:`WORKERS_PER_CPU` workers per CPU this process may use (more only queue for
 the same cores) and no more than the available memory holds at the estimate above: more is an
