@@ -191,8 +191,6 @@ def test_resume_refuses_another_arch_a_newer_format_or_changed_options(run, tmp_
     assert load_checkpoint(newer / "last.pt")["step"] == 4
 
 
-# ---------------------------------------------------------------- bad input: one line, exit 2
-
 # ---------------------------------------------------------------- --init (fine-tuning)
 
 def test_init_starts_from_the_checkpoints_weights_with_a_fresh_optimizer(run, shards, tmp_path, capsys):
@@ -213,6 +211,8 @@ def test_init_starts_from_the_checkpoints_weights_with_a_fresh_optimizer(run, sh
     assert train_run(shards, tmp_path / "y", "--steps", "1", "--preset", "full", "--init", str(run / "best.pt")) == 2
     assert "preset" in one_line(capsys)
 
+
+# ---------------------------------------------------------------- bad input: one line, exit 2
 
 @pytest.mark.parametrize("case", ["no-shard", "not-a-shard", "odd-balanced", "run-exists", "no-run", "one-object"])
 def test_bad_train_input_isone_line(case, shards, run, tmp_path, capsys):
