@@ -282,17 +282,13 @@ def _collect_into(args, out: str, stage) -> int:
 
 
 def _collect_checkpoint(path: str) -> str:
-    """``collect --checkpoint``: the resolved path of a network checkpoint that loads, checked before any trial."""
-    from mgmodel.pretrained import PRETRAINED, resolve as resolve_checkpoint
-    from mgrobot.evaluation.policies import load_model
+    """``collect --checkpoint``: the resolved path of a network checkpoint, checked before any trial by
+    building the evaluation's network policy from it (the file exists, loads, and is of its arch)."""
+    from mgmodel.pretrained import resolve as resolve_checkpoint
+    from mgrobot.evaluation.policies import make_policy
 
-    if path != PRETRAINED and not Path(path).is_file():
-        raise DataError(f"--checkpoint {path}: no such file")
     resolved = resolve_checkpoint(path).resolve()
-    arch = getattr(getattr(load_model(resolved), "config", None), "arch", None)
-    if arch not in NETWORK_POLICIES["network"]:
-        raise DataError(f"--checkpoint {path}: a {arch!r} network; --policy network takes a "
-                        f"{' or '.join(NETWORK_POLICIES['network'])} checkpoint")
+    make_policy("network", checkpoint=resolved)
     return str(resolved)
 
 

@@ -29,6 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from metagrasp.recipe import CROP, train_settings  # noqa: E402
 from mgdata.atomic import write_json, write_text  # noqa: E402
 from mgdata.inspect import write_png  # noqa: E402
+from mgmodel.choices import TTA  # noqa: E402
+from mgrobot.evaluation.stats import Rate  # noqa: E402
 
 ONE_THREAD = {**os.environ, "OMP_NUM_THREADS": "1", "METAGRASP_PROGRESS_SECONDS": "120"}
 
@@ -114,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--objects", nargs="+", default=["household"], help="evaluation sets (default household)")
     p.add_argument("--grasps", type=int, default=3, help="attempts per object (default 3)")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (default 0)")
-    p.add_argument("--tta", choices=("none", "flip"), default="flip",
+    p.add_argument("--tta", choices=TTA, default="flip",
                    help="the network's test-time augmentation in evaluation (default flip, as the headline table)")
     p.add_argument("--parallel", type=int, default=2, help="trainings side by side, one thread each (default 2)")
     p.add_argument("--out", required=True, help="folder for runs, evaluations and the curve")
@@ -137,8 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     sets = list(baseline)
 
     def cell(c):
-        lo, hi = c["ci95"]
-        return f"{100 * c['rate']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] ({c['successes']}/{c['attempts']})"
+        return f"{Rate(c['successes'], c['attempts']).cell()} ({c['successes']}/{c['attempts']})"
 
     lines = [f"| training episodes | {' | '.join(sets)} |", "|---|" + "---|" * len(sets)]
     lines += [f"| {s:,} | {' | '.join(cell(rows[s][n]) for n in sets)} |" for s in sorted(rows)]
