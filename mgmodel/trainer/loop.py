@@ -344,6 +344,9 @@ def train(cfg: TrainConfig, data: TrainingData | None = None) -> dict:
         cfg = replace(cfg, init=str(resolve_checkpoint(cfg.init).resolve()))
         if not Path(cfg.init).is_file():
             raise DataError(f"--init {cfg.init}: no such checkpoint")
+        if Path(cfg.init).parent == out.resolve():  # best.pt / last.pt there are rewritten by this run
+            raise DataError(f"--init {cfg.init}: lies in --out {out}, whose checkpoints this run rewrites; "
+                            "copy it elsewhere or choose another --out")
     if not cfg.resume:  # a resumed run's options are checked once the checkpoint has filled them in
         cfg = cfg.resolved()
     claim_output(out, _stores(cfg.data), force=True, folder=True)

@@ -210,6 +210,13 @@ def test_init_starts_from_the_checkpoints_weights_with_a_fresh_optimizer(run, sh
     assert "--init" in one_line(capsys) and not (tmp_path / "x").exists()
     assert train_run(shards, tmp_path / "y", "--steps", "1", "--preset", "full", "--init", str(run / "best.pt")) == 2
     assert "preset" in one_line(capsys)
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    (alone / "best.pt").write_bytes((run / "best.pt").read_bytes())
+    before = (alone / "best.pt").read_bytes()
+    assert train_run(shards, alone, "--steps", "1", "--init", str(alone / "best.pt")) == 2
+    assert "rewrites" in one_line(capsys) and (alone / "best.pt").read_bytes() == before
+    assert sorted(p.name for p in alone.iterdir()) == ["best.pt"]
 
 
 # ---------------------------------------------------------------- bad input: one line, exit 2
