@@ -56,6 +56,7 @@ class CollectConfig:
     randomize: str = "standard"  # domain randomization profile (mgrobot.sim.randomize); "none": the paper's grey
     policy: str = "random"  # who picks each grasp: a random mask pixel and bin (the paper), or "network" (on-policy)
     checkpoint: str = ""  # the network policy's checkpoint (a resolved path)
+    checkpoint_sha256: str = ""  # ... and its content: a resume refuses the same path holding another network
     out: str = ""
 
     def __post_init__(self):
@@ -78,6 +79,7 @@ class CollectConfig:
             (self.policy != "network" or bool(self.checkpoint), "checkpoint",
              "the network policy needs one (a path, or pretrained)"),
             (self.policy == "network" or not self.checkpoint, "checkpoint", "only with --policy network"),
+            (self.policy == "network" or not self.checkpoint_sha256, "checkpoint_sha256", "only with --policy network"),
         ]
         for ok, name, problem in checks:
             if not ok:

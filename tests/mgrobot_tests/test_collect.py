@@ -265,3 +265,30 @@ def test_on_policy_collection_grasps_where_the_network_points(tmp_path):
         torch.set_num_threads(threads)
     recorded = json.loads((out / COLLECT_FILE).read_text())["config"]
     assert (recorded["policy"], recorded["checkpoint"]) == ("network", checkpoint)
+
+
+def test_resume_refuses_a_checkpoint_whose_content_changed(tmp_path, capsys):
+    """The on-policy collection records its network's content hash, so the same path holding
+    another network (a re-shipped ``pretrained``, a retrained run's best.pt) cannot be resumed into it."""
+    import torch
+
+    from mgmodel.pretrained import resolve
+
+    checkpoint, out = tmp_path / "net.pt", tmp_path / "on-policy"
+    shutil.copyfile(resolve("pretrained"), checkpoint)
+    argv = ["collect", "--policy", "network", "--checkpoint", str(checkpoint), "--samples", "2", "--image-size",
+            str(SIZE), "--seed", str(SEED), "--out", str(out)]
+    assert main(argv) == 0
+    recorded = json.loads((out / COLLECT_FILE).read_text())["config"]
+    assert len(recorded["checkpoint_sha256"]) == 64
+    capsys.readouterr()
+    state = torch.load(checkpoint, weights_only=False)
+    weights = state["model_state"]
+    name = next(k for k, v in weights.items() if v.is_floating_point())
+    weights[name] = weights[name] + 1e-3
+    torch.save(state, checkpoint)
+    before = sorted((p.name, p.stat().st_mtime_ns) for p in out.iterdir())
+    assert main(["collect", "--out", str(out), "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "checkpoint_sha256" in err
+    assert sorted((p.name, p.stat().st_mtime_ns) for p in out.iterdir()) == before
