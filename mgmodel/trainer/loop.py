@@ -258,7 +258,7 @@ class Trainer:
         self._open_log()
         bar = Progress(self.expected_steps(), f"train {cfg.arch}", "step", initial=self.step,
                        enabled=self.env.main and cfg.progress is not False, every=cfg.log_every, every_s=None)
-        last_eval = -1
+        last_eval = (self.last_metrics or {}).get("step", -1)  # a resumed finished run is not evaluated again
         tick, done_since = time.perf_counter(), 0
         try:
             while not self.finished():

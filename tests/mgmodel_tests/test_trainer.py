@@ -170,6 +170,9 @@ def test_resume_continues_the_run_exactly(shards, tmp_path):
     assert ca["step"] == cb["step"] == 12 and (ca["epoch"], ca["batch_in_epoch"]) == (cb["epoch"], cb["batch_in_epoch"])
     for k, t in ca["model_state"].items():
         assert torch.equal(t, cb["model_state"][k]), k
+    evaluated = len(_records(split, "val"))  # resuming the finished run does no work: no new evaluation
+    assert main(["train", "--out", str(split), "--steps", "12", "--resume", "--no-progress"]) == 0
+    assert len(_records(split, "val")) == evaluated and _records(split)[-1]["step"] == 12
 
 
 def test_resume_refuses_another_arch_a_newer_format_or_changed_options(run, tmp_path, capsys):
