@@ -41,7 +41,7 @@ def main() -> None:
     t = time.perf_counter()
     for name in (args.randomize, "camera fixed"):
         scene = runs[name].scene
-        for family, variant in tables:  # what a long collection pays once per worker: every table made and uploaded
+        for family, variant in tables:  # what a long collection pays once per worker: every table made
             scene.set_table(table_texture(family, variant), (1, 1, 1), key=f"{family}-{variant}")
             scene.observe()  # the upload happens at the first render that shows it
         scene.reset_randomization()
@@ -68,7 +68,7 @@ def main() -> None:
         print(f"ratio {name}/none: {rate[name] / rate['none']:.3f} as run; "
               f"{seconds['none'] / same:.3f} at the same physics steps (target ≥ 0.9)")
 
-    print(f"first use of the {len(tables)} tables (made and uploaded once per worker, before the timed trials): "
+    print(f"first use of the {len(tables)} tables (made once per worker, before the timed trials): "
           f"{first_use:.1f} s")
     scene = runs["none"].scene
     n = 40
@@ -84,7 +84,7 @@ def main() -> None:
     rebuilt = GraspScene(SceneConfig(image_size=args.image_size, texture_id="wood"))
     rebuild = time.perf_counter() - t
     del rebuilt
-    print(f"table swap: {fresh * 1e3:.1f} ms with a new texture generated, {cached * 1e3:.1f} ms cached; "
+    print(f"table swap: {fresh * 1e3:.1f} ms with a new texture generated, {cached * 1e3:.1f} ms made before; "
           f"scene rebuild {rebuild * 1e3:.0f} ms")
 
 

@@ -19,8 +19,8 @@ plausible top-down tabletop picture that the evaluation's grey and textured tabl
   horizontal axis; the episode's K/world_T_camera are the jittered camera's.
 - pixel noise: Gaussian, sigma (of 255) drawn from ``noise_sigma``.
 
-Swapping a table texture costs one texture upload, not a scene rebuild; textures are made once per
-process and uploads kept per scene, so a collection pays for each of the 256 standard tables once.
+Swapping a table texture costs one texture upload (the tint multiplied into its pixels), not a scene
+rebuild; the 256 standard textures are made once per process.
 
 A profile is named on the command line as ``NAME`` or ``NAME,knob=value,...`` (a range as
 ``lo:hi``, table families joined by ``+``), e.g. ``standard,noise_sigma=0:8,camera_tilt_deg=0``.
@@ -58,7 +58,7 @@ class Randomization:
 
     name: str = "standard"
     table_families: tuple[str, ...] = TABLE_FAMILIES
-    table_variants: int = 32  # seeded textures per family: 256 in all, each made and uploaded once per worker
+    table_variants: int = 32  # seeded textures per family: 256 in all, each made once per worker
     table_tint_value: tuple[float, float] = (0.55, 1.0)  # brightness of the colour the texture is multiplied by
     table_tint_saturation: tuple[float, float] = (0.0, 0.4)
     object_colour_share: float = 0.75

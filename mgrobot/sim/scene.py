@@ -146,6 +146,13 @@ LIGHTS = {"default": ([0.45, 0.45, 0.45], [0.3, 0.2, -1.0], [0.75, 0.75, 0.75]),
           "dim": ([0.25, 0.25, 0.25], [-0.4, 0.3, -1.0], [0.5, 0.5, 0.5])}
 
 
+def _tinted(texture: np.ndarray, tint) -> np.ndarray:
+    """An RGBA uint8 texture with its colour channels multiplied by ``tint`` (RGB in [0, 1])."""
+    out = texture.copy()
+    out[..., :3] = np.clip(texture[..., :3] * np.asarray(tint, np.float32)[:3] + 0.5, 0, 255)
+    return out
+
+
 class GraspScene:
     """The simulated workspace (not thread-safe).
 
@@ -247,22 +254,29 @@ class GraspScene:
     # ------------------------------------------------------------------ randomization (mgrobot.sim.randomize)
 
     def set_table(self, texture: np.ndarray | None, tint, key: str | None = None) -> None:
-        """Swap the workspace's texture (RGBA uint8) and tint: one texture upload (none for a ``key`` seen
-        before), no rebuild; None: as configured."""
+        """Swap the workspace's texture (RGBA uint8) and tint: one texture upload, no rebuild; None: as configured.
+
+        The tint is multiplied into the texture's pixels before the upload: SAPIEN's shader takes a
+        base-colour texture *instead of* the material's base colour, so a tint set as the base colour
+        never showed (collections made before this was fixed record tints their pictures lack). ``key``
+        names the texture; an upload is kept per (key, tint) and reused when the two come again.
+        """
         if texture is None:
             base_texture, colour = self._table_base
             self._table_material.set_base_color_texture(base_texture)
             self._table_material.base_color = colour
         else:
-            uploaded = self._textures.pop(key, None) if key is not None else None
+            tint = tuple(round(float(t), 6) for t in tint)
+            cached = None if key is None else f"{key}@{tint}"
+            uploaded = self._textures.pop(cached, None) if cached is not None else None
             if uploaded is None:
-                uploaded = render.RenderTexture2D(texture, "R8G8B8A8Unorm")
-            if key is not None:
-                self._textures[key] = uploaded  # re-inserted: the dict's order is least recently used first
+                uploaded = render.RenderTexture2D(_tinted(texture, tint), "R8G8B8A8Unorm")
+            if cached is not None:
+                self._textures[cached] = uploaded  # re-inserted: the dict's order is least recently used first
                 if len(self._textures) > TEXTURE_CACHE:
                     self._textures.pop(next(iter(self._textures)))
             self._table_material.set_base_color_texture(uploaded)
-            self._table_material.base_color = [*map(float, tint), 1.0]
+            self._table_material.base_color = [1.0, 1.0, 1.0, 1.0]
         self._randomized = True
         self.touch()
 

@@ -216,6 +216,25 @@ def test_tilted_camera_record_maps_pixels_to_the_world(scene):
 
 
 @pytest.mark.sim
+def test_the_recorded_table_tint_is_the_one_rendered(scene):
+    """SAPIEN's shader takes a base-colour texture instead of the base colour, so the tint is baked
+    into the upload: a table seen through a red and a green tint differs channel by channel as they do."""
+    from mgrobot.sim.randomize import table_texture
+
+    texture = table_texture("plain", 0)
+    table = ~scene.observe().mask()
+
+    def mean_rgb(tint, key):
+        scene.set_table(texture, tint, key=key)
+        return scene.observe().rgb[table].mean(0)
+
+    white, red = mean_rgb((1, 1, 1), "p"), mean_rgb((1, 0.25, 0.25), "p")  # the same texture key, two tints
+    assert abs(red[0] - white[0]) < 3 and red[1] < 0.7 * white[1] and red[2] < 0.7 * white[2]
+    assert np.allclose(mean_rgb((1, 1, 1), "p"), white, atol=0.5), "the cached upload is the untinted one"
+    scene.reset_randomization()
+
+
+@pytest.mark.sim
 def test_pixel_noise_has_the_recorded_sigma(scene):
     from mgrobot.sim.objects import object_set
 
