@@ -45,7 +45,8 @@ def _look_at(eye, target) -> tuple[list[float], list[float]]:
 
 
 class TrialRenderer:
-    """One render-only SAPIEN scene (table, light, an oblique camera) reused for every trial."""
+    """One render-only SAPIEN scene (table, light, an oblique camera) reused for every trial; each
+    trial's domain randomization (table texture and tint, light, object colours) is put back into it."""
 
     def __init__(self, texture_id: str = "grey", lighting_id: str = "default", size: int = TILE,
                  elevation_deg: float = 40.0, azimuth_deg: float = -60.0, distance: float = 0.75):
@@ -88,6 +89,7 @@ class TrialRenderer:
         import sapien
 
         from mgrobot.sim.layouts import clear
+        from mgrobot.sim.randomize import apply
 
         scene = self.scene
         clear(scene)
@@ -99,6 +101,7 @@ class TrialRenderer:
             obj.body.kinematic = True
             obj.entity.set_pose(sapien.Pose(rec.pose[:3], rec.pose[3:7]))
             placed.append((rec.id, obj))
+        apply(scene, ep.randomization)  # the trial's table, light and object colours, as its camera saw them
         target = placed[0][1] if placed and placed[0][0] == ep.objects[0].id else None
         traj = ep.trajectory
         out = []

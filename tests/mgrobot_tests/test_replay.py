@@ -83,6 +83,16 @@ def test_replay_of_a_real_trial(tmp_path):
     start, grasping, end = renderer.frames(eps[0], models, [0, n // 2, n - 1])
     assert (np.abs(start.astype(int) - grasping).max(-1) > 30).sum() > 100  # the gripper came down
     assert np.array_equal(renderer.frames(eps[0], models, [n // 2])[0], grasping)  # a pure function of the recording
+    from dataclasses import replace
+
+    from mgrobot.sim.randomize import PRESETS, sample
+
+    record = sample(PRESETS["standard"], np.random.default_rng(1), [model.id])
+    record["table"]["tint"] = [1.0, 0.25, 0.25]  # a red table, unmistakable in the picture
+    seen = renderer.frames(replace(eps[0], randomization=record), models, [0])[0]
+    red = lambda rgb: (rgb[..., 0].astype(int) - rgb[..., 1] > 40).mean()  # noqa: E731
+    assert red(seen) > 0.2 and red(start) == 0  # the trial's own table, not the configured grey
+    assert np.array_equal(renderer.frames(eps[0], models, [0])[0], start)  # and nothing of it stays for the next
 
 
 @pytest.mark.slow
