@@ -9,7 +9,7 @@ Knobs (the ``standard`` profile's values are the collection default, chosen so e
 plausible top-down tabletop picture that the evaluation's grey and textured tables lie inside):
 
 - table: one of :data:`TABLE_FAMILIES` × ``table_variants`` seeded procedural textures, times a
-  random tint. None of the families is an evaluation texture (``UNSEEN_TEXTURES``: checker, wood,
+  random tint (white in ``standard``). None of the families is an evaluation texture (``UNSEEN_TEXTURES``: checker, wood,
   cloth): a network must never train on an evaluation table.
 - object colour: with probability ``object_colour_share`` an object's colour is replaced by a
   random one.
@@ -59,8 +59,11 @@ class Randomization:
     name: str = "standard"
     table_families: tuple[str, ...] = TABLE_FAMILIES
     table_variants: int = 32  # seeded textures per family: 256 in all, each made once per worker
-    table_tint_value: tuple[float, float] = (0.55, 1.0)  # brightness of the colour the texture is multiplied by
-    table_tint_saturation: tuple[float, float] = (0.0, 0.4)
+    # The colour the texture is multiplied by: white unless asked (e.g. table_tint_value=0.55:1,
+    # table_tint_saturation=0:0.4). Until the tint was rendered it never showed, so the shipped network
+    # trained on untinted tables; the one network trained with such tints did far worse (README).
+    table_tint_value: tuple[float, float] = (1.0, 1.0)
+    table_tint_saturation: tuple[float, float] = (0.0, 0.0)
     object_colour_share: float = 0.75
     light_elevation_deg: tuple[float, float] = (35.0, 90.0)  # 90: straight down
     light_intensity: tuple[float, float] = (0.45, 1.0)
