@@ -9,8 +9,8 @@ Knobs (the ``standard`` profile's values are the collection default, chosen so e
 plausible top-down tabletop picture that the evaluation's grey and textured tables lie inside):
 
 - table: one of :data:`TABLE_FAMILIES` × ``table_variants`` seeded procedural textures, times a
-  random tint (white in ``standard``). None of the families is an evaluation texture (``UNSEEN_TEXTURES``: checker, wood,
-  cloth): a network must never train on an evaluation table.
+  random tint (white in ``standard``). None of the families is an evaluation texture
+  (``UNSEEN_TEXTURES``: checker, wood, cloth): a network must never train on an evaluation table.
 - object colour: with probability ``object_colour_share`` an object's colour is replaced by a
   random one.
 - light: direction (azimuth anywhere, elevation in ``light_elevation_deg``), intensity, a slight
