@@ -218,7 +218,7 @@ def test_tilted_camera_record_maps_pixels_to_the_world(scene):
 @pytest.mark.sim
 def test_the_recorded_table_tint_is_the_one_rendered(scene):
     """SAPIEN's shader takes a base-colour texture instead of the base colour, so the tint is baked
-    into the upload: a table seen through a red and a green tint differs channel by channel as they do."""
+    into the upload: through a red tint the table keeps its red and loses green and blue, on a cached texture too."""
     from mgrobot.sim.randomize import table_texture
 
     texture = table_texture("plain", 0)
