@@ -7,9 +7,7 @@ imported by each handler, so defining the verbs starts no simulator.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 from mgdata.cliargs import at_least, one_line_errors
@@ -261,8 +259,6 @@ def _collect_into(args, out: str, stage) -> int:
     base = stored_config(out) if args.resume else None
     try:
         config = CollectConfig(**{**(base.to_dict() if base else {}), **given, "out": out})
-        if config.policy == "network" and not (base and base.checkpoint and not base.checkpoint_sha256):
-            config = replace(config, checkpoint_sha256=_sha256(config.checkpoint))
         if args.address and args.engine != "ray":
             raise DataError("--address: only with --engine ray")
         if args.engine == "ray":
@@ -283,15 +279,6 @@ def _collect_into(args, out: str, stage) -> int:
     if stage is not None:
         print(f"  uploaded {files} files ({sent / 2**20:.1f} MiB) to {args.out} in {seconds:.1f} s")
     return 0
-
-
-def _sha256(path: str) -> str:
-    """The content hash of a checkpoint (collections recorded before it was kept have none, and keep none)."""
-    try:
-        with open(path, "rb") as f:
-            return hashlib.file_digest(f, "sha256").hexdigest()
-    except OSError as e:
-        raise DataError(f"checkpoint {path}: unreadable ({e.strerror or e})") from None
 
 
 def _collect_checkpoint(path: str) -> str:

@@ -8,9 +8,10 @@ finished session with :func:`write_record`.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 from mgdata import __version__
@@ -26,8 +27,8 @@ from mgrobot.errors import FieldError
 from mgrobot.sim.randomize import parse_randomize
 from mgrobot.sim.constants import COLLECTORS, COLLISIONS, PROFILES, RESTS, UNITS
 
-__all__ = ["COLLECT_FILE", "COLLECT_POLICIES", "MAX_PILE", "CollectConfig", "check_run", "prepare_run", "shard_name",
-           "stored_config", "write_record"]
+__all__ = ["COLLECT_FILE", "COLLECT_POLICIES", "MAX_PILE", "CollectConfig", "check_run", "pin_checkpoint",
+           "prepare_run", "shard_name", "stored_config", "write_record"]
 
 COLLECT_FILE = MANIFEST  # the collection manifest every reader expands a folder by
 MAX_PILE = 20
@@ -169,6 +170,23 @@ def check_run(config: CollectConfig, resume: bool) -> list[dict]:
         raise DataError(f"{out} was collected with {', '.join(changed)}; --resume cannot change that "
                         "(drop those flags, or collect into a new --out)")
     return _read_record(out).get("sessions", [])
+
+
+def pin_checkpoint(config: CollectConfig, resume: bool) -> CollectConfig:
+    """``config`` with the content hash of its network checkpoint as the file holds it now, whatever hash
+    it carried: so a resume (:func:`check_run`) refuses the same path holding another network. A
+    collection recorded before the hash was kept resumes without one."""
+    if config.policy != "network":
+        return config
+    stored = stored_config(config.out) if resume and config.out else None
+    if stored is not None and stored.checkpoint and not stored.checkpoint_sha256:
+        return replace(config, checkpoint_sha256="")
+    try:
+        with open(config.checkpoint, "rb") as f:
+            digest = hashlib.file_digest(f, "sha256").hexdigest()
+    except OSError as e:
+        raise DataError(f"checkpoint {config.checkpoint}: unreadable ({e.strerror or e})") from None
+    return replace(config, checkpoint_sha256=digest)
 
 
 def prepare_run(config: CollectConfig, resume: bool) -> list[dict]:

@@ -31,7 +31,7 @@ from typing import Callable
 
 from mgdata.errors import DataError
 
-from mgrobot.collect.config import CollectConfig, check_run
+from mgrobot.collect.config import CollectConfig, check_run, pin_checkpoint
 from mgrobot.collect.pool import CollectSummary, ProgressBar, now, run_collection
 from mgrobot.collect.repair import repair_cut_logs
 from mgrobot.collect.resources import worker_bytes
@@ -150,6 +150,7 @@ def collect_ray(config: CollectConfig, resume: bool = False, address: str | None
     """
     ray = import_ray()
     address = parse_address(address)
+    config = pin_checkpoint(config, resume)
     check_run(config, resume)  # a refused folder costs no Ray start
     owned = start_ray(ray, address, config.workers)
     try:

@@ -26,7 +26,7 @@ from typing import Callable
 from mgdata.errors import DataError
 from mgdata.lock import FolderLock
 
-from mgrobot.collect.config import CollectConfig, check_run, prepare_run, write_record
+from mgrobot.collect.config import CollectConfig, check_run, pin_checkpoint, prepare_run, write_record
 from mgrobot.collect.repair import repair_cut_logs
 from mgrobot.collect.resources import check_resources
 from mgrobot.collect.worker import collect_worker
@@ -141,8 +141,9 @@ def collect(config: CollectConfig, resume: bool = False, show_progress: bool = T
     the same configuration); without it such a folder is refused, and so is a folder another run
     is writing. What the machine cannot hold is refused before anything starts
     (:func:`~mgrobot.collect.resources.check_resources`); its warnings go to ``warn`` (default
-    :func:`warnings.warn`).
+    :func:`warnings.warn`). A network policy's checkpoint is recorded with its content hash.
     """
+    config = pin_checkpoint(config, resume)
     return run_collection(config, resume, lambda lock: _run_workers(config, _HeldLock(lock.fileno()), show_progress),
                           warn=warn)
 
