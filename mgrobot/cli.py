@@ -18,7 +18,7 @@ from mgmodel.choices import TTA
 
 from mgrobot.collect.config import COLLECT_POLICIES
 from mgrobot.errors import FieldError
-from mgrobot.evaluation.policies import NETWORK_POLICIES, POLICIES
+from mgrobot.evaluation.policies import NETWORK_POLICIES, POLICIES, RULES
 from mgrobot.evaluation.report import PLOT_NAME, RESULTS_NAME
 from mgrobot.evaluation.scenarios import SCENARIOS, UNSEEN_TEXTURES
 from mgrobot.sim.constants import (AUTO_METRES_MAX, AUTO_MM_MIN, COLLECTORS, COLLISIONS, PROCEDURAL, PROCEDURAL_SIZE,
@@ -56,7 +56,7 @@ _REST_HELP = ("how each object comes to lie on the table: random (default; the p
               "side down where it keeps rolling or leaves the workspace; broadest: broadest side down with a random "
               "yaw. Clutter piles are dropped in random orientations either way")
 #: ScenarioConfig fields that ``metagrasp evaluate`` sets from a flag of the same name.
-_SCENARIO_FLAGS = ("grasps", "rounds", "textures", "image_size", "profile", "seed", "rest", "randomize", "tta")
+_SCENARIO_FLAGS = ("grasps", "rounds", "textures", "image_size", "profile", "seed", "rest", "randomize", "tta", "rule")
 
 
 def _as_flag(error: FieldError, flags: tuple[str, ...]) -> DataError:
@@ -207,6 +207,11 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
                    help="network/mag test-time augmentation: none (default, the paper's argmax over the 16 maps) "
                         "or flip: each rotated image also upside down, the two maps averaged (twice the inference; "
                         "steadier grasps, README Evaluation)")
+    p.add_argument("--rule", choices=RULES, default="argmax",
+                   help="network/mag decision rule over the 16 maps: argmax (default, the paper's eq. 1: the most "
+                        "graspable of every grasp) or clear: the most graspable one centred on a perceived object "
+                        "whose open fingers come down on none (the antipodal baseline's finger check; README "
+                        "Evaluation)")
     p.add_argument("--out", metavar="DIR",
                    help=f"write {RESULTS_NAME} and the plot here (made if missing; results already there are "
                         "replaced only with --force)")
@@ -362,7 +367,7 @@ def _evaluate(args) -> int:
     try:
         config = ScenarioConfig(grasps=args.grasps, rounds=args.rounds, textures=tuple(args.textures),
                                 image_size=image_size, profile=args.profile, seed=args.seed, rest=args.rest,
-                                randomize=args.randomize, tta=args.tta)
+                                randomize=args.randomize, tta=args.tta, rule=args.rule)
     except FieldError as e:
         raise _as_flag(e, _SCENARIO_FLAGS) from None
     if args.engine == "ray":

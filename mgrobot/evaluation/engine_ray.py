@@ -32,7 +32,8 @@ def _run(name: str, scenario: str, set_name: str, models: list, config: Scenario
     from mgrobot.evaluation.evaluate import evaluate
     from mgrobot.evaluation.policies import load_model, make_policy
 
-    policy = make_policy(name, config.seed, model=load_model(checkpoint) if checkpoint else None, tta=config.tta)
+    policy = make_policy(name, config.seed, model=load_model(checkpoint) if checkpoint else None, tta=config.tta,
+                         rule=config.rule)
     return evaluate(policy, scenario, models, config=config, set_name=set_name, checkpoint=checkpoint)
 
 

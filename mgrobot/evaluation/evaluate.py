@@ -131,7 +131,8 @@ def evaluate_all(policies: list[str], scenarios: list[str], sets: list[tuple[str
     for scenario in dict.fromkeys(scenarios):
         for set_name, set_models in sets:
             for name in dict.fromkeys(policies):
-                policy = make_policy(name, config.seed, model=models.get(name), tta=config.tta)
+                policy = make_policy(name, config.seed, model=models.get(name), tta=config.tta,
+                                     rule=config.rule)
                 if recorder is not None:
                     recorder.watch(policy)
                     recorder.add_models(set_models)

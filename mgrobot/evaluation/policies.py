@@ -10,7 +10,9 @@ simulator, so the same policy object could drive a real arm.
 - ``antipodal``: the analytic baseline: candidates on the mask scored by the image-space
   antipodal rule (paper eq. 5–7), wider than the opening rejected, fingers kept off neighbours.
 - ``network`` / ``mag``: a trained affordance network run over 16 rotations (:func:`mgmodel.infer.predict`);
-  the two differ only in the checkpoint they accept.
+  the two differ only in the checkpoint they accept. Their decision ``rule`` (:data:`RULES`) over the
+  16 maps is the paper's ``argmax`` of every grasp, or ``clear``: the most graspable grasp centred
+  on a perceived object whose open fingers come down on none — the antipodal baseline's finger check.
 
 Every policy is seeded, and :meth:`Policy.reset` re-seeds it, so a scenario can give each object
 its own stream and two policies see the same sequence of scenes.
@@ -31,10 +33,13 @@ from mgdata.records import N_ANGLES, Camera, angle_of_index
 from mgrobot.sim.antipodal import antipodal_check
 from mgrobot.sim.constants import MAX_OPENING
 
-__all__ = ["NETWORK_POLICIES", "POLICIES", "AntipodalConfig", "AntipodalPolicy", "GraspPlan", "NetworkPolicy", "Policy",
-           "PolicyFactory", "PolicyObservation", "RandomPolicy", "load_model", "make_policy"]
+__all__ = ["NETWORK_POLICIES", "POLICIES", "RULES", "AntipodalConfig", "AntipodalPolicy", "GraspPlan", "NetworkPolicy",
+           "Policy", "PolicyFactory", "PolicyObservation", "RandomPolicy", "load_model", "make_policy"]
 
 NETWORK_POLICIES = {"network": ("metagrasp",), "mag": ("mag", "mag-bg")}  # policy → checkpoint archs it accepts
+#: A network policy's decision rule over its 16 maps: the paper's argmax (eq. 1), or the best grasp
+#: centred on a perceived object with both open fingers clear of every object (module docstring).
+RULES = ("argmax", "clear")
 
 
 @dataclass
@@ -194,7 +199,8 @@ class AntipodalPolicy(Policy):
                 off = side * c.pad_width / 3 / mpp
                 edge = view.check(u - math.sin(angle) * off, v + math.cos(angle) * off, angle, opening_px, c.tol_deg)
                 quality = min(quality, edge[0] if edge else 0.0)
-            collides = _fingers_hit(obs.mask, u, v, angle, opening_px, c.finger_thickness / mpp, c.pad_width / mpp)
+            collides = bool(_fingers_hit(obs.mask, u, v, angle, opening_px, c.finger_thickness / mpp,
+                                         c.pad_width / mpp)[0])
             score = quality - c.centre_weight * view.off_centre(u, v) - (1.0 if collides else 0.0)
             if best is None or score > best[0]:
                 best = (score, u, v, i, quality, width_m, collides)
@@ -241,19 +247,29 @@ class _MaskView:
         return math.hypot(u - self.centroid[0], v - self.centroid[1]) / self.size
 
 
-def _fingers_hit(union, u, v, angle, opening_px, thickness_px, pad_px) -> bool:
-    """Would either open finger come down on an object? Samples each finger's footprint."""
-    g = np.array([math.cos(angle), math.sin(angle)])
-    n = np.array([-g[1], g[0]])
+def _fingers_hit(union: np.ndarray, u, v, angle, opening_px, thickness_px, pad_px) -> np.ndarray:
+    """For each grasp (arrays broadcast to N), whether an open finger would come down on ``union``.
+
+    Each finger's footprint (``thickness_px`` along the closing line, ``pad_px`` across it, centred
+    ``(opening_px + thickness_px) / 2`` from the grasp centre) is sampled at 3 × 5 points; points
+    off the image are clear.
+    """
+    u, v, angle, opening_px, thickness_px, pad_px = (
+        a.reshape(-1, 1, 1, 1) for a in np.broadcast_arrays(*(np.asarray(x, np.float64) for x in
+                                                              (u, v, angle, opening_px, thickness_px, pad_px))))
+    gx, gy = np.cos(angle), np.sin(angle)
+    nx, ny = -gy, gx
+    side = np.array([-1.0, 1.0]).reshape(1, 2, 1, 1)
+    a = np.linspace(-0.5, 0.5, 3).reshape(1, 1, 3, 1) * thickness_px  # along the closing line
+    b = np.linspace(-0.5, 0.5, 5).reshape(1, 1, 1, 5) * pad_px  # across it
+    reach = side * (opening_px + thickness_px) / 2
+    x = np.round(u + reach * gx + a * gx + b * nx).astype(np.int64)
+    y = np.round(v + reach * gy + a * gy + b * ny).astype(np.int64)
     h, w = union.shape
-    for side in (-1, 1):
-        centre = np.array([u, v]) + side * (opening_px + thickness_px) / 2 * g
-        for a in np.linspace(-thickness_px / 2, thickness_px / 2, 3):
-            for b in np.linspace(-pad_px / 2, pad_px / 2, 5):
-                x, y = np.round(centre + a * g + b * n).astype(int)
-                if 0 <= x < w and 0 <= y < h and union[y, x]:
-                    return True
-    return False
+    inside = (x >= 0) & (x < w) & (y >= 0) & (y < h)
+    hit = np.zeros(x.shape, bool)
+    hit[inside] = union[y[inside], x[inside]]
+    return hit.reshape(len(hit), -1).any(axis=1)
 
 
 @dataclass
@@ -274,8 +290,11 @@ class NetworkPolicy(Policy):
     by π) for as long as the image around it is unchanged (a failed grasp nudges the object a
     pixel or two: measured 4–5 % of a 25² patch changed, against 16 % and more where an object
     really moved); ``retry_memory=False`` turns this off.
-    The pixel is taken as predicted — if it lies on the table the gripper will close on nothing,
-    which is what a real robot would do.
+    With ``rule="argmax"`` the pixel is taken as predicted — if it lies on the table the gripper
+    will close on nothing, which is what a real robot would do. ``rule="clear"`` takes the most
+    graspable of the ``clear_candidates`` best grasps that is centred on a perceived object and
+    whose open fingers (the antipodal baseline's footprint, scaled by the seen depth) come down on
+    no object; where none of them is, the argmax.
     """
 
     retry_radius = 4  # px excluded around a failed grasp
@@ -283,10 +302,13 @@ class NetworkPolicy(Policy):
     _pixel_change = 30  # of 255: a pixel that moved this much has changed...
     _patch_change = 0.10  # ...and the scene there has changed when this share of the patch has
     _max_failed = 16
+    clear_candidates = 4000  # best grasps the clear rule checks, of 16 × H × W
 
     def __init__(self, model, name: str = "network", seed: int | list[int] = 0, retry_memory: bool = True,
-                 tta: str = "none"):
-        self.retry_memory, self.tta = retry_memory, tta
+                 tta: str = "none", rule: str = "argmax"):
+        if rule not in RULES:
+            raise DataError(f"network policy rule {rule!r}: expected one of {', '.join(RULES)}")
+        self.retry_memory, self.tta, self.rule = retry_memory, tta, rule
         self._failed: list[_Failed] = []
         super().__init__(seed)
         if name not in NETWORK_POLICIES:
@@ -301,8 +323,8 @@ class NetworkPolicy(Policy):
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, name: str = "network", seed: int | list[int] = 0,
-                        tta: str = "none") -> "NetworkPolicy":
-        return cls(load_model(path), name, seed, tta=tta)
+                        tta: str = "none", rule: str = "argmax") -> "NetworkPolicy":
+        return cls(load_model(path), name, seed, tta=tta, rule=rule)
 
     def reset(self, seed: int | list[int]) -> None:
         super().reset(seed)
@@ -312,13 +334,46 @@ class NetworkPolicy(Policy):
         from mgmodel.infer import predict
 
         exclude = self._excluded(obs.rgb)
-        pred = predict(self.model, obs.rgb, return_maps=self.keep_maps, exclude=exclude, tta=self.tta)
+        clear = self.rule == "clear"
+        pred = predict(self.model, obs.rgb, return_maps=self.keep_maps or clear, exclude=exclude, tta=self.tta)
+        u, v, angle, score = pred.u, pred.v, pred.angle, pred.score
+        extras = {}
+        if clear:
+            found = self._clear_grasp(pred.maps[:, 0], obs, exclude)
+            extras["clear"] = found is not None
+            if found is not None:
+                u, v, k, score = found
+                angle = angle_of_index(k)
         self.last_maps = pred.maps if self.keep_maps else None
-        world = obs.world_point(pred.u, pred.v)
-        extras = {"world_point": [float(x) for x in world], "on_object": bool(obs.mask[pred.v, pred.u])}
+        world = obs.world_point(u, v)
+        extras.update(world_point=[float(x) for x in world], on_object=bool(obs.mask[v, u]))
         if exclude is not None:
             extras["avoided_failures"] = len(self._failed)
-        return GraspPlan(pred.u, pred.v, pred.angle, pred.score, extras)
+        return GraspPlan(u, v, angle, score, extras)
+
+    def _clear_grasp(self, graspable: np.ndarray, obs: PolicyObservation,
+                     exclude: np.ndarray | None) -> tuple[int, int, int, float] | None:
+        """(u, v, angle bin, probability) of the most graspable clear grasp among the best candidates."""
+        g = np.where(obs.mask[None], graspable, -1.0)
+        if exclude is not None and not exclude.all():
+            g[exclude] = -1.0
+        flat = g.reshape(-1)
+        top = np.argpartition(flat, -self.clear_candidates)[-self.clear_candidates:] \
+            if flat.size > self.clear_candidates else np.arange(flat.size)
+        top = top[np.argsort(-flat[top], kind="stable")]
+        top = top[flat[top] >= 0]
+        if not len(top):
+            return None
+        n, h, w = g.shape
+        k, v, u = top // (h * w), (top // w) % h, top % w
+        c = AntipodalConfig()
+        mpp = obs.metres_per_pixel * obs.depth[v, u].astype(np.float64) / float(obs.camera.world_T_camera[2, 3])
+        hit = _fingers_hit(obs.mask, u, v, k * (2 * math.pi / n), c.max_opening / mpp, c.finger_thickness / mpp,
+                           c.pad_width / mpp)
+        if hit.all():
+            return None
+        i = int(np.argmin(hit))
+        return int(u[i]), int(v[i]), int(k[i]), float(graspable[k[i], v[i], u[i]])
 
     def feedback(self, obs: PolicyObservation, plan: GraspPlan, success: bool) -> None:
         if self.retry_memory and not success:
@@ -359,25 +414,26 @@ def load_model(path: str | Path):
     return model
 
 
-PolicyFactory = Callable[..., Policy]  # (seed, trained model or None, tta) → policy
+PolicyFactory = Callable[..., Policy]  # (seed, trained model or None, tta, rule) → policy
 
 #: Every policy by name: the CLI's choices and what :func:`make_policy` builds.
 POLICIES: dict[str, PolicyFactory] = {
-    "random": lambda seed, model, tta: RandomPolicy(seed),
-    "antipodal": lambda seed, model, tta: AntipodalPolicy(seed),
-    **{name: (lambda seed, model, tta, name=name: NetworkPolicy(model, name, seed, tta=tta))
+    "random": lambda seed, model, tta, rule: RandomPolicy(seed),
+    "antipodal": lambda seed, model, tta, rule: AntipodalPolicy(seed),
+    **{name: (lambda seed, model, tta, rule, name=name: NetworkPolicy(model, name, seed, tta=tta, rule=rule))
        for name in NETWORK_POLICIES},
 }
 
 
 def make_policy(name: str, seed: int | list[int] = 0, checkpoint: str | Path | None = None, model=None,
-                tta: str = "none") -> Policy:
+                tta: str = "none", rule: str = "argmax") -> Policy:
     """A policy by name; ``network``/``mag`` need a ``checkpoint`` path or an already built ``model``;
-    ``tta`` is their test-time augmentation (:data:`mgmodel.choices.TTA`)."""
+    ``tta`` is their test-time augmentation (:data:`mgmodel.choices.TTA`), ``rule`` their decision
+    rule (:data:`RULES`)."""
     if name not in POLICIES:
         raise DataError(f"unknown policy {name!r}; choose one of {', '.join(POLICIES)}")
     if name in NETWORK_POLICIES and model is None:
         if checkpoint is None:
             raise DataError(f"policy {name!r} needs a checkpoint: pass --checkpoint PATH")
         model = load_model(checkpoint)
-    return POLICIES[name](seed, model, tta)
+    return POLICIES[name](seed, model, tta, rule)

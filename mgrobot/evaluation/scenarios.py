@@ -46,7 +46,7 @@ from mgdata.records import Episode
 from mgmodel.choices import TTA
 
 from mgrobot.errors import FieldError
-from mgrobot.evaluation.policies import GraspPlan, Policy, PolicyObservation
+from mgrobot.evaluation.policies import RULES, GraspPlan, Policy, PolicyObservation
 from mgrobot.sim.constants import PROFILES, RESTS, TEXTURES
 from mgrobot.sim.randomize import parse_randomize, randomize
 from mgrobot.sim.layouts import base_id, clear, drop_pile, instances, keep_in_view, place_apart, remove_lost
@@ -79,6 +79,7 @@ class ScenarioConfig:
     rest: str = "random"  # objects dropped from a random orientation and settled, or "broadest" side down
     randomize: str = "none"  # domain randomization per attempt (mgrobot.sim.randomize); the paper's scenes: none
     tta: str = "none"  # the network policies' test-time augmentation (mgmodel.choices.TTA); the paper's: none
+    rule: str = "argmax"  # the network policies' decision rule over the 16 maps (policies.RULES); the paper's: argmax
 
     def __post_init__(self):
         object.__setattr__(self, "textures", tuple(self.textures))
@@ -97,6 +98,8 @@ class ScenarioConfig:
         parse_randomize(self.randomize)
         if self.tta not in TTA:
             raise FieldError("tta", f"{self.tta!r} is not one of {', '.join(TTA)}")
+        if self.rule not in RULES:
+            raise FieldError("rule", f"{self.rule!r} is not one of {', '.join(RULES)}")
         bad = [t for t in self.textures if t not in TEXTURES]
         if bad or not self.textures:
             raise FieldError("textures", f"{bad or 'none'} not among {', '.join(TEXTURES)}")

@@ -15,6 +15,7 @@ import pytest
 import torch
 
 import metagrasp.cli as metagrasp_cli
+from mgdata.records import N_ANGLES, angle_of_index
 from mgdata.errors import DataError
 from mgdata.mcap import McapReader, McapWriter  # noqa: E402
 from mgmodel.nets import build_model  # noqa: E402
@@ -184,6 +185,40 @@ def test_network_policy_does_not_retry_a_failure_in_an_unchanged_scene(two_objec
     off = NetworkPolicy(small_net, "network", 1, retry_memory=False)
     off.feedback(obs, first, success=False)
     assert (off.plan(obs).u, off.plan(obs).v, off.plan(obs).angle_index) == (first.u, first.v, first.angle_index)
+
+
+def _open_finger_on(mask, u, v, angle, mpp) -> bool:
+    """The gripper's open fingers (85 mm apart, 8 mm thick, 20 mm pads) over ``mask``, point by point."""
+    g, n = np.array([math.cos(angle), math.sin(angle)]), np.array([-math.sin(angle), math.cos(angle)])
+    for side in (-1, 1):
+        for a in np.linspace(-0.004, 0.004, 3):
+            for b in np.linspace(-0.01, 0.01, 5):
+                x, y = np.round(np.array([u, v]) + (side * (0.085 + 0.008) / 2 + a) / mpp * g + b / mpp * n).astype(int)
+                if 0 <= x < mask.shape[1] and 0 <= y < mask.shape[0] and mask[y, x]:
+                    return True
+    return False
+
+
+@pytest.mark.sim
+def test_the_clear_rule_takes_the_most_graspable_grasp_on_an_object_with_its_fingers_clear(two_object_view, small_net):
+    """Brute force over every grasp centred on an object: the clear rule's pick is the best one whose open
+    fingers touch no object mask, and it is not the argmax's pick, which lies off the objects or under a finger."""
+    _, obs = two_object_view
+    clear = NetworkPolicy(small_net, "network", 1, rule="clear")
+    clear.keep_maps, clear.clear_candidates = True, N_ANGLES * SIZE * SIZE
+    plan = clear.plan(obs)
+    graspable = clear.last_maps[:, 0]
+    camera_z = obs.camera.world_T_camera[2, 3]
+    mpp = obs.metres_per_pixel * obs.depth / camera_z
+    best = max(graspable[k, v, u] for v, u in zip(*np.nonzero(obs.mask)) for k in range(N_ANGLES)
+               if not _open_finger_on(obs.mask, u, v, angle_of_index(k), mpp[v, u]))
+    assert plan.extras["clear"] and obs.mask[plan.v, plan.u]
+    assert graspable[plan.angle_index, plan.v, plan.u] == best
+    argmax = NetworkPolicy(small_net, "network", 1).plan(obs)
+    assert not obs.mask[argmax.v, argmax.u] or _open_finger_on(obs.mask, argmax.u, argmax.v, argmax.angle,
+                                                               mpp[argmax.v, argmax.u])
+    with pytest.raises(DataError, match="rule 'nearest'"):
+        NetworkPolicy(small_net, "network", rule="nearest")
 
 
 def test_network_policies_refuse_the_wrong_architecture(small_net):
