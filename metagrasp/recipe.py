@@ -116,6 +116,7 @@ def run_recipe(args) -> int:
     data, run = out / "data", out / "run"
     total = 3 + 2 * rounds
     started = time.perf_counter()
+    commit = current_commit()  # the code that collects and trains, not whatever is checked out at the export
     _step(f"1/{total} collect grasp episodes (corrective grasp strategy)",
           ["collect", "--objects", objects, "--samples", str(samples), "--workers", str(args.workers),
            "--seed", str(args.seed), "--out", str(data), *_resume(data / "collect.json")])
@@ -138,7 +139,7 @@ def run_recipe(args) -> int:
     best = _best(run)
     command = (f"metagrasp recipe --scale {args.scale} --objects {shlex.quote(objects)} --samples {samples} "
                f"--steps {steps} --rounds {rounds} --workers {args.workers} --seed {args.seed}")
-    provenance = {"command": command, "data_seed": args.seed, "commit": current_commit(),
+    provenance = {"command": command, "data_seed": args.seed, "commit": commit,
                   "software_version": __version__, "created": datetime.date.today().isoformat(),
                   "objects": objects, "samples": samples, "steps": steps, "checkpoint": str(best.relative_to(out)),
                   "on_policy_rounds": rounds, "on_policy_samples": scale.round_samples * rounds,
