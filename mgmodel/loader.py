@@ -613,6 +613,11 @@ def open_training_data(paths, val_fraction: float = 0.15, seed: int = 0, augment
         hint = (f"their {n} objects share scenes so that all form one group: hold out grasped objects with "
                 "--split target" if n > 1 and split == "scene" else f"the shards have {n}")
         raise DataError(f"data: a held-out object split needs at least two objects (or scenes); {hint}")
+    n = len(train_objects) + len(val_objects)
+    if split == "scene" and val_fraction < 0.5 and len(val_objects) > n / 2:
+        raise DataError(f"data: the held-out object split put {len(val_objects)} of {n} objects in validation "
+                        f"(asked {val_fraction:g}): scenes that share objects (piles) chain them into one group; "
+                        "hold out grasped objects with --split target")
     episode_paths = paths if kind == "episodes" else _sources(shards)
     if episode_paths is None:
         warnings.warn("data: the augmented shards' source episode shards are not reachable; validating on all "

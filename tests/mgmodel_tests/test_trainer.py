@@ -84,8 +84,9 @@ def test_train_and_val_objects_are_disjoint_and_cover_the_data(shards):
 
 
 def test_pile_scenes_need_the_target_split_and_train_with_it(tmp_path, capsys):
-    """Scenes whose neighbours chain every object together leave no object to hold out by scene;
-    --split target holds out grasped objects, and validation sees exactly those."""
+    """Scenes whose neighbours chain every object together leave no object to hold out by scene, and
+    beside single objects the chained group is held out whole (a training left with almost nothing
+    crawled): both are refused; --split target holds out grasped objects, and validation sees exactly those."""
     import dataclasses
 
     def pile(i):
@@ -106,6 +107,18 @@ def test_pile_scenes_need_the_target_split_and_train_with_it(tmp_path, capsys):
     shard = ZarrShard(path)
     targets = [ids[0] for ids in shard.object_ids()]
     assert info["val_items"] == sum(t in info["val_objects"] for t in targets)
+    def solo(i):
+        ep = synthetic_episode(100 + i, seed=3, size=SIZE, traj_len=2)
+        return dataclasses.replace(ep, objects=[dataclasses.replace(ep.objects[0], id=f"solo-{i}")])
+
+    single = tmp_path / "single.zarr"  # piles beside single objects: the chained group would be held out whole
+    write_shard(single, map(solo, range(2)), SIZE)
+    capsys.readouterr()
+    argv = ["train", "--data", str(path), str(single), "--val-fraction", "0.4", "--steps", "1", *FAST]
+    assert main([*argv, "--out", str(tmp_path / "c")]) == 2
+    err = one_line(capsys)
+    assert "of 9 objects in validation" in err and "--split target" in err
+    assert main([*argv, "--out", str(tmp_path / "d"), "--split", "target"]) == 0
 
 
 def test_materialized_augmented_shards_train_and_validate_on_their_unaugmented_sources(shards, tmp_path):
