@@ -28,7 +28,8 @@ __all__ = ["register", "register_evaluate"]
 
 #: Flags that shape the dataset; with --resume they default to what the folder was collected with.
 _CONFIG_FLAGS = ("objects", "samples", "workers", "collector", "seed", "confirm", "image_size", "profile",
-                 "continuous_angle", "block", "pile", "units", "collision", "rest", "randomize", "policy", "checkpoint")
+                 "continuous_angle", "block", "pile", "units", "collision", "rest", "randomize", "policy", "checkpoint",
+                 "tta", "rule")
 #: What ``--randomize`` says in collect and evaluate (mgrobot.sim.randomize).
 _RANDOMIZE_HELP = ("domain randomization, drawn per trial and recorded in each episode's scene.randomization: none "
                    "(the paper's plain grey workspace and fixed light), or standard (procedural table textures and "
@@ -116,6 +117,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "--collector rule (on-policy data: the grasps it would make, and gets wrong)")
     p.add_argument("--checkpoint", metavar="PATH",
                    help="with --policy network: its checkpoint ('pretrained': the shipped network)")
+    p.add_argument("--tta", choices=TTA,
+                   help="with --policy network: its test-time augmentation, as in evaluate (default none)")
+    p.add_argument("--rule", choices=RULES,
+                   help="with --policy network: its decision rule over the 16 maps, as in evaluate (default "
+                        "argmax; clear: the grasps the headline evaluation makes)")
     p.add_argument("--resume", action="store_true",
                    help="continue the collection in DIR (recovering episodes a killed run logged, and "
                         "rewriting its cut MCAP parts closed), with the settings it was started with")

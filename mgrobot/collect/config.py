@@ -23,6 +23,8 @@ from mgdata.recording import shard_name
 from mgdata.schema import CURRENT
 from mgdata.zarr import DEFAULT_BLOCK
 
+from mgmodel.choices import TTA
+
 from mgrobot.errors import FieldError
 from mgrobot.sim.randomize import parse_randomize
 from mgrobot.sim.constants import COLLECTORS, COLLISIONS, PROFILES, RESTS, UNITS
@@ -58,6 +60,8 @@ class CollectConfig:
     policy: str = "random"  # who picks each grasp: a random mask pixel and bin (the paper), or "network" (on-policy)
     checkpoint: str = ""  # the network policy's checkpoint (a resolved path)
     checkpoint_sha256: str = ""  # ... and its content: a resume refuses the same path holding another network
+    tta: str = "none"  # the network policy's test-time augmentation (mgmodel.choices.TTA), as evaluate's --tta
+    rule: str = "argmax"  # ... and its decision rule over the 16 maps (mgrobot.evaluation.policies.RULES)
     out: str = ""
 
     def __post_init__(self):
@@ -81,6 +85,10 @@ class CollectConfig:
              "the network policy needs one (a path, or pretrained)"),
             (self.policy == "network" or not self.checkpoint, "checkpoint", "only with --policy network"),
             (self.policy == "network" or not self.checkpoint_sha256, "checkpoint_sha256", "only with --policy network"),
+            (self.tta in TTA, "tta", f"{self.tta!r} is not one of {', '.join(TTA)}"),
+            (self.rule in _rules(), "rule", f"{self.rule!r} is not one of {', '.join(_rules())}"),
+            (self.policy == "network" or self.tta == "none", "tta", "only with --policy network"),
+            (self.policy == "network" or self.rule == "argmax", "rule", "only with --policy network"),
         ]
         for ok, name, problem in checks:
             if not ok:
@@ -170,6 +178,13 @@ def check_run(config: CollectConfig, resume: bool) -> list[dict]:
         raise DataError(f"{out} was collected with {', '.join(changed)}; --resume cannot change that "
                         "(drop those flags, or collect into a new --out)")
     return _read_record(out).get("sessions", [])
+
+
+def _rules() -> tuple[str, ...]:
+    """The network policy's decision rules, imported late: the evaluation package imports this one."""
+    from mgrobot.evaluation.policies import RULES
+
+    return RULES
 
 
 def pin_checkpoint(config: CollectConfig, resume: bool) -> CollectConfig:

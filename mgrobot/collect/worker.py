@@ -54,7 +54,7 @@ class Collector:
         _, self.models = resolve_objects(config.objects, units=config.units, collision=config.collision)
         self.scene, self.gripper = build_workspace(config.image_size, config.profile, rest=config.rest)
         self.randomization = parse_randomize(config.randomize)
-        self.choose = _network_chooser(config.checkpoint) if config.policy == "network" else None
+        self.choose = _network_chooser(config) if config.policy == "network" else None
         self._base = replace(self.scene.stats)
 
     def warm_up(self) -> float:
@@ -123,20 +123,19 @@ class Collector:
                 "width": cam.width, "height": cam.height}
 
 
-def _network_chooser(checkpoint: str):
-    """The on-policy grasp choice: the network's best grasp over the 16 maps (the evaluation's
-    argmax, without retry memory: every trial is a fresh scene), on one torch thread per worker."""
+def _network_chooser(config: CollectConfig):
+    """The on-policy grasp choice: the evaluation's network policy with the collection's ``tta`` and
+    ``rule`` (without retry memory: every trial is a fresh scene), on one torch thread per worker."""
     import torch
 
-    from mgmodel.infer import predict
-    from mgrobot.evaluation.policies import load_model
+    from mgrobot.evaluation.policies import NetworkPolicy, PolicyObservation, load_model
 
     torch.set_num_threads(1)
-    model = load_model(checkpoint)
+    policy = NetworkPolicy(load_model(config.checkpoint), retry_memory=False, tta=config.tta, rule=config.rule)
 
-    def choose(rgb):
-        pred = predict(model, rgb, return_maps=False)
-        return pred.u, pred.v, pred.angle_index
+    def choose(scene, obs):
+        plan = policy.plan(PolicyObservation.from_scene(scene, obs))
+        return plan.u, plan.v, plan.angle_index
 
     return choose
 

@@ -15,7 +15,7 @@ the object under the pixel is the one tracked and listed first; a grasp counts w
 it lifts, as the clutter scenario does.
 
 On-policy collection (``choose``): a policy picks the pixel and angle bin from the pre-grasp
-colour image instead of the random draw — its own attempts, labelled by the same strategy, so
+view instead of the random draw — its own attempts, labelled by the same strategy, so
 the data holds exactly the grasps the policy would make (and the ones it gets wrong). Its pixel
 may lie off the mask: the segment is then labelled on the table, which is what it tried.
 """
@@ -40,8 +40,8 @@ if TYPE_CHECKING:
 
 __all__ = ["Chooser", "grasp_episode", "run_trial"]
 
-#: An on-policy grasp choice: pre-grasp RGB image → (u, v, angle bin).
-Chooser = Callable[[np.ndarray], tuple[int, int, int]]
+#: An on-policy grasp choice: the scene and its pre-grasp observation (``GraspScene.observe``) → (u, v, angle bin).
+Chooser = Callable[["GraspScene", object], tuple[int, int, int]]
 
 
 def _chain(first: Trajectory, second: Trajectory, offset_ns: int) -> Trajectory:
@@ -103,7 +103,7 @@ def run_trial(scene: GraspScene, gripper: Gripper, obj: PlacedObject | None, rng
         obs, _ = keep_in_view(scene, obj, rng)
         pre_mask = obs.mask(obj)
     if choose is not None:
-        u, v, index = choose(obs.rgb)
+        u, v, index = choose(scene, obs)
         if not (0 <= u < pre_mask.shape[1] and 0 <= v < pre_mask.shape[0] and 0 <= index < N_ANGLES):
             raise DataError(f"on-policy trial: the policy chose ({u}, {v}, bin {index}) outside the image or bins")
         angle = angle_of_index(index)

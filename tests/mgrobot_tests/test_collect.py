@@ -177,6 +177,8 @@ def test_existing_folder_needs_resume(runs):
     (["--policy", "network"], "--checkpoint"),
     (["--policy", "network", "--checkpoint", "no-such.pt"], "no-such.pt"),
     (["--checkpoint", "pretrained"], "only with --policy network"),
+    (["--rule", "clear"], "only with --policy network"),
+    (["--tta", "flip"], "only with --policy network"),
     ([], "--out"),
 ])
 def test_bad_flags_are_one_line_errors(tmp_path, capsys, args, says):
@@ -265,6 +267,34 @@ def test_on_policy_collection_grasps_where_the_network_points(tmp_path):
         torch.set_num_threads(threads)
     recorded = json.loads((out / COLLECT_FILE).read_text())["config"]
     assert (recorded["policy"], recorded["checkpoint"]) == ("network", checkpoint)
+
+
+def test_on_policy_collection_picks_with_the_evaluated_rule(tmp_path):
+    """--tta flip --rule clear: the trials' grasps are the ones the headline evaluation would make —
+    centred on the object (the clear rule), not always the plain argmax — and the run records both."""
+    import torch
+
+    from mgmodel.infer import predict
+    from mgmodel.pretrained import resolve
+    from mgrobot.evaluation.policies import load_model
+
+    out = tmp_path / "on-policy"
+    cfg = CollectConfig(samples=8, image_size=SIZE, block=4, seed=SEED, policy="network", tta="flip", rule="clear",
+                        checkpoint=str(resolve("pretrained").resolve()), out=str(out))
+    assert collect(cfg, show_progress=False).total("episodes") == 8
+    model, threads = load_model("pretrained"), torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        episodes = list(ZarrShard(out / "shard-000.zarr").iter_episodes())
+        argmax = [predict(model, e.pre_rgb, return_maps=False) for e in episodes]
+    finally:
+        torch.set_num_threads(threads)
+    assert all(e.pre_mask[e.grasp.v, e.grasp.u] for e in episodes)
+    assert any((e.grasp.u, e.grasp.v, e.grasp.angle_index) != (p.u, p.v, p.angle_index)
+               for e, p in zip(episodes, argmax, strict=True))
+    recorded = json.loads((out / COLLECT_FILE).read_text())["config"]
+    assert (recorded["tta"], recorded["rule"]) == ("flip", "clear")
+    assert CollectConfig.from_dict({k: v for k, v in recorded.items() if k not in ("tta", "rule")}).rule == "argmax"
 
 
 def test_resume_refuses_a_checkpoint_whose_content_changed(tmp_path, capsys):
