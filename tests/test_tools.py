@@ -84,7 +84,8 @@ def test_bench_collect_times_the_bare_loop_and_the_full_collector():
 @pytest.mark.sim
 def test_bench_collect_compares_on_policy_collection_with_the_random_rule():
     out = tool("bench_collect.py", "--policy-vs-random", "--workers", 1, "--trials", 2, "--rounds", 2,
-               "--image-size", 64, "--profile", "fast", "--objects", "blocks")
+               "--image-size", 64, "--profile", "fast", "--objects", "blocks", "--tta", "flip", "--rule", "clear")
+    assert "(tta flip, rule clear)" in out
     network, random = row(out, "1   network"), row(out, "1    random")
     assert network[0] == random[0] == "4"  # trials each, over two rounds
     assert len(network) == 8 and len(random) == 6 and network[-2].endswith("x")

@@ -22,6 +22,8 @@ round on the same episode ids; every model's bodies are cooked before the first 
 network, or ``--checkpoint``, picks every grasp) with the random rule the same way.
 
     .venv/bin/python tools/bench_collect.py --policy-vs-random --objects procedural --workers 2 --trials 48 --rounds 4
+    .venv/bin/python tools/bench_collect.py --policy-vs-random --tta flip --rule clear --objects procedural \
+        --workers 2 --trials 16 --rounds 3
 
 ``--engine ray`` compares engines instead: whole collections (``collect`` and ``collect_ray`` on
 one local Ray runtime started once, as a cluster would be), alternated round by round on the same
@@ -45,7 +47,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mgdata.recording import ShardSink, shard_name  # noqa: E402
+from mgmodel.choices import TTA  # noqa: E402
 from mgrobot.collect import CollectConfig, Collector, WorkerStats, fill  # noqa: E402
+from mgrobot.evaluation.policies import RULES  # noqa: E402
 from mgrobot.sim.constants import COLLISIONS, SET_NAMES  # noqa: E402
 
 KIT = Path(__file__).resolve().parents[2] / "shared" / "objects" / "kit"
@@ -124,6 +128,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="compare on-policy collection (collect --policy network, --checkpoint) with the random rule")
     ap.add_argument("--checkpoint", default="pretrained",
                     help="--policy-vs-random: the network (default pretrained, the shipped one)")
+    ap.add_argument("--tta", choices=TTA, default="none", help="--policy-vs-random: the network's --tta (default none)")
+    ap.add_argument("--rule", choices=RULES, default="argmax",
+                    help="--policy-vs-random: the network's --rule (default argmax)")
     args = ap.parse_args(argv)
     counts = sorted({int(x) for x in args.workers.split(",")})
     if args.engine == "ray":
@@ -346,11 +353,13 @@ def _policies(args, counts: list[int]) -> int:
     checkpoint = str(resolve(args.checkpoint).resolve())
     configs = {p: CollectConfig(objects=args.objects, samples=10**9, workers=max(counts), collector=args.collector,
                                 image_size=args.image_size, profile=args.profile, block=args.block, policy=p,
-                                checkpoint=checkpoint if p == "network" else "").to_dict()
+                                checkpoint=checkpoint if p == "network" else "",
+                                **({"tta": args.tta, "rule": args.rule} if p == "network" else {})).to_dict()
                for p in ("network", "random")}
     load0 = os.getloadavg()
     print(f"{os.cpu_count()} cores, load average {load0[0]:.2f} at start; objects {args.objects}, network "
-          f"{checkpoint}; image {args.image_size} px, profile {args.profile}, collector {args.collector}")
+          f"{checkpoint} (tta {args.tta}, rule {args.rule}); image {args.image_size} px, profile {args.profile}, "
+          f"collector {args.collector}")
     _print_paired(_paired(args, counts, configs, precook=False), "policy", "random", "")
     return 0
 
