@@ -107,6 +107,7 @@ def test_pile_scenes_need_the_target_split_and_train_with_it(tmp_path, capsys):
     shard = ZarrShard(path)
     targets = [ids[0] for ids in shard.object_ids()]
     assert info["val_items"] == sum(t in info["val_objects"] for t in targets)
+
     def solo(i):
         ep = synthetic_episode(100 + i, seed=3, size=SIZE, traj_len=2)
         return dataclasses.replace(ep, objects=[dataclasses.replace(ep.objects[0], id=f"solo-{i}")])
