@@ -133,8 +133,8 @@ def _network_chooser(config: CollectConfig):
     torch.set_num_threads(1)
     policy = NetworkPolicy(load_model(config.checkpoint), retry_memory=False, tta=config.tta, rule=config.rule)
 
-    def choose(scene, obs):
-        plan = policy.plan(PolicyObservation.from_scene(scene, obs))
+    def choose(scene):
+        plan = policy.plan(PolicyObservation.from_scene(scene))
         return plan.u, plan.v, plan.angle_index
 
     return choose

@@ -59,10 +59,9 @@ class PolicyObservation:
     pixel_to_world: Callable[..., np.ndarray]
 
     @classmethod
-    def from_scene(cls, scene, obs=None) -> "PolicyObservation":
-        """The current view of a :class:`mgrobot.sim.scene.GraspScene`, objects parked out of view excluded
-        (``obs``: its ``observe()`` already taken, not rendered again)."""
-        obs = scene.observe() if obs is None else obs
+    def from_scene(cls, scene) -> "PolicyObservation":
+        """The current view of a :class:`mgrobot.sim.scene.GraspScene`, objects parked out of view excluded."""
+        obs = scene.observe()
         masks = {o.model.id: obs.mask(o) for o in scene.in_play()}
         union = np.zeros(obs.seg.shape, bool)
         for m in masks.values():

@@ -40,8 +40,9 @@ if TYPE_CHECKING:
 
 __all__ = ["Chooser", "grasp_episode", "run_trial"]
 
-#: An on-policy grasp choice: the scene and its pre-grasp observation (``GraspScene.observe``) → (u, v, angle bin).
-Chooser = Callable[["GraspScene", object], tuple[int, int, int]]
+#: An on-policy grasp choice: the scene as it stands before the grasp → (u, v, angle bin). Its
+#: ``observe()`` is the trial's own pre-grasp view, cached: nothing moved since, so nothing re-renders.
+Chooser = Callable[["GraspScene"], tuple[int, int, int]]
 
 
 def _chain(first: Trajectory, second: Trajectory, offset_ns: int) -> Trajectory:
@@ -103,7 +104,7 @@ def run_trial(scene: GraspScene, gripper: Gripper, obj: PlacedObject | None, rng
         obs, _ = keep_in_view(scene, obj, rng)
         pre_mask = obs.mask(obj)
     if choose is not None:
-        u, v, index = choose(scene, obs)
+        u, v, index = choose(scene)
         if not (0 <= u < pre_mask.shape[1] and 0 <= v < pre_mask.shape[0] and 0 <= index < N_ANGLES):
             raise DataError(f"on-policy trial: the policy chose ({u}, {v}, bin {index}) outside the image or bins")
         angle = angle_of_index(index)
