@@ -1,8 +1,11 @@
 """``metagrasp recipe``: the headline network from a fresh clone — collect, train, [on-policy rounds,] export.
 
-collect (CGS on the procedural object set, random poses, randomized scenes) →
+collect (CGS on the procedural object set, random poses, randomized scenes; then a share of piles
+of 8 of them, where CGS grasps one object among others — measured, they take the unseen textures'
+loss from 6.2 to 2.7 points at equal yardstick) →
 train (small preset, 22× augmentation on the fly, on 128² windows around each grasp — 2.7× the
-samples a second of whole images —, held-out objects) →
+samples a second of whole images —, held-out grasped objects: ``--split target``, as piles chain
+all objects into one scene group) →
 on-policy rounds (DAgger-like): the network itself picks every grasp of a new collection
 (``collect --policy network``), labelled by the same CGS rule, and is fine-tuned on all the data
 so far (``train --init``) — it learns from the grasps it actually makes, and where they fail →
@@ -30,6 +33,11 @@ from metagrasp.demo import TRAIN_RECIPE, run_step
 CROP = 128
 #: The fine-tuning learning rate of an on-policy round: half the training's.
 TUNE_LR = "0.005"
+#: Objects in each scene of the pile collection (``collect --pile``).
+PILE = 8
+#: The pile collection's seed is the recipe's plus this (what was measured: seed 2 beside seed 0);
+#: on-policy round r collects with seed + PILE_SEED + r, so no two collections share a seed.
+PILE_SEED = 2
 
 
 def train_settings(crop: int = CROP, lr: str | None = None) -> tuple[str, ...]:
@@ -47,6 +55,7 @@ TRAIN_SETTINGS = train_settings()
 
 class Scale(NamedTuple):
     samples: int  # CGS episodes of the first collection
+    pile_samples: int  # CGS episodes of the pile collection beside it (0: none)
     steps: int  # training steps of batch 8
     grasps: int  # --evaluate: attempts per object
     rounds: int  # on-policy rounds
@@ -54,11 +63,11 @@ class Scale(NamedTuple):
     round_steps: int  # fine-tuning steps of each round
 
 
-#: ``--scale``: ``full`` fits in 90 minutes on 2 cores, also with 2 ``--rounds`` (measured 34 + 26 min);
-#: ``tiny`` is the end-to-end test, with one round. Rounds are off by default: measured on the yardstick
-#: they stayed inside the noise on single objects and lost in clutter (README, "On-policy rounds").
-SCALES = {"full": Scale(20000, 10000, 10, 0, 3000, 3000), "paper": Scale(6370, 10000, 10, 0, 3000, 3000),
-          "tiny": Scale(64, 4, 1, 1, 16, 2)}
+#: ``--scale``: ``full`` fits in 90 minutes on 2 cores; ``paper`` is the paper's 6,370 single-object
+#: episodes; ``tiny`` is the end-to-end test, with one round. Rounds are off by default: measured on the
+#: yardstick they stayed inside the noise on single objects and lost in clutter (README, "On-policy rounds").
+SCALES = {"full": Scale(20000, 3000, 10000, 10, 0, 3000, 3000), "paper": Scale(6370, 0, 10000, 10, 0, 3000, 3000),
+          "tiny": Scale(64, 16, 4, 1, 1, 16, 2)}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -71,13 +80,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "commit), which tools/ship_pretrained.py makes the shipped --checkpoint "
                                    "pretrained. Running it again continues a killed run.")
     p.add_argument("--out", default="metagrasp-recipe", metavar="DIR", help="run folder (default ./metagrasp-recipe)")
-    p.add_argument("--scale", choices=SCALES, default="full",
-                   help="full (default: " + "; ".join(f"{k} = {v.samples} episodes / {v.steps} steps, rounds of "
-                                                        f"{v.round_samples} episodes / {v.round_steps} steps"
-                                                        for k, v in SCALES.items()) + ")")
+    scales = "; ".join(f"{k} = {v.samples} + {v.pile_samples} pile episodes / {v.steps} steps, rounds of "
+                       f"{v.round_samples} episodes / {v.round_steps} steps" for k, v in SCALES.items())
+    p.add_argument("--scale", choices=SCALES, default="full", help=f"default full; {scales}")
     p.add_argument("--objects", default="procedural", metavar="SET|DIR",
                    help="training objects (default procedural: the generated set of 2,000)")
     p.add_argument("--samples", type=at_least(16), metavar="N", help="episodes to collect (default: the scale's)")
+    p.add_argument("--pile-samples", type=at_least(0), metavar="N",
+                   help=f"episodes of piles of {PILE} objects to collect beside them (default: the scale's; 0: none)")
     p.add_argument("--steps", type=at_least(1), metavar="S", help="training steps of batch 8 (default: the scale's)")
     p.add_argument("--rounds", type=at_least(0), metavar="R",
                    help="on-policy rounds after the training: the network picks the grasps of a new collection, "
@@ -109,39 +119,50 @@ def run_recipe(args) -> int:
 
     scale = SCALES[args.scale]
     samples, steps = args.samples or scale.samples, args.steps or scale.steps
+    piles = scale.pile_samples if args.pile_samples is None else args.pile_samples
     rounds = scale.rounds if args.rounds is None else args.rounds
     objects = args.objects
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    data, run = out / "data", out / "run"
-    total = 3 + 2 * rounds
+    data, pile, run = out / "data", out / "pile", out / "run"
+    total = 3 + bool(piles) + 2 * rounds
+    n = iter(range(1, total + 1))
     started = time.perf_counter()
     commit = current_commit()  # the code that collects and trains, not whatever is checked out at the export
-    _step(f"1/{total} collect grasp episodes (corrective grasp strategy)",
-          ["collect", "--objects", objects, "--samples", str(samples), "--workers", str(args.workers),
-           "--seed", str(args.seed), "--out", str(data), *_resume(data / "collect.json")])
-    _step(f"2/{total} train the affordance interpreter network",
-          ["train", "--data", str(data), "--out", str(run), "--steps", str(steps), "--seed", str(args.seed),
-           *TRAIN_SETTINGS, *_resume(run / "last.pt")])
+    collect = ["collect", "--objects", objects, "--workers", str(args.workers)]
+    _step(f"{next(n)}/{total} collect grasp episodes (corrective grasp strategy)",
+          [*collect, "--samples", str(samples), "--seed", str(args.seed), "--out", str(data),
+           *_resume(data / "collect.json")])
     collected = [data]
+    if piles:
+        _step(f"{next(n)}/{total} collect grasp episodes in piles of {PILE} objects",
+              [*collect, "--samples", str(piles), "--pile", str(PILE), "--seed", str(args.seed + PILE_SEED),
+               "--out", str(pile), *_resume(pile / "collect.json")])
+        collected.append(pile)
+    split = ["--split", "target"] if piles else []  # piles chain every object into one scene group
+    _step(f"{next(n)}/{total} train the affordance interpreter network",
+          ["train", "--data", *map(str, collected), "--out", str(run), "--steps", str(steps), "--seed", str(args.seed),
+           *split, *TRAIN_SETTINGS, *_resume(run / "last.pt")])
     for r in range(1, rounds + 1):
         policy_data, tuned = out / f"on-policy-{r}", out / f"tuned-{r}"
-        _step(f"{2 * r + 1}/{total} on-policy round {r}: the network picks every grasp of a new collection",
-              ["collect", "--objects", objects, "--samples", str(scale.round_samples), "--workers", str(args.workers),
-               "--seed", str(args.seed + r), "--policy", "network", "--checkpoint", str(_best(run)),
-               "--out", str(policy_data), *_resume(policy_data / "collect.json")])
+        _step(f"{next(n)}/{total} on-policy round {r}: the network picks every grasp of a new collection",
+              [*collect, "--samples", str(scale.round_samples), "--seed", str(args.seed + PILE_SEED + r),
+               "--policy", "network", "--checkpoint", str(_best(run)), "--out", str(policy_data),
+               *_resume(policy_data / "collect.json")])
         collected.append(policy_data)
-        _step(f"{2 * r + 2}/{total} on-policy round {r}: fine-tune it on all the data so far",
+        _step(f"{next(n)}/{total} on-policy round {r}: fine-tune it on all the data so far",
               ["train", "--data", *map(str, collected), "--out", str(tuned), "--init", str(_best(run)),
                "--steps", str(scale.round_steps), "--seed", str(args.seed), "--eval-every",
-               str(max(1, scale.round_steps // 3)), *train_settings(CROP, TUNE_LR), *_resume(tuned / "last.pt")])
+               str(max(1, scale.round_steps // 3)), *split, *train_settings(CROP, TUNE_LR),
+               *_resume(tuned / "last.pt")])
         run = tuned
     best = _best(run)
     command = (f"metagrasp recipe --scale {args.scale} --objects {shlex.quote(objects)} --samples {samples} "
-               f"--steps {steps} --rounds {rounds} --workers {args.workers} --seed {args.seed}")
+               f"--pile-samples {piles} --steps {steps} --rounds {rounds} --workers {args.workers} --seed {args.seed}")
     provenance = {"command": command, "data_seed": args.seed, "commit": commit,
                   "software_version": __version__, "created": datetime.date.today().isoformat(),
-                  "objects": objects, "samples": samples, "steps": steps, "checkpoint": str(best.relative_to(out)),
+                  "objects": objects, "samples": samples, "pile_samples": piles, "pile_objects": PILE,
+                  "steps": steps, "checkpoint": str(best.relative_to(out)),
                   "on_policy_rounds": rounds, "on_policy_samples": scale.round_samples * rounds,
                   "on_policy_steps": scale.round_steps * rounds}
     weights = export_weights(best, out / "metagrasp.pt", provenance)

@@ -1,5 +1,5 @@
-"""``metagrasp recipe`` at tiny scale, end to end: collect, train, an on-policy round, export with
-provenance, ship."""
+"""``metagrasp recipe`` at tiny scale, end to end: collect (single objects and piles), train, an
+on-policy round, export with provenance, ship."""
 
 import json
 from pathlib import Path
@@ -20,17 +20,23 @@ def test_tiny_recipe_collects_trains_and_exports_a_network_with_its_provenance(t
     weights = out / "metagrasp.pt"
     prov = provenance(weights)
     assert all(prov.get(k) not in (None, "") for k in REQUIRED_PROVENANCE), prov
-    assert prov["command"].startswith("metagrasp recipe --scale tiny --objects train --samples 64 --steps 4")
+    assert prov["command"].startswith("metagrasp recipe --scale tiny --objects train --samples 64 --pile-samples 16 --steps 4")
     assert prov["samples"] == 64 and prov["data_seed"] == 0
+    assert "--pile-samples 16" in prov["command"] and (prov["pile_samples"], prov["pile_objects"]) == (16, 8)
+    piles = json.loads((out / "pile" / "collect.json").read_text())["config"]
+    assert (piles["samples"], piles["pile"], piles["seed"]) == (16, 8, 2)
+    first_run = torch.load(out / "run" / "last.pt", weights_only=True)["train_config"]
+    assert first_run["split"] == "target"  # piles chain every object into one scene group
+    assert {Path(p).parent.name for p in first_run["data"]} == {"data", "pile"}
     assert "--rounds 1" in prov["command"] and prov["on_policy_rounds"] == 1
     assert prov["checkpoint"].startswith("tuned-1/")  # the fine-tuned network is the one exported
     on_policy = json.loads((out / "on-policy-1" / "collect.json").read_text())["config"]
     first = out / "run" / ("best.pt" if (out / "run" / "best.pt").exists() else "last.pt")
-    assert (on_policy["policy"], on_policy["checkpoint"], on_policy["seed"]) == ("network", str(first.resolve()), 1)
+    assert (on_policy["policy"], on_policy["checkpoint"], on_policy["seed"]) == ("network", str(first.resolve()), 3)
     tuned = torch.load(out / "tuned-1" / "last.pt", weights_only=True)
     assert tuned["train_config"]["init"] == str(first.resolve()) and tuned["step"] == 2
     assert sorted(Path(p).resolve() for p in tuned["train_config"]["data"]) == sorted(
-        p.resolve() for d in ("data", "on-policy-1") for p in (out / d).glob("shard-*.zarr"))
+        p.resolve() for d in ("data", "pile", "on-policy-1") for p in (out / d).glob("shard-*.zarr"))
     shipped = tmp_path / "shipped.pt"
     run_python(REPO / "tools" / "ship_pretrained.py", weights, "--dest", shipped, check=0)
     monkeypatch.setenv("METAGRASP_PRETRAINED", str(shipped))
