@@ -107,7 +107,7 @@ class Merge:
 
 
 def write_episodes(path: str, episodes: Iterable[Episode], out_kind: str | None = None, *, overwrite: bool = False,
-                   late_attrs: Callable[[], dict] | None = None, **zarr_attrs) -> int:
+                   late_attrs: Callable[[], dict] | None = None, meshes: dict | None = None, **zarr_attrs) -> int:
     """Write ``episodes`` to a new MCAP file or Zarr shard (chosen by ``out_kind`` or the suffix).
 
     A local output is written through :func:`mgdata.atomic.atomic_path`: a failed or killed
@@ -115,6 +115,8 @@ def write_episodes(path: str, episodes: Iterable[Episode], out_kind: str | None 
     a killed run's temporary is removed by the next write of ``path``. A URL is written in place
     (object stores have no rename). ``late_attrs``: attributes known only once every episode has
     been read (a :class:`Merge`'s), stored in the Zarr root or as MCAP metadata ``metagrasp.convert``.
+    ``meshes`` (content hash → :class:`~mgdata.meshes.Mesh`): an MCAP output attaches them (a Zarr
+    shard holds none).
     """
     from mgdata import remote
 
@@ -134,13 +136,13 @@ def write_episodes(path: str, episodes: Iterable[Episode], out_kind: str | None 
     episodes = _chain(first, it)
     late = late_attrs or dict
     if "://" in path and not path.startswith("file://"):
-        return _write(path, local, episodes, first, out_kind, zarr_attrs, late)
+        return _write(path, local, episodes, first, out_kind, zarr_attrs, late, meshes)
     with atomic_path(local) as tmp:
-        return _write(str(tmp), local, episodes, first, out_kind, zarr_attrs, late)
+        return _write(str(tmp), local, episodes, first, out_kind, zarr_attrs, late, meshes)
 
 
 def _write(target: str, local: str, episodes: Iterator[Episode], first: Episode, out_kind: str, zarr_attrs,
-           late: Callable[[], dict]) -> int:
+           late: Callable[[], dict], meshes: dict | None) -> int:
     import json
 
     from mgdata.mcap import McapWriter
@@ -148,7 +150,7 @@ def _write(target: str, local: str, episodes: Iterator[Episode], first: Episode,
 
     n = 0
     if out_kind == "mcap":
-        with McapWriter(target) as w:
+        with McapWriter(target, meshes=meshes) as w:
             for ep in episodes:
                 w.write(ep)
                 n += 1

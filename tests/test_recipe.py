@@ -20,9 +20,10 @@ def test_tiny_recipe_collects_trains_and_exports_a_network_with_its_provenance(t
     weights = out / "metagrasp.pt"
     prov = provenance(weights)
     assert all(prov.get(k) not in (None, "") for k in REQUIRED_PROVENANCE), prov
-    assert prov["command"].startswith("metagrasp recipe --scale tiny --objects train --samples 64 --pile-samples 16 --steps 4")
+    assert prov["command"].startswith("metagrasp recipe --scale tiny --objects train --samples 64 "
+                                      "--pile-samples 16 --steps 4")
     assert prov["samples"] == 64 and prov["data_seed"] == 0
-    assert "--pile-samples 16" in prov["command"] and (prov["pile_samples"], prov["pile_objects"]) == (16, 8)
+    assert (prov["pile_samples"], prov["pile_objects"]) == (16, 8)
     piles = json.loads((out / "pile" / "collect.json").read_text())["config"]
     assert (piles["samples"], piles["pile"], piles["seed"]) == (16, 8, 2)
     first_run = torch.load(out / "run" / "last.pt", weights_only=True)["train_config"]

@@ -210,3 +210,28 @@ def test_migrate_carries_the_meshes_over(tmp_path):
     assert [a.name for a in attachments(out)] == [a.name for a in attachments(path)]
     assert set(read_meshes(out).meshes) == {box.key, ring.key}
     assert_clean(out)
+
+
+def test_convert_carries_the_meshes_of_mcap_inputs_over_and_says_when_it_cannot(tmp_path):
+    box, ring = box_mesh(), ring_mesh(0.001)
+    first, second = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    with McapWriter(first, meshes={box.key: box}) as w:
+        w.write(with_mesh(synthetic_episode(0, size=32), box))
+    with McapWriter(second, meshes={box.key: box, ring.key: ring}) as w:
+        w.write(with_mesh(synthetic_episode(1, size=32), box, ring))
+    merged = tmp_path / "merged.mcap"
+    cli("convert", first, second, merged, check=0)
+    carried = read_meshes(merged)
+    assert carried.declared and set(carried.meshes) == {box.key, ring.key}
+    assert sorted(a.name for a in attachments(merged)) == sorted(map(attachment_name, (box.key, ring.key)))
+    assert np.array_equal(carried.meshes[ring.key].vertices, ring.vertices)
+    line = cli("validate", merged, check=0).stdout
+    assert line.startswith(f"ok {merged}: mcap, 2 episodes") and "2 meshes attached" in line
+    assert_clean(merged)
+    shard = tmp_path / "b.zarr"
+    cli("convert", second, shard, check=0)
+    mixed = tmp_path / "mixed.mcap"
+    proc = cli("convert", first, shard, mixed, "--renumber", check=0)
+    assert f"note: {shard} carries no meshes, so the output carries none" in proc.stderr
+    assert attachments(mixed) == [] and not read_meshes(mixed).declared
+    assert cli("validate", mixed, check=0).stdout.startswith(f"ok {mixed}")
