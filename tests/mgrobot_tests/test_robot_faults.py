@@ -8,6 +8,7 @@ The simulating tests keep to a few episodes at small images; the rest stop befor
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
@@ -24,10 +25,12 @@ import trimesh
 from metagrasp import cli as metagrasp_cli
 from mgdata.errors import DataError
 from mgdata.lock import LOCK_FILE, lock_owner
-from mgdata.mcap import McapReader, mcap_summary
+from mgdata.mcap import McapReader, McapWriter, mcap_summary, read_meshes
+from mgdata.meshes import Mesh, mesh_digest
+from mgdata.records import SceneObject
 from mgdata.synthetic import synthetic_episode
 from mgdata.zarr import ZarrShard
-from mgrobot.collect import CollectConfig, check_resources
+from mgrobot.collect import CollectConfig, check_resources, repair_cut_logs
 from mgrobot.collect import resources as resources_mod
 from mgrobot.sim.objects import load_mesh, resolve_objects, resolve_sets
 
@@ -297,6 +300,10 @@ def test_second_writer_is_refused_and_a_killed_collection_resumes_to_a_clean_fol
     assert f"collected {N} episodes" in done.stdout and "rewritten closed" in done.stdout
     record = json.loads((out / "collect.json").read_text())
     assert {r["part"] for r in record["sessions"][-1]["repaired_logs"]} == set(cut)
+    for part in cut:  # a repaired part still carries the meshes of the episodes it kept
+        named = {o.mesh_hash for e in McapReader(out / part).episodes() for o in e.objects}
+        carried = read_meshes(out / part)
+        assert carried.declared and named <= set(carried.meshes), part
     paths = sorted(out.glob("shard-*"))
     proc = cli("validate", *paths, timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -304,6 +311,24 @@ def test_second_writer_is_refused_and_a_killed_collection_resumes_to_a_clean_fol
     shard_ids = [i for p in sorted(out.glob("*.zarr")) for i in ZarrShard(p).episode_ids().tolist()]
     log_ids = [e.episode_id for p in sorted(out.glob("*.mcap")) for e in McapReader(p).episodes()]
     assert sorted(shard_ids) == list(range(N)) and sorted(log_ids) == list(range(N))  # each id once
+
+
+def test_a_repaired_part_keeps_the_mesh_attachments_of_its_complete_episodes(tmp_path):
+    v = np.array([[x, y, z] for x in (-.02, .02) for y in (-.03, .03) for z in (0, .04)], np.float32)
+    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5]], np.int32)
+    box = Mesh(mesh_digest(v, f), v, f, 1.0, (0.9, 0.3, 0.1, 1.0), "procedural:box")
+    whole, part = tmp_path / "whole.mcap", tmp_path / "shard-000.part-000.mcap"
+    w = McapWriter(whole, meshes={box.key: box})
+    for i in range(2):
+        ep = synthetic_episode(i, size=SIZE)
+        w.write(dataclasses.replace(ep, objects=[SceneObject("box", "folder", box.key, 1.0, ep.objects[0].pose)]))
+    part.write_bytes(whole.read_bytes())  # what a killed worker leaves: its chunks, no footer
+    w.close()
+    assert [r["action"] for r in repair_cut_logs(tmp_path)] == ["rewritten closed"]
+    carried = read_meshes(part)
+    assert not mcap_summary(part)["truncated"] and carried.declared and set(carried.meshes) == {box.key}
+    assert np.array_equal(carried.meshes[box.key].vertices, v)
+    assert cli("validate", part, check=0).stdout.startswith(f"ok {part}: mcap, 2 episodes")
 
 
 def test_workers_past_the_machine_are_refused_before_a_process_starts(tmp_path, capsys):
