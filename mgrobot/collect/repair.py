@@ -6,18 +6,19 @@ workers start, a resume rewrites each cut part's complete episodes into a closed
 name (a temporary renamed over it, so a kill during the repair leaves the cut part as it was) and
 removes a cut part that holds no complete episode; what it did goes into the session's line of
 collect.json. Nothing recoverable is dropped: the bytes after the last complete episode belonged
-to the episode in flight, which the resume collects again; the mesh attachments of the episodes
-kept are carried over, so the repaired part still replays its real meshes.
+to the episode in flight, which the resume collects again. The rewrite is ``migrate``'s recovery
+(:func:`mgdata.migrate.rewrite_mcap`): one pass, images copied byte for byte, and the mesh
+attachments of the episodes kept carried over, so the repaired part still replays its real meshes.
 """
 
 from __future__ import annotations
 
 import os
-import warnings
 from pathlib import Path
 
 from mgdata.atomic import atomic_path
-from mgdata.mcap import McapReader, McapWriter, TruncatedMcapWarning, mcap_summary, read_meshes
+from mgdata.mcap import mcap_summary
+from mgdata.migrate import rewrite_mcap, upgrade
 
 __all__ = ["PART_GLOB", "repair_cut_logs"]
 
@@ -40,13 +41,7 @@ def repair_cut_logs(out: str | os.PathLike, worker: int | None = None) -> list[d
             done.append({"part": part.name, "cut_bytes": size, "episodes": 0,
                          "action": "removed (no complete episode)"})
             continue
-        n, carried = 0, read_meshes(part)
-        meshes = carried.meshes if carried.declared else None
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", TruncatedMcapWarning)  # the cut is what is being repaired
-            with atomic_path(part) as tmp, McapWriter(tmp, meshes=meshes) as writer:
-                for episode in McapReader(part).episodes():
-                    writer.write(episode)
-                    n += 1
+        with atomic_path(part) as tmp:
+            n = rewrite_mcap(str(part), str(tmp), upgrade, recover=True)
         done.append({"part": part.name, "cut_bytes": size, "episodes": n, "action": "rewritten closed"})
     return done
