@@ -216,7 +216,7 @@ def _convert(args) -> int:
         if parse_version(version) < parse_version(current):
             raise DataError(f"{s}: episodes are v{version}, older than v{current}; run `metagrasp migrate {s} "
                             f"--out NEW.mcap` first (it also recovers a truncated file), then convert NEW.mcap")
-    meshes = _carried_meshes(sources) if out_kind == "mcap" else None
+    meshes = _carried_meshes(sources, logs) if out_kind == "mcap" else None
     merge = Merge(sources, renumber=args.renumber)
     episodes = track(merge, "converting", "episode")
     n = write_episodes(dest, episodes, out_kind=out_kind, overwrite=args.force, late_attrs=merge.attrs, meshes=meshes)
@@ -225,19 +225,19 @@ def _convert(args) -> int:
     return 0
 
 
-def _carried_meshes(sources: list[str]) -> dict | None:
-    """The meshes an MCAP output of ``sources`` carries: every input's, where every input is an MCAP
-    file that carries its meshes; else none (one line says which input has none), and replays of the
-    output fall back to the embedded sets, as for any file without meshes."""
-    from mgdata.formats import kind
+def _carried_meshes(sources: list[str], logs: list[str]) -> dict | None:
+    """The meshes an MCAP output of ``sources`` (``logs``: those that are MCAP files) carries: every
+    input's, where every input is an MCAP file that carries its meshes; else none (one line says
+    which input has none), and replays of the output fall back to the embedded sets, as for any
+    file without meshes."""
     from mgdata.mcap import read_meshes
     from mgdata.remote import on_local
 
     meshes: dict = {}
     for s in sources:
-        carried = on_local(s, read_meshes) if kind(s) == "mcap" else None
+        carried = on_local(s, read_meshes) if s in logs else None
         if carried is None or not carried.declared:
-            if any(kind(o) == "mcap" for o in sources):
+            if logs:
                 print(f"note: {s} carries no meshes, so the output carries none", file=sys.stderr)
             return None
         for key, mesh in carried.meshes.items():
