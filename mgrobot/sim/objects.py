@@ -422,6 +422,15 @@ def _scale_for(path: Path, size: float, units: str) -> float:
                     "or rescale the file (centimetres are neither)")
 
 
+def _wind_outward(mesh: trimesh.Trimesh) -> None:
+    """Wind every face consistently and outward, in place. Many scans are closed but inside out
+    (about half of the KIT set): the renderer culls back faces, so such an object showed its floor
+    through a missing top, and its depth read the table there."""
+    trimesh.repair.fix_winding(mesh)
+    if mesh.volume < 0:  # the signed volume: exact for a closed mesh, the best guess for an open scan
+        mesh.invert()
+
+
 def _read_mesh(path: Path, units: str, skip_bad: bool) -> tuple[trimesh.Trimesh, float, trimesh.Trimesh] | None:
     """(mesh in file units, scale to metres, its convex hull) of one file, checked as :func:`load_mesh` says."""
     try:
@@ -435,6 +444,7 @@ def _read_mesh(path: Path, units: str, skip_bad: bool) -> tuple[trimesh.Trimesh,
         return _fail(path, f"{int((~finite).sum())} of {len(finite)} vertices are NaN or inf (the first is vertex "
                            f"{int(np.flatnonzero(~finite)[0]) + 1}); fix the file", skip_bad)
     mesh.process()  # what trimesh.load does by default: merge duplicate vertices (the same result, tested)
+    _wind_outward(mesh)
     if len(mesh.faces) == 0 or len(mesh.vertices) < 4:
         return _fail(path, "empty mesh (no triangles)", skip_bad)
     size = float(mesh.extents.max())

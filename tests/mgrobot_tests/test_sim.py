@@ -10,6 +10,7 @@ import warnings
 
 import numpy as np
 import pytest
+import trimesh
 from scipy.spatial.transform import Rotation
 
 pytestmark = pytest.mark.sim
@@ -171,3 +172,20 @@ def test_the_lost_object_threshold_is_the_same_table_area_at_every_image_size():
     at = lambda size: min_visible(SimpleNamespace(config=SimpleNamespace(image_size=size)))  # noqa: E731
     assert at(224) == MIN_VISIBLE and at(448) == 4 * MIN_VISIBLE
     assert at(96) == 4 and at(64) == 4  # a 17-pixel prism at 64² is in view
+
+
+def test_an_inside_out_mesh_file_renders_its_top(sim, tmp_path):
+    """A closed scan wound inside out (about half of the KIT set) must not render see-through:
+    the back-face-culling renderer would show its floor, and its depth would read the table."""
+    scene, _ = sim
+    box = trimesh.creation.box([0.04, 0.06, 0.03])
+    box.invert()
+    assert box.volume < 0
+    box.export(tmp_path / "inside_out.obj")
+    model = load_mesh_folder(tmp_path)[0]
+    assert trimesh.Trimesh(model.vertices, model.faces).volume > 0
+    obj = scene.set_object(model)
+    scene.place_object(obj, np.random.default_rng(0), xy=(0.0, 0.0))
+    _, mask, depth = scene.render(obj)
+    u, v = centre_pixel(mask)
+    assert scene.height_map(depth)[v, u] == pytest.approx(0.03, abs=0.004)
