@@ -216,8 +216,9 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rule", choices=RULES, default="argmax",
                    help="network/mag decision rule over the 16 maps: argmax (default, the paper's eq. 1: the most "
                         "graspable of every grasp) or clear: the most graspable one centred on a perceived object "
-                        "whose open fingers come down on none (the antipodal baseline's finger check; README "
-                        "Evaluation)")
+                        "whose open fingers come down on none (the antipodal baseline's finger check), or ranked: "
+                        "the antipodal baseline's feasible grasps with fingers clear, the network choosing among "
+                        "them (Dex-Net's candidate-and-rank; README Evaluation)")
     p.add_argument("--out", metavar="DIR",
                    help=f"write {RESULTS_NAME} and the plot here (made if missing; results already there are "
                         "replaced only with --force)")

@@ -12,7 +12,9 @@ simulator, so the same policy object could drive a real arm.
 - ``network`` / ``mag``: a trained affordance network run over 16 rotations (:func:`mgmodel.infer.predict`);
   the two differ only in the checkpoint they accept. Their decision ``rule`` (:data:`RULES`) over the
   16 maps is the paper's ``argmax`` of every grasp, or ``clear``: the most graspable grasp centred
-  on a perceived object whose open fingers come down on none — the antipodal baseline's finger check.
+  on a perceived object whose open fingers come down on none — the antipodal baseline's finger check —,
+  or ``ranked``: Dex-Net's candidate-and-rank scheme, the antipodal sampler proposing and the network
+  choosing among the feasible, clear grasps it proposes.
 
 Every policy is seeded, and :meth:`Policy.reset` re-seeds it, so a scenario can give each object
 its own stream and two policies see the same sequence of scenes.
@@ -21,7 +23,7 @@ its own stream and two policies see the same sequence of scenes.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -37,9 +39,10 @@ __all__ = ["NETWORK_POLICIES", "POLICIES", "RULES", "AntipodalConfig", "Antipoda
            "Policy", "PolicyFactory", "PolicyObservation", "RandomPolicy", "load_model", "make_policy"]
 
 NETWORK_POLICIES = {"network": ("metagrasp",), "mag": ("mag", "mag-bg")}  # policy → checkpoint archs it accepts
-#: A network policy's decision rule over its 16 maps: the paper's argmax (eq. 1), or the best grasp
-#: centred on a perceived object with both open fingers clear of every object (module docstring).
-RULES = ("argmax", "clear")
+#: A network policy's decision rule over its 16 maps: the paper's argmax (eq. 1), the best grasp
+#: centred on a perceived object with both open fingers clear of every object, or the best of the
+#: antipodal sampler's feasible clear grasps (module docstring).
+RULES = ("argmax", "clear", "ranked")
 
 
 @dataclass
@@ -172,6 +175,20 @@ class AntipodalPolicy(Policy):
         vs, us = np.nonzero(obs.mask)
         if not len(us):
             return None
+        found = self.candidates(obs)
+        if not found:
+            return self._fallback(us, vs)
+        best = max(found, key=lambda g: g.score)
+        index = best.bin + N_ANGLES // 2 * int(self.rng.integers(2))
+        return GraspPlan(best.u, best.v, angle_of_index(index), best.score,
+                         {"quality": best.quality, "width_m": best.width_m, "finger_collision": best.collides})
+
+    def candidates(self, obs: PolicyObservation) -> list["_Candidate"]:
+        """The ``refine`` best-scoring grasps of the sampled ones, checked on both pad edges and for
+        finger collisions; empty where nothing fits the opening (or nothing is in view)."""
+        vs, us = np.nonzero(obs.mask)
+        if not len(us):
+            return []
         c = self.config
         camera_z = float(obs.camera.world_T_camera[2, 3])
         views: dict[str, _MaskView] = {}
@@ -189,10 +206,8 @@ class AntipodalPolicy(Policy):
                 if found is not None:
                     quality, cu, cv, width_px = found
                     scored.append((quality, cu, cv, i, view, width_px * mpp, mpp))
-        if not scored:
-            return self._fallback(us, vs)
         scored.sort(key=lambda s: -s[0])
-        best = None
+        found = []
         for quality, u, v, i, view, width_m, mpp in scored[:c.refine]:
             angle, opening_px = angle_of_index(i), c.max_opening / mpp
             for side in (-1, 1):  # the pad edges, a third of the pad width off the grasp line
@@ -202,16 +217,26 @@ class AntipodalPolicy(Policy):
             collides = bool(_fingers_hit(obs.mask, u, v, angle, opening_px, c.finger_thickness / mpp,
                                          c.pad_width / mpp)[0])
             score = quality - c.centre_weight * view.off_centre(u, v) - (1.0 if collides else 0.0)
-            if best is None or score > best[0]:
-                best = (score, u, v, i, quality, width_m, collides)
-        score, u, v, i, quality, width_m, collides = best
-        index = i + N_ANGLES // 2 * int(self.rng.integers(2))
-        return GraspPlan(u, v, angle_of_index(index), float(score),
-                         {"quality": float(quality), "width_m": float(width_m), "finger_collision": collides})
+            found.append(_Candidate(float(score), u, v, i, float(quality), float(width_m), collides))
+        return found
 
     def _fallback(self, us, vs) -> GraspPlan:
         """Nothing fits the opening anywhere: try a random pixel rather than give up."""
         return self.random_grasp(us, vs, -1.0, {"fallback": True})
+
+
+@dataclass(frozen=True)
+class _Candidate:
+    """One refined antipodal grasp: centre (u, v), closing line ``bin`` (of the first 8; bin + 8 is
+    the same line), antipodal ``quality``, the baseline's ``score`` (quality less its penalties)."""
+
+    score: float
+    u: int
+    v: int
+    bin: int
+    quality: float
+    width_m: float
+    collides: bool
 
 
 class _MaskView:
@@ -294,7 +319,11 @@ class NetworkPolicy(Policy):
     will close on nothing, which is what a real robot would do. ``rule="clear"`` takes the most
     graspable of the ``clear_candidates`` best grasps that is centred on a perceived object and
     whose open fingers (the antipodal baseline's footprint, scaled by the seen depth) come down on
-    no object; where none of them is, the argmax.
+    no object; where none of them is, the argmax. ``rule="ranked"`` lets the antipodal baseline's
+    sampler propose (its ``ranked_candidates`` best grasps, checked on both pad edges) and takes,
+    of those with fingers clear and antipodal quality at least ``ranked_min_quality``, the one the
+    network finds most graspable (the better of its two bins for that closing line); where none
+    qualifies, the clear rule. The sampler draws from its own seeded stream.
     """
 
     retry_radius = 4  # px excluded around a failed grasp
@@ -303,6 +332,8 @@ class NetworkPolicy(Policy):
     _patch_change = 0.10  # ...and the scene there has changed when this share of the patch has
     _max_failed = 16
     clear_candidates = 4000  # best grasps the clear rule checks, of 16 × H × W
+    ranked_candidates = 32  # antipodal grasps the ranked rule lets the network choose from ...
+    ranked_min_quality = 0.8  # ... of those whose worse contact angle is within ~37° of the closing line
 
     def __init__(self, model, name: str = "network", seed: int | list[int] = 0, retry_memory: bool = True,
                  tta: str = "none", rule: str = "argmax"):
@@ -329,15 +360,22 @@ class NetworkPolicy(Policy):
     def reset(self, seed: int | list[int]) -> None:
         super().reset(seed)
         self._failed = []
+        self._sampler = AntipodalPolicy(seed, replace(AntipodalConfig(), refine=self.ranked_candidates))
 
     def plan(self, obs: PolicyObservation) -> GraspPlan:
         from mgmodel.infer import predict
 
         exclude = self._excluded(obs.rgb)
-        clear = self.rule == "clear"
+        clear = self.rule in ("clear", "ranked")
         pred = predict(self.model, obs.rgb, return_maps=self.keep_maps or clear, exclude=exclude, tta=self.tta)
         u, v, angle, score = pred.u, pred.v, pred.angle, pred.score
         extras = {}
+        if self.rule == "ranked":
+            ranked = self._ranked_grasp(pred.maps[:, 0], obs, exclude)
+            extras["ranked"] = ranked is not None
+            if ranked is not None:
+                u, v, k, score, extras["quality"] = ranked
+                angle, clear = angle_of_index(k), False
         if clear:
             found = self._clear_grasp(pred.maps[:, 0], obs, exclude)
             extras["clear"] = found is not None
@@ -350,6 +388,20 @@ class NetworkPolicy(Policy):
         if exclude is not None:
             extras["avoided_failures"] = len(self._failed)
         return GraspPlan(u, v, angle, score, extras)
+
+    def _ranked_grasp(self, graspable: np.ndarray, obs: PolicyObservation,
+                      exclude: np.ndarray | None) -> tuple[int, int, int, float, float] | None:
+        """(u, v, angle bin, probability, antipodal quality) of the network's pick among the sampler's
+        qualifying grasps, or None where none qualifies."""
+        best = None
+        for g in self._sampler.candidates(obs):
+            if g.collides or g.quality < self.ranked_min_quality:
+                continue
+            for k in (g.bin, g.bin + N_ANGLES // 2):
+                p = float(graspable[k, g.v, g.u])
+                if (exclude is None or not exclude[k, g.v, g.u]) and (best is None or p > best[3]):
+                    best = (g.u, g.v, k, p, g.quality)
+        return best
 
     def _clear_grasp(self, graspable: np.ndarray, obs: PolicyObservation,
                      exclude: np.ndarray | None) -> tuple[int, int, int, float] | None:

@@ -24,8 +24,8 @@ from mgrobot.evaluation.report import format_table, write_results  # noqa: E402
 from mgrobot.evaluation.stats import EvalResult, Rate, wilson_closed_form, wilson_interval  # noqa: E402
 from mgrobot.sim.layouts import place_apart  # noqa: E402
 from mgrobot.sim.objects import make_box, object_set  # noqa: E402
-from mgrobot.evaluation.policies import (AntipodalPolicy, GraspPlan, NetworkPolicy, Policy, PolicyObservation,  # noqa: E402
-                              RandomPolicy, make_policy)
+from mgrobot.evaluation.policies import (AntipodalConfig, AntipodalPolicy, GraspPlan, NetworkPolicy, Policy,  # noqa: E402
+                                         PolicyObservation, RandomPolicy, make_policy)
 from mgrobot.evaluation.scenarios import (Attempt, Round, ScenarioConfig, Workspace,  # noqa: E402
                                counted_failures)
 
@@ -219,6 +219,40 @@ def test_the_clear_rule_takes_the_most_graspable_grasp_on_an_object_with_its_fin
                                                                mpp[argmax.v, argmax.u])
     with pytest.raises(DataError, match="rule 'nearest'"):
         NetworkPolicy(small_net, "network", rule="nearest")
+
+
+@pytest.mark.sim
+def test_the_ranked_rule_lets_the_network_choose_among_the_antipodal_samplers_clear_feasible_grasps(
+        two_object_view, small_net):
+    """The ranked pick is, of the antipodal sampler's refined grasps (the same seed draws the same
+    candidates) with fingers clear and quality high enough, the one with the highest graspable
+    probability over both bins of its closing line, and its fingers touch no object mask."""
+    _, seen = two_object_view
+    vs, us = np.nonzero(seen.masks["beam"])
+    reach = (0.085 + 0.008) / 2 / seen.metres_per_pixel  # px from a grasp's centre to its open finger's
+    wall = np.zeros_like(seen.mask)  # a perceived neighbour there beside the beam: fingers across it hit it
+    row = int(round(vs.mean() - reach))
+    wall[row - 1:row + 2, us.min():us.max() + 1] = True
+    obs = PolicyObservation(seen.rgb, seen.depth, {**seen.masks, "wall": wall}, seen.mask | wall, seen.camera,
+                            seen.metres_per_pixel, seen.pixel_to_world)
+    ranked = NetworkPolicy(small_net, "network", 7, rule="ranked")
+    ranked.keep_maps = True
+    plan = ranked.plan(obs)
+    graspable = ranked.last_maps[:, 0]
+    sampler = AntipodalPolicy(7)
+    sampler.config = AntipodalConfig(refine=NetworkPolicy.ranked_candidates)
+    found = sampler.candidates(obs)
+    ok = [g for g in found if not g.collides and g.quality >= NetworkPolicy.ranked_min_quality]
+    assert 0 < len(ok) < len(found)  # the filter keeps some and drops some: it is exercised
+    best = max(graspable[k, g.v, g.u] for g in ok for k in (g.bin, g.bin + N_ANGLES // 2))
+    assert plan.extras["ranked"] and graspable[plan.angle_index, plan.v, plan.u] == best
+    assert any((g.u, g.v, g.bin) == (plan.u, plan.v, plan.angle_index % (N_ANGLES // 2)) for g in ok)
+    camera_z = obs.camera.world_T_camera[2, 3]
+    assert not _open_finger_on(obs.mask, plan.u, plan.v, plan.angle,
+                               obs.metres_per_pixel * obs.depth[plan.v, plan.u] / camera_z)
+    empty = PolicyObservation(seen.rgb, seen.depth, {}, np.zeros_like(seen.mask), seen.camera,
+                              seen.metres_per_pixel, seen.pixel_to_world)
+    assert not ranked.plan(empty).extras["ranked"]  # nothing to sample: the clear rule decides
 
 
 def test_network_policies_refuse_the_wrong_architecture(small_net):
