@@ -121,7 +121,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="with --policy network: its test-time augmentation, as in evaluate (default none)")
     p.add_argument("--rule", choices=RULES,
                    help="with --policy network: its decision rule over the 16 maps, as in evaluate (default "
-                        "argmax; clear: the grasps the headline evaluation makes)")
+                        "argmax; ranked: the grasps the headline evaluation makes)")
     p.add_argument("--resume", action="store_true",
                    help="continue the collection in DIR (recovering episodes a killed run logged, and "
                         "rewriting its cut MCAP parts closed), with the settings it was started with")
