@@ -35,8 +35,9 @@ from mgdata.records import N_ANGLES, Camera, angle_of_index
 from mgrobot.sim.antipodal import antipodal_check
 from mgrobot.sim.constants import MAX_OPENING
 
-__all__ = ["NETWORK_POLICIES", "POLICIES", "RULES", "AntipodalConfig", "AntipodalPolicy", "GraspPlan", "NetworkPolicy",
-           "Policy", "PolicyFactory", "PolicyObservation", "RandomPolicy", "load_model", "make_policy"]
+__all__ = ["NETWORK_POLICIES", "POLICIES", "RULES", "AntipodalCandidate", "AntipodalConfig", "AntipodalPolicy",
+           "GraspPlan", "NetworkPolicy", "Policy", "PolicyFactory", "PolicyObservation", "RandomPolicy", "load_model",
+           "make_policy"]
 
 NETWORK_POLICIES = {"network": ("metagrasp",), "mag": ("mag", "mag-bg")}  # policy → checkpoint archs it accepts
 #: A network policy's decision rule over its 16 maps: the paper's argmax (eq. 1), the best grasp
@@ -183,7 +184,7 @@ class AntipodalPolicy(Policy):
         return GraspPlan(best.u, best.v, angle_of_index(index), best.score,
                          {"quality": best.quality, "width_m": best.width_m, "finger_collision": best.collides})
 
-    def candidates(self, obs: PolicyObservation) -> list["_Candidate"]:
+    def candidates(self, obs: PolicyObservation) -> list[AntipodalCandidate]:
         """The ``refine`` best-scoring grasps of the sampled ones, checked on both pad edges and for
         finger collisions; empty where nothing fits the opening (or nothing is in view)."""
         vs, us = np.nonzero(obs.mask)
@@ -217,7 +218,7 @@ class AntipodalPolicy(Policy):
             collides = bool(_fingers_hit(obs.mask, u, v, angle, opening_px, c.finger_thickness / mpp,
                                          c.pad_width / mpp)[0])
             score = quality - c.centre_weight * view.off_centre(u, v) - (1.0 if collides else 0.0)
-            found.append(_Candidate(float(score), u, v, i, float(quality), float(width_m), collides))
+            found.append(AntipodalCandidate(float(score), u, v, i, float(quality), float(width_m), collides))
         return found
 
     def _fallback(self, us, vs) -> GraspPlan:
@@ -226,7 +227,7 @@ class AntipodalPolicy(Policy):
 
 
 @dataclass(frozen=True)
-class _Candidate:
+class AntipodalCandidate:
     """One refined antipodal grasp: centre (u, v), closing line ``bin`` (of the first 8; bin + 8 is
     the same line), antipodal ``quality``, the baseline's ``score`` (quality less its penalties)."""
 
