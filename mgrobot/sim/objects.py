@@ -444,7 +444,6 @@ def _read_mesh(path: Path, units: str, skip_bad: bool) -> tuple[trimesh.Trimesh,
         return _fail(path, f"{int((~finite).sum())} of {len(finite)} vertices are NaN or inf (the first is vertex "
                            f"{int(np.flatnonzero(~finite)[0]) + 1}); fix the file", skip_bad)
     mesh.process()  # what trimesh.load does by default: merge duplicate vertices (the same result, tested)
-    _wind_outward(mesh)
     if len(mesh.faces) == 0 or len(mesh.vertices) < 4:
         return _fail(path, "empty mesh (no triangles)", skip_bad)
     size = float(mesh.extents.max())
@@ -461,6 +460,7 @@ def _read_mesh(path: Path, units: str, skip_bad: bool) -> tuple[trimesh.Trimesh,
         return _fail(path, f"degenerate mesh (no convex hull: {type(e).__name__})", skip_bad)
     if hull.volume * scale ** 3 < 1e-8:
         return _fail(path, "degenerate mesh (zero volume)", skip_bad)
+    _wind_outward(mesh)  # after the checks: a flat mesh's signed volume is 0/0
     return mesh, scale, hull
 
 
