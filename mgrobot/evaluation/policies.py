@@ -23,7 +23,7 @@ its own stream and two policies see the same sequence of scenes.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -173,12 +173,10 @@ class AntipodalPolicy(Policy):
         self.config = config
 
     def plan(self, obs: PolicyObservation) -> GraspPlan | None:
-        vs, us = np.nonzero(obs.mask)
-        if not len(us):
-            return None
         found = self.candidates(obs)
         if not found:
-            return self._fallback(us, vs)
+            vs, us = np.nonzero(obs.mask)
+            return self._fallback(us, vs) if len(us) else None
         best = max(found, key=lambda g: g.score)
         index = best.bin + N_ANGLES // 2 * int(self.rng.integers(2))
         return GraspPlan(best.u, best.v, angle_of_index(index), best.score,
@@ -361,7 +359,8 @@ class NetworkPolicy(Policy):
     def reset(self, seed: int | list[int]) -> None:
         super().reset(seed)
         self._failed = []
-        self._sampler = AntipodalPolicy(seed, replace(AntipodalConfig(), refine=self.ranked_candidates))
+        self._sampler = AntipodalPolicy(seed, AntipodalConfig(refine=self.ranked_candidates)) \
+            if self.rule == "ranked" else None
 
     def plan(self, obs: PolicyObservation) -> GraspPlan:
         from mgmodel.infer import predict

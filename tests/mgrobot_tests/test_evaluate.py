@@ -239,8 +239,7 @@ def test_the_ranked_rule_lets_the_network_choose_among_the_antipodal_samplers_cl
     ranked.keep_maps = True
     plan = ranked.plan(obs)
     graspable = ranked.last_maps[:, 0]
-    sampler = AntipodalPolicy(7)
-    sampler.config = AntipodalConfig(refine=NetworkPolicy.ranked_candidates)
+    sampler = AntipodalPolicy(7, AntipodalConfig(refine=NetworkPolicy.ranked_candidates))
     found = sampler.candidates(obs)
     ok = [g for g in found if not g.collides and g.quality >= NetworkPolicy.ranked_min_quality]
     assert 0 < len(ok) < len(found)  # the filter keeps some and drops some: it is exercised
