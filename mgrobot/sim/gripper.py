@@ -43,7 +43,7 @@ class GripperConfig:
     lift_damping: float = 2e3
     lift_force: float = 200.0  # a huge limit would push the fingers through objects
     clearance: float = 0.03  # start this far above the highest point under the gripper
-    grasp_depth: float = 0.03  # fingertips go at most this far below the top ...
+    grasp_depth: float = 0.05  # fingertips go at most this far below the top (of the 6 cm fingers) ...
     depth_fraction: float = 0.6  # ... and at most this fraction of the object's height
     min_tip_height: float = 0.004
     descend_speed: float = 0.25
