@@ -13,7 +13,7 @@ import pytest
 import zarr
 
 from mgdata.formats import write_episodes
-from mgdata.mcap import McapReader, read_mcap
+from mgdata.mcap import McapReader, TruncatedMcapWarning, read_mcap
 from mgdata.migrate import rewrite_mcap
 from mgdata.records import episodes_equal
 from mgdata.synthetic import synthetic_episode
@@ -114,7 +114,8 @@ def test_truncated_mcap_warns_and_convert_keeps_complete_episodes(tmp_path, epis
     cut.write_bytes(data[: int(len(data) * 0.6)])
     proc = cli("validate", cut)
     assert proc.returncode == 1 and "truncated" in proc.stdout and "Traceback" not in proc.stderr
-    n = sum(1 for _ in McapReader(cut).episodes())
+    with pytest.warns(TruncatedMcapWarning, match="truncated"):
+        n = sum(1 for _ in McapReader(cut).episodes())
     assert 0 < n < 10
     cli("convert", cut, tmp_path / "rescued.zarr", check=0)
     assert len(ZarrShard(str(tmp_path / "rescued.zarr"))) == n
