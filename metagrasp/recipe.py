@@ -8,7 +8,9 @@ samples a second of whole images —, held-out grasped objects: ``--split target
 all objects into one scene group) →
 on-policy rounds (DAgger-like): the network itself picks every grasp of a new collection
 (``collect --policy network``), labelled by the same CGS rule, and is fine-tuned on all the data
-so far (``train --init``) — it learns from the grasps it actually makes, and where they fail →
+so far (``train --init``) — it learns from the grasps it actually makes, and where they fail —
+or, with ``--ensemble N``, N - 1 more trainings on the same data with the next seeds, exported as
+one network that averages their softmax (:class:`mgmodel.nets.Ensemble`) →
 ``DIR/metagrasp.pt``, the last network's best checkpoint without optimizer state and with its
 provenance (this command, the data seed, the commit): what ``tools/ship_pretrained.py`` turns
 into the shipped ``--checkpoint pretrained``. Every step resumes: running the recipe again
@@ -59,6 +61,7 @@ class Scale(NamedTuple):
     steps: int  # training steps of batch 8
     grasps: int  # --evaluate: attempts per object
     rounds: int  # on-policy rounds
+    ensemble: int  # networks trained with seeds seed, seed + 1, ... and shipped as one
     round_samples: int  # episodes each round collects with the network picking the grasps
     round_steps: int  # fine-tuning steps of each round
 
@@ -66,8 +69,10 @@ class Scale(NamedTuple):
 #: ``--scale``: ``full`` fits in 90 minutes on 2 cores; ``paper`` is the paper's 6,370 single-object
 #: episodes; ``tiny`` is the end-to-end test, with one round. Rounds are off by default: measured on the
 #: yardstick they stayed inside the noise on single objects and lost in clutter (README, "On-policy rounds").
-SCALES = {"full": Scale(20000, 3000, 10000, 10, 0, 3000, 3000), "paper": Scale(6370, 0, 10000, 10, 0, 3000, 3000),
-          "tiny": Scale(64, 16, 4, 1, 1, 16, 2)}
+#: ``full`` ships two networks as one: measured, the ensemble scored at least its two members' mean in
+#: every yardstick cell, where single seeds of the recipe differ by ten points on household (README).
+SCALES = {"full": Scale(20000, 3000, 10000, 10, 0, 2, 3000, 3000),
+          "paper": Scale(6370, 0, 10000, 10, 0, 1, 3000, 3000), "tiny": Scale(64, 16, 4, 1, 1, 1, 16, 2)}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -80,8 +85,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "commit), which tools/ship_pretrained.py makes the shipped --checkpoint "
                                    "pretrained. Running it again continues a killed run.")
     p.add_argument("--out", default="metagrasp-recipe", metavar="DIR", help="run folder (default ./metagrasp-recipe)")
-    scales = "; ".join(f"{k} = {v.samples} + {v.pile_samples} pile episodes / {v.steps} steps, rounds of "
-                       f"{v.round_samples} episodes / {v.round_steps} steps" for k, v in SCALES.items())
+    scales = "; ".join(f"{k} = {v.samples} + {v.pile_samples} pile episodes / {v.steps} steps x {v.ensemble} "
+                       f"network(s), rounds of {v.round_samples} episodes / {v.round_steps} steps"
+                       for k, v in SCALES.items())
     p.add_argument("--scale", choices=SCALES, default="full", help=f"default full; {scales}")
     p.add_argument("--objects", default="procedural", metavar="SET|DIR",
                    help="training objects (default procedural: the generated set of 2,000)")
@@ -93,6 +99,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="on-policy rounds after the training: the network picks the grasps of a new collection, "
                         "then is fine-tuned on all the data (default: the scale's — none at full and paper, one at "
                         "tiny; 0: the paper's method alone)")
+    p.add_argument("--ensemble", type=at_least(1), metavar="N",
+                   help="train N networks on the same data with seeds S, S+1, ... and export them as one that "
+                        "averages their softmax (default: the scale's, 2 at full; 1 with --rounds, which fine-tune "
+                        "one network)")
     p.add_argument("--workers", type=at_least(1), default=2, metavar="N", help="collector processes (default 2)")
     p.add_argument("--seed", type=at_least(0), default=0, metavar="S", help="seed of every step (default 0)")
     p.add_argument("--evaluate", action="store_true",
@@ -115,17 +125,22 @@ def _resume(done: Path) -> list[str]:
 
 def run_recipe(args) -> int:
     from mgdata import __version__
+    from mgdata.errors import DataError
     from mgmodel.pretrained import current_commit, export_weights
 
     scale = SCALES[args.scale]
     samples, steps = args.samples or scale.samples, args.steps or scale.steps
     piles = scale.pile_samples if args.pile_samples is None else args.pile_samples
     rounds = scale.rounds if args.rounds is None else args.rounds
+    ensemble = args.ensemble or (1 if rounds else scale.ensemble)  # rounds fine-tune one network
+    if ensemble > 1 and rounds:
+        raise DataError(f"--ensemble {ensemble} with {rounds} on-policy round(s): an on-policy round "
+                        "fine-tunes one network; pass --rounds 0 or --ensemble 1")
     objects = args.objects
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     data, pile, run = out / "data", out / "pile", out / "run"
-    total = 3 + bool(piles) + 2 * rounds
+    total = 3 + bool(piles) + 2 * rounds + ensemble - 1
     n = iter(range(1, total + 1))
     started = time.perf_counter()
     commit = current_commit()  # the code that collects and trains, not whatever is checked out at the export
@@ -140,9 +155,13 @@ def run_recipe(args) -> int:
                "--out", str(pile), *_resume(pile / "collect.json")])
         collected.append(pile)
     split = ["--split", "target"] if piles else []  # piles chain every object into one scene group
-    _step(f"{next(n)}/{total} train the affordance interpreter network",
-          ["train", "--data", *map(str, collected), "--out", str(run), "--steps", str(steps), "--seed", str(args.seed),
-           *split, *TRAIN_SETTINGS, *_resume(run / "last.pt")])
+    members = [run, *(out / f"run-{k}" for k in range(1, ensemble))]  # run-k trains with seed + k
+    for k, member in enumerate(members):
+        what = "the affordance interpreter network" + (f" (ensemble member {k + 1} of {ensemble})" if ensemble > 1
+                                                       else "")
+        _step(f"{next(n)}/{total} train {what}",
+              ["train", "--data", *map(str, collected), "--out", str(member), "--steps", str(steps),
+               "--seed", str(args.seed + k), *split, *TRAIN_SETTINGS, *_resume(member / "last.pt")])
     for r in range(1, rounds + 1):
         policy_data, tuned = out / f"on-policy-{r}", out / f"tuned-{r}"
         _step(f"{next(n)}/{total} on-policy round {r}: the network picks every grasp of a new collection",
@@ -158,14 +177,16 @@ def run_recipe(args) -> int:
         run = tuned
     best = _best(run)
     command = (f"metagrasp recipe --scale {args.scale} --objects {shlex.quote(objects)} --samples {samples} "
-               f"--pile-samples {piles} --steps {steps} --rounds {rounds} --workers {args.workers} --seed {args.seed}")
+               f"--pile-samples {piles} --steps {steps} --rounds {rounds} --ensemble {ensemble} "
+               f"--workers {args.workers} --seed {args.seed}")
     provenance = {"command": command, "data_seed": args.seed, "commit": commit,
                   "software_version": __version__, "created": datetime.date.today().isoformat(),
                   "objects": objects, "samples": samples, "pile_samples": piles, "pile_objects": PILE,
                   "steps": steps, "checkpoint": str(best.relative_to(out)),
                   "on_policy_rounds": rounds, "on_policy_samples": scale.round_samples * rounds,
-                  "on_policy_steps": scale.round_steps * rounds}
-    weights = export_weights(best, out / "metagrasp.pt", provenance)
+                  "on_policy_steps": scale.round_steps * rounds, "ensemble": ensemble,
+                  "ensemble_checkpoints": [str(_best(m).relative_to(out)) for m in members[1:]]}
+    weights = export_weights(best, out / "metagrasp.pt", provenance, members=[_best(m) for m in members[1:]])
     print(f"\n== {total}/{total} exported {weights} ({weights.stat().st_size / 2**20:.1f} MB)", file=sys.stderr)
     if args.evaluate:
         _step("evaluate: network against antipodal on household (singular)",

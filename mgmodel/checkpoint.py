@@ -6,6 +6,9 @@ preset table of the day), the model, optimizer, LR-scheduler and AMP-scaler stat
 counters (``step``, ``epoch``, ``batch_in_epoch``), every RNG state the loop draws from, the
 training configuration, the data it was trained on (shard paths and their dataset schema
 version) and the code version (``mgdata.__version__`` plus ``git describe`` where available).
+An exported ensemble (format 1.1, :mod:`mgmodel.pretrained`) adds ``ensemble``: the weights of
+its further members, trained with other seeds; ``model_state`` stays the first member, so a
+1.0 reader still loads one working network from it.
 
 Only plain containers, numbers, strings and tensors go in, so :func:`load_checkpoint` can use
 ``torch.load(weights_only=True)``: opening a checkpoint never runs code from the file. A newer
@@ -30,10 +33,10 @@ from mgdata import __version__ as MGDATA_VERSION
 from mgdata.atomic import atomic_path
 from mgdata.errors import DataError
 
-from mgmodel.nets import ModelConfig
+from mgmodel.nets import Ensemble, ModelConfig
 
 FORMAT = "metagrasp.checkpoint"
-FORMAT_VERSION = "1.0"
+FORMAT_VERSION = "1.1"
 
 
 @lru_cache(maxsize=1)
@@ -144,12 +147,20 @@ def load_checkpoint(path: str | os.PathLike, *, arch: str | None = None, preset:
 
 
 def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[torch.nn.Module, dict]:
-    """The trained network of a checkpoint, in eval mode on ``device``, and the checkpoint itself."""
+    """The trained network of a checkpoint (an :class:`~mgmodel.nets.Ensemble` where it holds
+    several), in eval mode on ``device``, and the checkpoint itself."""
     ckpt = load_checkpoint(path, map_location=device)
-    model = ckpt["model_config"].build()
-    try:
-        model.load_state_dict(ckpt["model_state"])
-    except (KeyError, RuntimeError) as e:
-        raise DataError(f"{path}: the weights do not fit the model config ({str(e).splitlines()[0][:160]})") \
-            from None
+    if "model_state" not in ckpt:
+        raise DataError(f"{path}: the checkpoint holds no weights (no model_state)")
+    states = [ckpt["model_state"], *ckpt.get("ensemble", [])]
+    members = []
+    for state in states:
+        model = ckpt["model_config"].build()
+        try:
+            model.load_state_dict(state)
+        except (AttributeError, TypeError, RuntimeError) as e:
+            raise DataError(f"{path}: the weights do not fit the model config ({str(e).splitlines()[0][:160]})") \
+                from None
+        members.append(model)
+    model = members[0] if len(members) == 1 else Ensemble(members)
     return model.to(device).eval(), ckpt

@@ -300,3 +300,27 @@ class MAGNet(_Net):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return F.interpolate(self.coarse(x), size=x.shape[-2:], mode="bilinear", align_corners=False)
+
+
+class Ensemble(nn.Module):
+    """Networks of one config trained with different seeds, read as one: the mean of their softmax.
+
+    The output is the log of that mean, so ``softmax(ensemble(x))`` is the mean probability and
+    every caller that takes logits (inference, the policies) reads an ensemble as it reads one
+    network. Averaging lowers the spread between trainings of one recipe, which on the yardstick
+    moves the household cells by about ten points from seed to seed. Inference only: it is built
+    from trained members and never trained as a whole.
+    """
+
+    def __init__(self, members: list[nn.Module]):
+        super().__init__()
+        if not members:
+            raise DataError("ensemble: no members")
+        if any(m.config != members[0].config for m in members):
+            raise DataError("ensemble: its members must share one model config (arch, preset, sizes)")
+        self.members = nn.ModuleList(members)
+        self.config = members[0].config
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        mean = torch.stack([torch.softmax(m(x).float(), dim=1) for m in self.members]).mean(0)
+        return mean.clamp_min_(1e-12).log_()

@@ -5,17 +5,19 @@ A shipped file is a checkpoint (:mod:`mgmodel.checkpoint`) reduced to what infer
 model config, weights, the data record (trained image size, held-out objects), training
 configuration, metrics and code version — plus ``provenance``: the command that produced it,
 its data seed and the commit. Optimizer, scheduler and RNG states are dropped (a shipped network
-is not resumed), which makes it a third of the size of ``last.pt``.
+is not resumed), which makes it a third of the size of ``last.pt``. An export with ``members``
+is an ensemble (:class:`mgmodel.nets.Ensemble`): the further members' weights go in ``ensemble``.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 from mgdata.errors import DataError
 
-from mgmodel.checkpoint import FORMAT, code_version, load_checkpoint, save_checkpoint
+from mgmodel.checkpoint import FORMAT, FORMAT_VERSION, code_version, load_checkpoint, save_checkpoint
 
 __all__ = ["PRETRAINED", "REQUIRED_PROVENANCE", "current_commit", "export_weights", "pretrained_path", "provenance",
            "resolve"]
@@ -24,7 +26,7 @@ PRETRAINED = "pretrained"  # the --checkpoint word for the shipped network
 REQUIRED_PROVENANCE = ("command", "data_seed", "commit", "software_version", "created")
 _WEIGHTS = Path(__file__).resolve().parent / "weights" / "metagrasp.pt"
 _KEEP = ("format", "format_version", "code", "model_config", "model_state", "step", "epoch", "train_config",
-         "data", "best", "metrics")
+         "data", "best", "metrics", "ensemble")
 
 
 def pretrained_path() -> Path:
@@ -43,14 +45,22 @@ def resolve(checkpoint: str | os.PathLike) -> Path:
     return path
 
 
-def export_weights(src: str | os.PathLike, dest: str | os.PathLike, provenance: dict) -> Path:
-    """Write the inference part of checkpoint ``src`` with ``provenance`` to ``dest`` (atomically)."""
+def export_weights(src: str | os.PathLike, dest: str | os.PathLike, provenance: dict,
+                   members: Sequence[str | os.PathLike] = ()) -> Path:
+    """Write the inference part of checkpoint ``src`` with ``provenance`` to ``dest`` (atomically);
+    ``members``, checkpoints of the same model config, make it an ensemble with ``src`` first."""
     missing = [k for k in REQUIRED_PROVENANCE if provenance.get(k) in (None, "")]
     if missing:
         raise DataError(f"export: provenance lacks {', '.join(missing)}")
     ckpt = load_checkpoint(src)
     out = {k: ckpt[k] for k in _KEEP if k in ckpt}
+    for member in members:
+        other = load_checkpoint(member)
+        if other["model_config"] != ckpt["model_config"]:
+            raise DataError(f"export: {member} is another model config than {src}; an ensemble's members share one")
+        out["ensemble"] = [*out.get("ensemble", []), other["model_state"], *other.get("ensemble", [])]
     out["model_config"] = ckpt["model_config"].to_dict()
+    out["format_version"] = FORMAT_VERSION
     out["provenance"] = dict(provenance)
     return save_checkpoint(dest, out)
 

@@ -46,3 +46,14 @@ def test_tiny_recipe_collects_trains_and_exports_a_network_with_its_provenance(t
     assert ckpt["step"] == 2  # the fine-tuning's steps
     again = cli("recipe", "--scale", "tiny", "--out", str(out), "--objects", "train", "--workers", "1", check=0)
     assert "--resume" in again.stderr  # a second run continues, it does not start over
+    mixed = cli("recipe", "--scale", "tiny", "--out", str(out), "--ensemble", "2", check=2)
+    assert mixed.stderr.strip().count("\n") == 0 and "on-policy round" in mixed.stderr
+    cli("recipe", "--scale", "tiny", "--out", str(out), "--objects", "train", "--workers", "1", "--rounds", "0",
+        "--ensemble", "2", check=0)
+    prov = provenance(weights)
+    assert "--ensemble 2" in prov["command"] and prov["ensemble"] == 2
+    assert prov["ensemble_checkpoints"][0].startswith("run-1/")
+    second = torch.load(out / "run-1" / "last.pt", weights_only=True)["train_config"]
+    assert second["seed"] == 1 and second["data"] == first_run["data"]  # same data, the next seed
+    model, _ = load_model(weights)
+    assert type(model).__name__ == "Ensemble" and len(model.members) == 2

@@ -61,3 +61,30 @@ def test_export_keeps_what_inference_needs_and_refuses_missing_provenance(run, t
     monkeypatch.setenv("METAGRASP_PRETRAINED", str(tmp_path / "missing.pt"))
     with pytest.raises(DataError, match="ships no network"):
         load_model("pretrained")
+
+
+def test_an_exported_ensemble_predicts_its_members_mean_softmax(run, tmp_path):
+    import torch
+
+    from mgmodel.nets import Ensemble
+
+    full = {"command": "metagrasp recipe --ensemble 2", "data_seed": 0, "commit": "abc1234",
+            "software_version": "0.1.0", "created": "2026-12-24"}
+    dest = export_weights(run / "last.pt", tmp_path / "ensemble.pt", full, members=[run / "best.pt"])
+    model, ckpt = load_model(dest)
+    assert isinstance(model, Ensemble) and len(model.members) == 2 and ckpt["format_version"] == "1.1"
+    a, _ = load_model(run / "last.pt")
+    b, _ = load_model(run / "best.pt")
+    x = torch.rand(2, 3, 64, 64)
+    with torch.no_grad():
+        mean = (torch.softmax(a(x), 1) + torch.softmax(b(x), 1)) / 2
+        assert not torch.allclose(torch.softmax(a(x), 1), mean, atol=1e-4), "the members must differ"
+        assert torch.allclose(torch.softmax(model(x), 1), mean, atol=1e-5)
+    # model_state stays the first member: a 1.0 reader loads one working network
+    assert all((p == q).all() for p, q in zip(a.state_dict().values(), ckpt["model_state"].values()))
+    raw = torch.load(run / "best.pt", weights_only=True)
+    raw["model_config"]["class_scale"] = [1.0, 1.0, 0.0]
+    torch.save(raw, tmp_path / "other.pt")
+    with pytest.raises(DataError, match="another model config"):
+        export_weights(run / "last.pt", tmp_path / "x.pt", full, members=[tmp_path / "other.pt"])
+    assert not (tmp_path / "x.pt").exists()
