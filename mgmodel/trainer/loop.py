@@ -119,6 +119,9 @@ class Trainer:
         model = mcfg.build().to(self.device)
         if cfg.init and checkpoint is None:
             init = load_checkpoint(cfg.init, arch=cfg.arch, preset=cfg.preset, map_location=self.device)
+            if init.get("ensemble"):
+                raise DataError(f"--init {cfg.init}: an ensemble of {1 + len(init['ensemble'])} networks; "
+                                "fine-tune one of them (its training run's best.pt) instead")
             model.load_state_dict(init["model_state"])
         if self.env.world > 1 and self.device.type == "cuda":
             model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)

@@ -19,6 +19,7 @@ from mgmodel.checkpoint import FORMAT, load_checkpoint, save_checkpoint
 from mgmodel.loader import open_training_data
 from mgmodel.loss import model_loss
 from mgmodel.nets import ModelConfig
+from mgmodel.pretrained import export_weights
 from mgmodel.trainer import amp_dtype, grasp_score, pick_device, segment_distance, DistEnv
 
 from helpers import write_shard
@@ -234,6 +235,10 @@ def test_init_starts_from_the_checkpoints_weights_with_a_fresh_optimizer(run, sh
     assert train_run(shards, alone, "--steps", "1", "--init", str(alone / "best.pt")) == 2
     assert "rewrites" in one_line(capsys) and (alone / "best.pt").read_bytes() == before
     assert sorted(p.name for p in alone.iterdir()) == ["best.pt"]
+    prov = {"command": "c", "data_seed": 0, "commit": "c", "software_version": "0", "created": "2026-12-24"}
+    both = export_weights(run / "last.pt", tmp_path / "both.pt", prov, members=[run / "best.pt"])
+    assert train_run(shards, tmp_path / "z", "--steps", "1", "--init", str(both)) == 2
+    assert "an ensemble of 2 networks" in one_line(capsys) and not (tmp_path / "z").exists()
 
 
 # ---------------------------------------------------------------- bad input: one line, exit 2
