@@ -69,8 +69,8 @@ class Scale(NamedTuple):
 #: ``--scale``: ``full`` fits in 90 minutes on 2 cores; ``paper`` is the paper's 6,370 single-object
 #: episodes; ``tiny`` is the end-to-end test, with one round. Rounds are off by default: measured on the
 #: yardstick they stayed inside the noise on single objects and lost in clutter (README, "On-policy rounds").
-#: ``full`` ships two networks as one: measured, the ensemble scored at least its two members' mean in
-#: every yardstick cell, where single seeds of the recipe differ by ten points on household (README).
+#: ``full`` ships two networks as one: single seeds of the recipe differ by ten points on household; the
+#: ensembles measured inside the noise of the seeds, with a narrower spread between them (README).
 SCALES = {"full": Scale(20000, 3000, 10000, 10, 0, 2, 3000, 3000),
           "paper": Scale(6370, 0, 10000, 10, 0, 1, 3000, 3000), "tiny": Scale(64, 16, 4, 1, 1, 1, 16, 2)}
 
@@ -80,7 +80,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("recipe", help="collect + train the headline network and export it (≈ 90 min on 2 cores)",
                        description="Collect grasp episodes with the corrective grasp strategy, train the small "
-                                   "network with 22x augmentation on held-out objects, and export DIR/metagrasp.pt "
+                                   "network with 22x augmentation on held-out objects (at the full scale twice, "
+                                   "seeds S and S+1, averaged as one network), and export DIR/metagrasp.pt "
                                    "(the best checkpoint with its provenance: this command, the data seed, the "
                                    "commit), which tools/ship_pretrained.py makes the shipped --checkpoint "
                                    "pretrained. Running it again continues a killed run.")

@@ -307,9 +307,9 @@ class Ensemble(nn.Module):
 
     The output is the log of that mean, so ``softmax(ensemble(x))`` is the mean probability and
     every caller that takes logits (inference, the policies) reads an ensemble as it reads one
-    network. Averaging lowers the spread between trainings of one recipe, which on the yardstick
-    moves the household cells by about ten points from seed to seed. Inference only: it is built
-    from trained members and never trained as a whole.
+    network. Averaging narrows the spread between trainings of one recipe (on the yardstick, seeds
+    alone moved household singular by ten points). Inference only: it is built from trained
+    members and never trained as a whole.
     """
 
     def __init__(self, members: list[nn.Module]):
