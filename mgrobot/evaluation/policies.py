@@ -32,7 +32,7 @@ import numpy as np
 from mgdata.errors import DataError
 from mgdata.records import N_ANGLES, Camera, angle_of_index
 
-from mgrobot.sim.antipodal import antipodal_check
+from mgrobot.sim.antipodal import antipodal_check, fingertip_height
 from mgrobot.sim.constants import MAX_OPENING
 
 __all__ = ["NETWORK_POLICIES", "POLICIES", "RULES", "AntipodalCandidate", "AntipodalConfig", "AntipodalPolicy",
@@ -61,6 +61,7 @@ class PolicyObservation:
     camera: Camera
     metres_per_pixel: float
     pixel_to_world: Callable[..., np.ndarray]
+    heights: np.ndarray | None = None  # height over the table of what each pixel sees (m)
 
     @classmethod
     def from_scene(cls, scene) -> "PolicyObservation":
@@ -71,7 +72,13 @@ class PolicyObservation:
         for m in masks.values():
             union |= m
         return cls(obs.rgb, obs.depth, masks, union, scene.camera_record(), scene.metres_per_pixel,
-                   scene.pixel_to_world)
+                   scene.pixel_to_world, scene.height_map(obs.depth))
+
+    def height_map(self) -> np.ndarray:
+        """``heights``, or where none were given the top-down camera's: its height less the depth."""
+        if self.heights is None:
+            self.heights = float(self.camera.world_T_camera[2, 3]) - self.depth.astype(np.float32)
+        return self.heights
 
     def object_at(self, u: int, v: int) -> str | None:
         """Id of the object seen at pixel (u, v), None on the table."""
@@ -162,8 +169,11 @@ class AntipodalPolicy(Policy):
     the two contacts, where the fingers will actually centre it. Quality = cos of the worse
     contact angle, checked on the grasp line and on both pad edges (a pad that only grazes a tip
     does not hold); minus a penalty for leaving the centroid, minus 1 when a finger would land
-    on another object. Pixel sizes are scaled by the seen depth: under the perspective camera the
-    top of a tall object looks larger than its footprint.
+    on another object, minus 1 when a contact lies out of the fingers' reach: the gripper stops its
+    fingertips 5 cm under the highest point of the strip they sweep (:func:`fingertip_height`), so
+    a contact whose seen surface lies lower (the head of a hammer standing on it, seen past its
+    handle; a low object beside a tall one) would be closed above. Pixel sizes are scaled by the
+    seen depth: under the perspective camera the top of a tall object looks larger than its footprint.
     """
 
     name = "antipodal"
@@ -180,7 +190,8 @@ class AntipodalPolicy(Policy):
         best = max(found, key=lambda g: g.score)
         index = best.bin + N_ANGLES // 2 * int(self.rng.integers(2))
         return GraspPlan(best.u, best.v, angle_of_index(index), best.score,
-                         {"quality": best.quality, "width_m": best.width_m, "finger_collision": best.collides})
+                         {"quality": best.quality, "width_m": best.width_m, "finger_collision": best.collides,
+                          "within_reach": best.reaches})
 
     def candidates(self, obs: PolicyObservation) -> list[AntipodalCandidate]:
         """The ``refine`` best-scoring grasps of the sampled ones, checked on both pad edges and for
@@ -203,11 +214,12 @@ class AntipodalPolicy(Policy):
             for i in range(N_ANGLES // 2):
                 found = view.check(u, v, angle_of_index(i), c.max_opening / mpp, c.tol_deg)
                 if found is not None:
-                    quality, cu, cv, width_px = found
-                    scored.append((quality, cu, cv, i, view, width_px * mpp, mpp))
+                    quality, cu, cv, width_px, contacts = found
+                    scored.append((quality, cu, cv, i, view, width_px * mpp, mpp, contacts))
         scored.sort(key=lambda s: -s[0])
+        heights = obs.height_map()
         found = []
-        for quality, u, v, i, view, width_m, mpp in scored[:c.refine]:
+        for quality, u, v, i, view, width_m, mpp, contacts in scored[:c.refine]:
             angle, opening_px = angle_of_index(i), c.max_opening / mpp
             for side in (-1, 1):  # the pad edges, a third of the pad width off the grasp line
                 off = side * c.pad_width / 3 / mpp
@@ -215,8 +227,11 @@ class AntipodalPolicy(Policy):
                 quality = min(quality, edge[0] if edge else 0.0)
             collides = bool(_fingers_hit(obs.mask, u, v, angle, opening_px, c.finger_thickness / mpp,
                                          c.pad_width / mpp)[0])
-            score = quality - c.centre_weight * view.off_centre(u, v) - (1.0 if collides else 0.0)
-            found.append(AntipodalCandidate(float(score), u, v, i, float(quality), float(width_m), collides))
+            reaches = _within_reach(heights, obs.mask, u, v, angle, contacts, obs.metres_per_pixel)
+            score = quality - c.centre_weight * view.off_centre(u, v) - (1.0 if collides else 0.0) \
+                - (0.0 if reaches else 1.0)
+            found.append(AntipodalCandidate(float(score), u, v, i, float(quality), float(width_m), collides,
+                                            reaches))
         return found
 
     def _fallback(self, us, vs) -> GraspPlan:
@@ -236,6 +251,7 @@ class AntipodalCandidate:
     quality: float
     width_m: float
     collides: bool
+    reaches: bool = True  # both contacts see a surface no lower than where the fingertips stop
 
 
 class _MaskView:
@@ -253,9 +269,10 @@ class _MaskView:
         self.size = math.sqrt(len(us))
 
     def check(self, u: float, v: float, angle: float, opening_px: float,
-              tol_deg: float) -> tuple[float, int, int, float] | None:
-        """(quality = cos of the worse contact angle, contact midpoint u, v, width px), or None when
-        the line misses the object, the object is wider than the opening, or a normal is undefined."""
+              tol_deg: float) -> tuple[float, int, int, float, tuple] | None:
+        """(quality = cos of the worse contact angle, contact midpoint u, v, width px, the two contacts
+        (u, v)), or None when the line misses the object, the object is wider than the opening, or a
+        normal is undefined."""
         found = antipodal_check(self.mask, u - self.u0, v - self.v0, angle, opening_px, tol_deg)
         if not math.isfinite(found.theta1):
             return None
@@ -264,11 +281,29 @@ class _MaskView:
         if not self.mask[cv, cu]:  # a concave chord: keep the sampled pixel
             cu, cv = int(round(u - self.u0)), int(round(v - self.v0))
         quality = math.cos(max(found.theta1, found.theta2))
-        return quality, cu + self.u0, cv + self.v0, found.width_px
+        contacts = tuple((c[0] + self.u0, c[1] + self.v0) for c in (found.c1, found.c2))
+        return quality, cu + self.u0, cv + self.v0, found.width_px, contacts
 
     def off_centre(self, u: float, v: float) -> float:
         """Distance from the mask centroid in units of the object's size (√area)."""
         return math.hypot(u - self.centroid[0], v - self.centroid[1]) / self.size
+
+
+def _within_reach(heights: np.ndarray, union: np.ndarray, u: int, v: int, angle: float, contacts,
+                  mpp: float) -> bool:
+    """Whether both contacts see a surface at or above the height where the gripper will stop its
+    fingertips for this grasp: each is looked at 1–3 px inside the mask along the closing line."""
+    tip, _ = fingertip_height(heights, union, u, v, angle, mpp)
+    h, w = union.shape
+    for cu, cv in contacts:
+        du, dv = u - cu, v - cv
+        norm = math.hypot(du, dv) or 1.0
+        seen = [heights[y, x] for k in (1.0, 2.0, 3.0)
+                for x, y in [(int(round(cu + du / norm * k)), int(round(cv + dv / norm * k)))]
+                if 0 <= x < w and 0 <= y < h and union[y, x]]
+        if seen and max(seen) < tip:
+            return False
+    return True
 
 
 def _fingers_hit(union: np.ndarray, u, v, angle, opening_px, thickness_px, pad_px) -> np.ndarray:
@@ -395,7 +430,7 @@ class NetworkPolicy(Policy):
         qualifying grasps, or None where none qualifies."""
         best = None
         for g in self._sampler.candidates(obs):
-            if g.collides or g.quality < self.ranked_min_quality:
+            if g.collides or not g.reaches or g.quality < self.ranked_min_quality:
                 continue
             for k in (g.bin, g.bin + N_ANGLES // 2):
                 p = float(graspable[k, g.v, g.u])

@@ -19,6 +19,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from mgrobot.sim.constants import (DEPTH_FRACTION, FINGER_THICKNESS, GRASP_DEPTH, MAX_OPENING, MIN_TIP_HEIGHT,
+                                   PAD_WIDTH)
+
 _STEP = 0.5  # px between samples along the closing line
 
 
@@ -118,3 +121,22 @@ def antipodal_check(mask: np.ndarray, u: float, v: float, angle: float, max_widt
     ok = theta1 < tol and theta2 < tol
     return AntipodalCheck(ok, "ok" if ok else "not_antipodal", c1, c2, tuple(n1.tolist()), tuple(n2.tolist()),
                           theta1, theta2, width)
+
+
+def fingertip_height(heights: np.ndarray, mask: np.ndarray, u: float, v: float, angle: float, mpp: float, *,
+                     opening: float = MAX_OPENING, finger_thickness: float = FINGER_THICKNESS,
+                     pad_width: float = PAD_WIDTH, grasp_depth: float = GRASP_DEPTH,
+                     depth_fraction: float = DEPTH_FRACTION, min_tip_height: float = MIN_TIP_HEIGHT
+                     ) -> tuple[float, float]:
+    """(fingertip height, top) in m of a grasp at pixel (u, v): ``top`` is the highest object point
+    ``heights`` shows under the strip the open fingers sweep while closing, and the fingertips stop
+    ``grasp_depth`` below it (at most ``depth_fraction`` of it). The gripper comes down by this rule,
+    and a planner checks with it that the surfaces it means to close on lie within the fingers' reach.
+    """
+    length = (opening + 2 * finger_thickness) / mpp
+    box = cv2.boxPoints(((float(u), float(v)), (length, pad_width / mpp), math.degrees(angle)))
+    strip = np.zeros(heights.shape, np.uint8)
+    cv2.fillConvexPoly(strip, np.round(box).astype(np.int32), 1)
+    under = heights[(strip > 0) & mask]
+    top = float(under.max()) if under.size else 0.0
+    return max(top - min(grasp_depth, depth_fraction * top), min_tip_height), top

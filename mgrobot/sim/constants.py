@@ -3,8 +3,9 @@ before any simulator starts, and every module that checks a setting checks it ag
 
 from __future__ import annotations
 
-__all__ = ["AUTO_METRES_MAX", "AUTO_MM_MIN", "COLLECTORS", "COLLISIONS", "MAX_OPENING", "PROCEDURAL",
-           "PROCEDURAL_SIZE", "PROFILES", "RESTS", "SET_NAMES", "TEXTURES", "UNITS", "WORKERS_PER_CPU"]
+__all__ = ["AUTO_METRES_MAX", "AUTO_MM_MIN", "COLLECTORS", "COLLISIONS", "DEPTH_FRACTION", "FINGER_THICKNESS",
+           "GRASP_DEPTH", "MAX_OPENING", "MIN_TIP_HEIGHT", "PAD_WIDTH", "PROCEDURAL", "PROCEDURAL_SIZE", "PROFILES",
+           "RESTS", "SET_NAMES", "TEXTURES", "UNITS", "WORKERS_PER_CPU"]
 
 #: Collection rules: the corrective grasp strategy, and the random rule (the No-CGS ablation).
 COLLECTORS = ("cgs", "random")
@@ -27,6 +28,14 @@ PROCEDURAL_SIZE = 2000
 TEXTURES = ("grey", "checker", "wood", "speckle", "cloth")
 #: m: the RG2-like gripper's widest opening (85 mm in the authors' release).
 MAX_OPENING = 0.085
+#: m: its fingers' thickness along the closing line, and their pads' extent across it.
+FINGER_THICKNESS = 0.008
+PAD_WIDTH = 0.02
+#: How far the fingertips come down: at most GRASP_DEPTH (m) below the highest point under the open
+#: fingers' sweep, at most DEPTH_FRACTION of that height, never below MIN_TIP_HEIGHT (m) over the table.
+GRASP_DEPTH = 0.05
+DEPTH_FRACTION = 0.6
+MIN_TIP_HEIGHT = 0.004
 #: Length units of mesh files (``--units``): auto decides from the largest extent, see the two bounds.
 UNITS = ("auto", "m", "mm")
 #: ``--units auto``: a mesh at most this many units across is read as metres (1 m: already too big to grasp).

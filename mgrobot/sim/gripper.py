@@ -12,15 +12,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
-import cv2
 import numpy as np
 import sapien
 import sapien.physx as physx
 
 from mgdata.records import Trajectory
 
-from mgrobot.sim.antipodal import chord
-from mgrobot.sim.constants import MAX_OPENING
+from mgrobot.sim.antipodal import chord, fingertip_height
+from mgrobot.sim.constants import (DEPTH_FRACTION, FINGER_THICKNESS, GRASP_DEPTH, MAX_OPENING, MIN_TIP_HEIGHT,
+                                   PAD_WIDTH)
 from mgrobot.sim.scene import GraspScene, Observation
 
 _Q_DOWN = [math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0]  # joint x axis → world −z
@@ -32,9 +32,9 @@ class GripperConfig:
 
     max_opening: float = MAX_OPENING
     min_gap: float = 0.005  # success needs the finger gap strictly inside (min_gap, max_opening)
-    pad_width: float = 0.02  # finger pad extent across the closing direction
+    pad_width: float = PAD_WIDTH  # finger pad extent across the closing direction
     finger_length: float = 0.06
-    finger_thickness: float = 0.008
+    finger_thickness: float = FINGER_THICKNESS
     palm_size: tuple[float, float, float] = (0.11, 0.035, 0.03)
     grip_force: float = 20.0
     finger_damping: float = 1e3
@@ -43,9 +43,9 @@ class GripperConfig:
     lift_damping: float = 2e3
     lift_force: float = 200.0  # a huge limit would push the fingers through objects
     clearance: float = 0.03  # start this far above the highest point under the gripper
-    grasp_depth: float = 0.05  # fingertips go at most this far below the top (of the 6 cm fingers) ...
-    depth_fraction: float = 0.6  # ... and at most this fraction of the object's height
-    min_tip_height: float = 0.004
+    grasp_depth: float = GRASP_DEPTH  # fingertips go at most this far below the top (of the 6 cm fingers) ...
+    depth_fraction: float = DEPTH_FRACTION  # ... and at most this fraction of the object's height
+    min_tip_height: float = MIN_TIP_HEIGHT
     descend_speed: float = 0.25
     lift_height: float = 0.15
     lift_speed: float = 0.25
@@ -170,15 +170,10 @@ class Gripper:
         Heights come from the depth image over the strip the open fingers sweep while closing.
         """
         c, scene = self.config, self.scene
-        heights = scene.height_map(obs.depth)
-        mpp = scene.metres_per_pixel
-        length = (c.max_opening + 2 * c.finger_thickness) / mpp
-        box = cv2.boxPoints(((float(u), float(v)), (length, c.pad_width / mpp), math.degrees(angle)))
-        strip = np.zeros(heights.shape, np.uint8)
-        cv2.fillConvexPoly(strip, np.round(box).astype(np.int32), 1)
-        under = heights[(strip > 0) & obs.mask()]
-        top = float(under.max()) if under.size else 0.0
-        tip = max(top - min(c.grasp_depth, c.depth_fraction * top), c.min_tip_height)
+        tip, top = fingertip_height(scene.height_map(obs.depth), obs.mask(), u, v, angle, scene.metres_per_pixel,
+                                    opening=c.max_opening, finger_thickness=c.finger_thickness,
+                                    pad_width=c.pad_width, grasp_depth=c.grasp_depth,
+                                    depth_fraction=c.depth_fraction, min_tip_height=c.min_tip_height)
         seen = obs.depth[v, u] if obs.mask()[v, u] else None  # centre on the surface point seen at p
         x, y, _ = scene.pixel_to_world(u, v, seen)
         return np.array([x, y, tip]), top + c.clearance, top

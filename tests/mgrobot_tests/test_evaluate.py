@@ -162,6 +162,33 @@ def test_antipodal_closes_across_the_narrow_side(two_object_view):
 
 
 @pytest.mark.sim
+def test_antipodal_keeps_its_contacts_within_the_fingers_reach(two_object_view):
+    """A tall post perceived beside one end of the beam, inside the sweep of the fingers closing
+    across it there: the gripper would stop its fingertips 5 cm under the post's top, above the
+    beam, so those grasps are flagged out of reach and not chosen; the other end's grasps are not."""
+    _, obs = two_object_view
+    beam = obs.masks["beam"]
+    vs, us = np.nonzero(beam)
+    post = np.zeros_like(beam)
+    post[vs.min() - 5:vs.min() - 3, us.min():us.min() + 3] = True
+    heights = obs.height_map().copy()
+    heights[post] = 0.30
+    tall = PolicyObservation(obs.rgb, obs.depth, {"beam": beam, "post": post}, beam | post, obs.camera,
+                             obs.metres_per_pixel, obs.pixel_to_world, heights)
+    assert PolicyObservation(obs.rgb, obs.depth, {"beam": beam}, beam, obs.camera, obs.metres_per_pixel,
+                             obs.pixel_to_world).height_map() == pytest.approx(obs.height_map(), abs=1e-4)
+    found = [g for seed in range(4) for g in AntipodalPolicy(seed, AntipodalConfig(refine=32)).candidates(tall)
+             if obs.object_at(g.u, g.v) == "beam" and abs(math.sin(g.bin * math.pi / 8)) > 0.9]
+    out = [g for g in found if not g.reaches]
+    assert out and len(out) < len(found)
+    assert all(g.u <= us.min() + 6 for g in out) and all(g.reaches for g in found if g.u > us.min() + 9)
+    assert all(g.reaches for seed in range(4) for g in AntipodalPolicy(seed).candidates(obs))
+    for seed in range(4):
+        plan = AntipodalPolicy(seed).plan(tall)
+        assert plan.extras["within_reach"], plan
+
+
+@pytest.mark.sim
 def test_network_policy_does_not_retry_a_failure_in_an_unchanged_scene(two_object_view, small_net):
     _, obs = two_object_view
     policy = NetworkPolicy(small_net, "network", 1)
