@@ -33,7 +33,7 @@ from mgdata.errors import DataError
 from mgdata.records import N_ANGLES, Camera, angle_of_index
 
 from mgrobot.sim.antipodal import antipodal_check, fingertip_height
-from mgrobot.sim.constants import MAX_OPENING
+from mgrobot.sim.constants import FINGER_THICKNESS, MAX_OPENING, PAD_WIDTH
 
 __all__ = ["NETWORK_POLICIES", "POLICIES", "RULES", "AntipodalCandidate", "AntipodalConfig", "AntipodalPolicy",
            "GraspPlan", "NetworkPolicy", "Policy", "PolicyFactory", "PolicyObservation", "RandomPolicy", "load_model",
@@ -155,8 +155,8 @@ class AntipodalConfig:
     refine: int = 8  # best candidates re-checked on the two pad edges
     tol_deg: float = 15.0
     max_opening: float = MAX_OPENING
-    finger_thickness: float = 0.008
-    pad_width: float = 0.02
+    finger_thickness: float = FINGER_THICKNESS
+    pad_width: float = PAD_WIDTH
     centre_weight: float = 0.5  # prefer grasps near the object's visible centroid (less torque on lift)
 
 
@@ -296,11 +296,12 @@ def _within_reach(heights: np.ndarray, union: np.ndarray, u: int, v: int, angle:
     tip, _ = fingertip_height(heights, union, u, v, angle, mpp)
     h, w = union.shape
     for cu, cv in contacts:
-        du, dv = u - cu, v - cv
-        norm = math.hypot(du, dv) or 1.0
-        seen = [heights[y, x] for k in (1.0, 2.0, 3.0)
-                for x, y in [(int(round(cu + du / norm * k)), int(round(cv + dv / norm * k)))]
-                if 0 <= x < w and 0 <= y < h and union[y, x]]
+        norm = math.hypot(u - cu, v - cv) or 1.0
+        seen = []
+        for k in (1, 2, 3):  # px inward, toward the grasp centre
+            x, y = int(round(cu + (u - cu) / norm * k)), int(round(cv + (v - cv) / norm * k))
+            if 0 <= x < w and 0 <= y < h and union[y, x]:
+                seen.append(heights[y, x])
         if seen and max(seen) < tip:
             return False
     return True
