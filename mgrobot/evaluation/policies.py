@@ -32,8 +32,8 @@ import numpy as np
 from mgdata.errors import DataError
 from mgdata.records import N_ANGLES, Camera, angle_of_index
 
-from mgrobot.sim.antipodal import antipodal_check, fingertip_height
-from mgrobot.sim.constants import FINGER_THICKNESS, MAX_OPENING, PAD_WIDTH
+from mgrobot.sim.antipodal import antipodal_check, fingertip_height, fingertip_stop
+from mgrobot.sim.constants import FINGER_THICKNESS, MAX_OPENING, MIN_GAP, PAD_WIDTH
 
 __all__ = ["NETWORK_POLICIES", "POLICIES", "RULES", "AntipodalCandidate", "AntipodalConfig", "AntipodalPolicy",
            "GraspPlan", "NetworkPolicy", "Policy", "PolicyFactory", "PolicyObservation", "RandomPolicy", "load_model",
@@ -155,6 +155,7 @@ class AntipodalConfig:
     refine: int = 8  # best candidates re-checked on the two pad edges
     tol_deg: float = 15.0
     max_opening: float = MAX_OPENING
+    min_width: float = MIN_GAP  # a grasp this narrow would close to a gap the gripper reads as empty
     finger_thickness: float = FINGER_THICKNESS
     pad_width: float = PAD_WIDTH
     centre_weight: float = 0.5  # prefer grasps near the object's visible centroid (less torque on lift)
@@ -165,15 +166,19 @@ class AntipodalPolicy(Policy):
 
     Each candidate pixel is tried at the 8 distinct closing lines (φ and φ + π are the same grasp
     for a symmetric gripper; the reported bin is picked at random of the two). A candidate is
-    rejected when the object is wider than the opening there; its centre snaps to the midpoint of
-    the two contacts, where the fingers will actually centre it. Quality = cos of the worse
+    rejected when the object is wider than the opening there (or so thin that the closed gap would
+    read as empty); its centre snaps to the midpoint of the two contacts, where the fingers will
+    actually centre it. The gripper stops its fingertips 5 cm under the highest point of the strip
+    they sweep (:func:`fingertip_height`), so what the fingers close on is the part of the object
+    that stands above that stop: a pixel seen there is checked on that part's outline (an upright
+    bowl's rim, a mug's wall and handle), not on the whole silhouette. Quality = cos of the worse
     contact angle, checked on the grasp line and on both pad edges (a pad that only grazes a tip
-    does not hold); minus a penalty for leaving the centroid, minus 1 when a finger would land
-    on another object, minus 1 when a contact lies out of the fingers' reach: the gripper stops its
-    fingertips 5 cm under the highest point of the strip they sweep (:func:`fingertip_height`), so
-    a contact whose seen surface lies lower (the head of a hammer standing on it, seen past its
-    handle; a low object beside a tall one) would be closed above. Pixel sizes are scaled by the
-    seen depth: under the perspective camera the top of a tall object looks larger than its footprint.
+    does not hold); minus a penalty for leaving the centroid, minus 1 when a finger would come
+    down on something standing above the fingertips' stop (another object, or the object's own
+    rim), minus 1 when a contact lies out of the fingers' reach: a contact whose seen surface
+    lies below the stop (the head of a hammer standing on it, seen past its handle; a low object
+    beside a tall one) would be closed above. Pixel sizes are scaled by the seen depth: under
+    the perspective camera the top of a tall object looks larger than its footprint.
     """
 
     name = "antipodal"
@@ -201,23 +206,24 @@ class AntipodalPolicy(Policy):
             return []
         c = self.config
         camera_z = float(obs.camera.world_T_camera[2, 3])
-        views: dict[str, _MaskView] = {}
+        heights = obs.height_map()
+        views: dict[str, tuple[_MaskView, _MaskView | None]] = {}
         picks = self.rng.choice(len(us), size=min(c.candidates, len(us)), replace=False)
         scored = []
         for k in picks:
             u, v = int(us[k]), int(vs[k])
             obj_id = obs.object_at(u, v)
             if obj_id not in views:
-                views[obj_id] = _MaskView(obs.masks[obj_id])
-            view = views[obj_id]
+                views[obj_id] = _views(obs.masks[obj_id], heights)
+            whole, above = views[obj_id]
+            view = above if above is not None and above.covers(u, v) else whole
             mpp = obs.metres_per_pixel * float(obs.depth[v, u]) / camera_z  # a tall object's top looks larger
             for i in range(N_ANGLES // 2):
                 found = view.check(u, v, angle_of_index(i), c.max_opening / mpp, c.tol_deg)
-                if found is not None:
+                if found is not None and found[3] * mpp > c.min_width:
                     quality, cu, cv, width_px, contacts = found
                     scored.append((quality, cu, cv, i, view, width_px * mpp, mpp, contacts))
         scored.sort(key=lambda s: -s[0])
-        heights = obs.height_map()
         found = []
         for quality, u, v, i, view, width_m, mpp, contacts in scored[:c.refine]:
             angle, opening_px = angle_of_index(i), c.max_opening / mpp
@@ -225,9 +231,10 @@ class AntipodalPolicy(Policy):
                 off = side * c.pad_width / 3 / mpp
                 edge = view.check(u - math.sin(angle) * off, v + math.cos(angle) * off, angle, opening_px, c.tol_deg)
                 quality = min(quality, edge[0] if edge else 0.0)
-            collides = bool(_fingers_hit(obs.mask, u, v, angle, opening_px, c.finger_thickness / mpp,
-                                         c.pad_width / mpp)[0])
-            reaches = _within_reach(heights, obs.mask, u, v, angle, contacts, obs.metres_per_pixel)
+            tip, _ = fingertip_height(heights, obs.mask, u, v, angle, obs.metres_per_pixel)
+            collides = bool(_fingers_hit(obs.mask & (heights > tip), u, v, angle, opening_px,
+                                         c.finger_thickness / mpp, c.pad_width / mpp)[0])
+            reaches = _within_reach(heights, obs.mask, u, v, contacts, tip)
             score = quality - c.centre_weight * view.off_centre(u, v) - (1.0 if collides else 0.0) \
                 - (0.0 if reaches else 1.0)
             found.append(AntipodalCandidate(float(score), u, v, i, float(quality), float(width_m), collides,
@@ -254,19 +261,36 @@ class AntipodalCandidate:
     reaches: bool = True  # both contacts see a surface no lower than where the fingertips stop
 
 
+def _views(mask: np.ndarray, heights: np.ndarray) -> tuple[_MaskView, _MaskView | None]:
+    """An object's whole outline, and the outline of the part of it that stands above where the
+    fingertips stop under its top (None where that is all of it)."""
+    top = float(heights[mask].max())
+    above = mask & (heights >= fingertip_stop(top))
+    whole = _MaskView(mask)
+    return whole, (_MaskView(mask, above) if above.any() and above.sum() < mask.sum() else None)
+
+
 class _MaskView:
     """One object's mask cropped to its bounding box, for fast antipodal checks in image coordinates.
 
     The crop is exact: outside it the object's mask is empty, which is what the checks assume
-    beyond the array anyway. It halves the cost of a check on a 224² image.
+    beyond the array anyway. It halves the cost of a check on a 224² image. With ``part`` the
+    checks see only that part of the object (its pixels above the fingertips' stop); the crop,
+    centroid and size stay the whole object's.
     """
 
-    def __init__(self, mask: np.ndarray):
+    def __init__(self, mask: np.ndarray, part: np.ndarray | None = None):
         vs, us = np.nonzero(mask)
         self.u0, self.v0 = max(int(us.min()) - 2, 0), max(int(vs.min()) - 2, 0)
-        self.mask = mask[self.v0:int(vs.max()) + 3, self.u0:int(us.max()) + 3]
+        box = np.s_[self.v0:int(vs.max()) + 3, self.u0:int(us.max()) + 3]
+        self.solid = mask[box]
+        self.mask = self.solid if part is None else part[box]
         self.centroid = (float(us.mean()), float(vs.mean()))
         self.size = math.sqrt(len(us))
+
+    def covers(self, u: int, v: int) -> bool:
+        """Whether pixel (u, v) lies on the part this view checks."""
+        return bool(self.mask[v - self.v0, u - self.u0])
 
     def check(self, u: float, v: float, angle: float, opening_px: float,
               tol_deg: float) -> tuple[float, int, int, float, tuple] | None:
@@ -278,7 +302,7 @@ class _MaskView:
             return None
         cu = int(round((found.c1[0] + found.c2[0]) / 2))
         cv = int(round((found.c1[1] + found.c2[1]) / 2))
-        if not self.mask[cv, cu]:  # a concave chord: keep the sampled pixel
+        if not self.solid[cv, cu]:  # a concave chord: keep the sampled pixel
             cu, cv = int(round(u - self.u0)), int(round(v - self.v0))
         quality = math.cos(max(found.theta1, found.theta2))
         contacts = tuple((c[0] + self.u0, c[1] + self.v0) for c in (found.c1, found.c2))
@@ -289,11 +313,9 @@ class _MaskView:
         return math.hypot(u - self.centroid[0], v - self.centroid[1]) / self.size
 
 
-def _within_reach(heights: np.ndarray, union: np.ndarray, u: int, v: int, angle: float, contacts,
-                  mpp: float) -> bool:
-    """Whether both contacts see a surface at or above the height where the gripper will stop its
-    fingertips for this grasp: each is looked at 1–3 px inside the mask along the closing line."""
-    tip, _ = fingertip_height(heights, union, u, v, angle, mpp)
+def _within_reach(heights: np.ndarray, union: np.ndarray, u: int, v: int, contacts, tip: float) -> bool:
+    """Whether both contacts see a surface at or above ``tip``, the height where the gripper will stop
+    its fingertips for this grasp: each is looked at 1–3 px inside the mask along the closing line."""
     h, w = union.shape
     for cu, cv in contacts:
         norm = math.hypot(u - cu, v - cv) or 1.0

@@ -139,4 +139,11 @@ def fingertip_height(heights: np.ndarray, mask: np.ndarray, u: float, v: float, 
     cv2.fillConvexPoly(strip, np.round(box).astype(np.int32), 1)
     under = heights[(strip > 0) & mask]
     top = float(under.max()) if under.size else 0.0
-    return max(top - min(grasp_depth, depth_fraction * top), min_tip_height), top
+    return fingertip_stop(top, grasp_depth=grasp_depth, depth_fraction=depth_fraction,
+                          min_tip_height=min_tip_height), top
+
+
+def fingertip_stop(top: float, *, grasp_depth: float = GRASP_DEPTH, depth_fraction: float = DEPTH_FRACTION,
+                   min_tip_height: float = MIN_TIP_HEIGHT) -> float:
+    """Height (m) where the fingertips stop under a highest point ``top``: the rule of :func:`fingertip_height`."""
+    return max(top - min(grasp_depth, depth_fraction * top), min_tip_height)

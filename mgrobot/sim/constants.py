@@ -4,8 +4,8 @@ before any simulator starts, and every module that checks a setting checks it ag
 from __future__ import annotations
 
 __all__ = ["AUTO_METRES_MAX", "AUTO_MM_MIN", "COLLECTORS", "COLLISIONS", "DEPTH_FRACTION", "FINGER_THICKNESS",
-           "GRASP_DEPTH", "MAX_OPENING", "MIN_TIP_HEIGHT", "PAD_WIDTH", "PROCEDURAL", "PROCEDURAL_SIZE", "PROFILES",
-           "RESTS", "SET_NAMES", "TEXTURES", "UNITS", "WORKERS_PER_CPU"]
+           "GRASP_DEPTH", "MAX_OPENING", "MIN_GAP", "MIN_TIP_HEIGHT", "PAD_WIDTH", "PROCEDURAL", "PROCEDURAL_SIZE",
+           "PROFILES", "RESTS", "SET_NAMES", "TEXTURES", "UNITS", "WORKERS_PER_CPU"]
 
 #: Collection rules: the corrective grasp strategy, and the random rule (the No-CGS ablation).
 COLLECTORS = ("cgs", "random")
@@ -28,6 +28,8 @@ PROCEDURAL_SIZE = 2000
 TEXTURES = ("grey", "checker", "wood", "speckle", "cloth")
 #: m: the RG2-like gripper's widest opening (85 mm in the authors' release).
 MAX_OPENING = 0.085
+#: m: a closed gap at most this wide reads as an empty grasp (a hold needs the gap inside (MIN_GAP, MAX_OPENING)).
+MIN_GAP = 0.005
 #: m: its fingers' thickness along the closing line, and their pads' extent across it.
 FINGER_THICKNESS = 0.008
 PAD_WIDTH = 0.02

@@ -19,8 +19,8 @@ import sapien.physx as physx
 from mgdata.records import Trajectory
 
 from mgrobot.sim.antipodal import chord, fingertip_height
-from mgrobot.sim.constants import (DEPTH_FRACTION, FINGER_THICKNESS, GRASP_DEPTH, MAX_OPENING, MIN_TIP_HEIGHT,
-                                   PAD_WIDTH)
+from mgrobot.sim.constants import (DEPTH_FRACTION, FINGER_THICKNESS, GRASP_DEPTH, MAX_OPENING, MIN_GAP,
+                                   MIN_TIP_HEIGHT, PAD_WIDTH)
 from mgrobot.sim.scene import GraspScene, Observation
 
 _Q_DOWN = [math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0]  # joint x axis → world −z
@@ -31,7 +31,7 @@ class GripperConfig:
     """Geometry, drives and the motion of one attempt (speeds m/s, durations s)."""
 
     max_opening: float = MAX_OPENING
-    min_gap: float = 0.005  # success needs the finger gap strictly inside (min_gap, max_opening)
+    min_gap: float = MIN_GAP  # success needs the finger gap strictly inside (min_gap, max_opening)
     pad_width: float = PAD_WIDTH  # finger pad extent across the closing direction
     finger_length: float = 0.06
     finger_thickness: float = FINGER_THICKNESS

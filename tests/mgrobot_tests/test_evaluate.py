@@ -188,6 +188,63 @@ def test_antipodal_keeps_its_contacts_within_the_fingers_reach(two_object_view):
         assert plan.extras["within_reach"], plan
 
 
+def _drawn_view(heights: np.ndarray, masks: dict) -> PolicyObservation:
+    """A hand-drawn top-down view: the camera 0.75 m over the table, 1.9 mm per pixel there."""
+    from mgdata.records import Camera
+
+    size, camera_z, mpp = heights.shape[0], 0.75, 0.0019
+    world_T_camera = np.eye(4)
+    world_T_camera[2, 3] = camera_z
+    f = camera_z / mpp
+    camera = Camera(np.array([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1.0]]), world_T_camera, size, size)
+    union = np.zeros(heights.shape, bool)
+    for m in masks.values():
+        union |= m
+    depth = (camera_z - heights).astype(np.float32)
+    rgb = np.zeros((*heights.shape, 3), np.uint8)
+    return PolicyObservation(rgb, depth, masks, union, camera, mpp, None, heights.astype(np.float32))
+
+
+def test_antipodal_closes_on_what_stands_above_the_fingertips_stop():
+    """An upright bowl 11 cm across (wider than the 85 mm opening) with a 6 mm wall 4.5 cm tall round
+    a low floor: the fingertips stop 2.7 cm under the rim, above the floor, so the sampler checks the
+    rim's outline and finds grasps across the wall with the inner finger clear over the floor; on a
+    solid puck of the same outline only chords across its edge fit, none of them antipodal."""
+    size = 160
+    vs, us = np.mgrid[:size, :size]
+    r = np.hypot(us - 80, vs - 80) * 0.0019 * (0.75 - 0.045) / 0.75  # m, at the rim's depth
+    disk = r <= 0.055
+    bowl = np.where(r > 0.049, 0.045, 0.008) * disk
+    found = [g for seed in range(3) for g in AntipodalPolicy(seed, AntipodalConfig(refine=32)).candidates(
+        _drawn_view(bowl, {"bowl": disk}))]
+    rim = [g for g in found if g.quality > 0.9]
+    assert rim and all(g.width_m < 0.015 for g in found)
+    assert all(0.045 < r[g.v, g.u] <= 0.056 for g in rim)
+    assert all(not g.collides and g.reaches for g in rim)
+    wider = AntipodalPolicy(0, AntipodalConfig(min_width=0.02)).candidates(_drawn_view(bowl, {"bowl": disk}))
+    assert all(g.width_m > 0.02 and g.quality < 0.9 for g in wider)  # too thin to read as held: not proposed
+    puck = np.where(disk, 0.045, 0.0)
+    assert all(g.quality < 0.5 for seed in range(3) for g in AntipodalPolicy(seed).candidates(
+        _drawn_view(puck, {"puck": disk})))
+
+
+def test_antipodal_fingers_pass_over_what_lies_below_their_stop():
+    """A 15 cm tall block between two rails under its across-grasps' fingers: rails 1 cm high lie
+    below where the fingertips stop (5 cm under the block's top) and leave the fingers clear;
+    rails 13 cm high block them."""
+    size = 128
+    block = np.zeros((size, size), bool)
+    block[54:74, 44:84] = True  # 20 px (about 23 mm at its top) across v, 40 px along u
+    rails = np.zeros((size, size), bool)
+    rails[30:36, 20:108] = rails[92:98, 20:108] = True  # about 30 px either side of the centre row
+    for rail_height, blocked in ((0.01, False), (0.13, True)):
+        heights = np.where(block, 0.15, np.where(rails, rail_height, 0.0))
+        obs = _drawn_view(heights, {"block": block, "rails": rails})
+        across = [g for seed in range(3) for g in AntipodalPolicy(seed, AntipodalConfig(refine=32)).candidates(obs)
+                  if obs.object_at(g.u, g.v) == "block" and g.bin == 4]
+        assert across and all(g.collides == blocked for g in across), (rail_height, across)
+
+
 @pytest.mark.sim
 def test_network_policy_does_not_retry_a_failure_in_an_unchanged_scene(two_object_view, small_net):
     _, obs = two_object_view
