@@ -137,7 +137,7 @@ def test_make_fixtures_makes_the_committed_fixtures(tmp_path):
 
 
 @pytest.mark.sim
-@pytest.mark.timeout(600)
+@pytest.mark.timeout(900)
 def test_bench_crop_and_the_data_efficiency_curve_run_real_trainings_and_evaluations(tmp_path):
     from helpers import cli
 
@@ -162,3 +162,10 @@ def test_bench_crop_and_the_data_efficiency_curve_run_real_trainings_and_evaluat
     again = tool("data_efficiency.py", "--data", *(f"{n}={tmp_path / f'd{n}'}" for n in sizes), "--steps", "2",
                  "--crop", "64", "--objects", "blocks", "--grasps", "1", "--parallel", "1", "--out", str(curve))
     assert again == out  # a finished curve is reused, not redone
+    trained = {n: (curve / f"run-{n}" / "best.pt").stat().st_mtime_ns for n in sizes}
+    ranked = tool("data_efficiency.py", "--data", *(f"{n}={tmp_path / f'd{n}'}" for n in sizes), "--steps", "2",
+                  "--crop", "64", "--objects", "blocks", "--grasps", "1", "--parallel", "1", "--rule", "ranked",
+                  "--out", str(curve), timeout=540)
+    assert (curve / "curve-ranked.md").read_text() in ranked + "\n" and (curve / "curve-ranked.png").is_file()
+    assert json.loads((curve / "eval-24-ranked" / "results.json").read_text())["options"]["rule"] == "ranked"
+    assert {n: (curve / f"run-{n}" / "best.pt").stat().st_mtime_ns for n in sizes} == trained  # the same trainings

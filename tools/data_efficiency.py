@@ -4,8 +4,10 @@ For each ``SIZE=COLLECTION`` it trains the same network with the same options an
 of steps (``metagrasp train``, ``--parallel`` runs side by side, one thread each), then evaluates
 each run's ``best.pt`` with ``metagrasp evaluate`` on the same object sets and seed, and the
 antipodal baseline once beside them. Writes OUT/curve.png (success with 95 % Wilson intervals
-against size, log scale, the baseline as a band), OUT/curve.md (the table) and OUT/curve.json.
-A run or an evaluation already complete in OUT is reused, so a stopped curve continues.
+against size, log scale, the baseline as a band), OUT/curve.md (the table) and OUT/curve.json;
+under another ``--rule`` than the paper's argmax, OUT/curve-RULE.* from OUT/eval-SIZE-RULE. A run
+or an evaluation already complete in OUT is reused, so a stopped curve continues, and a second
+rule evaluates the same trainings.
 
     python tools/data_efficiency.py --data 1000=data/p1k 3000=data/p3k 6370=data/p6k 20000=data/p20k \\
         --steps 10000 --crop 128 --objects household ../shared/objects/kit --grasps 3 --out curve
@@ -30,6 +32,7 @@ from metagrasp.recipe import CROP, train_settings  # noqa: E402
 from mgdata.atomic import write_json, write_text  # noqa: E402
 from mgdata.inspect import write_png  # noqa: E402
 from mgmodel.choices import TTA  # noqa: E402
+from mgrobot.evaluation.policies import RULES  # noqa: E402
 from mgrobot.evaluation.stats import Rate  # noqa: E402
 
 ONE_THREAD = {**os.environ, "OMP_NUM_THREADS": "1", "METAGRASP_PROGRESS_SECONDS": "120"}
@@ -57,7 +60,7 @@ def train(size: int, data: str, out: Path, args) -> Path:
 
 def evaluate(policy: str, checkpoint: Path | None, out: Path, args) -> list[dict]:
     if not (out / "results.json").is_file():
-        extra = ["--checkpoint", str(checkpoint), "--tta", args.tta] if checkpoint else []
+        extra = ["--checkpoint", str(checkpoint), "--tta", args.tta, "--rule", args.rule] if checkpoint else []
         _metagrasp(["evaluate", "--policy", policy, *extra, "--objects", *args.objects, "--grasps", str(args.grasps),
                     "--seed", str(args.seed), "--out", str(out), "--force"], out.with_suffix(".log"))
     return json.loads((out / "results.json").read_text())["results"]
@@ -118,6 +121,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (default 0)")
     p.add_argument("--tta", choices=TTA, default="flip",
                    help="the network's test-time augmentation in evaluation (default flip, as the headline table)")
+    p.add_argument("--rule", choices=RULES, default="argmax",
+                   help="the network's decision rule in evaluation (default argmax, the paper's)")
     p.add_argument("--parallel", type=int, default=2, help="trainings side by side, one thread each (default 2)")
     p.add_argument("--out", required=True, help="folder for runs, evaluations and the curve")
     args = p.parse_args(argv)
@@ -131,8 +136,9 @@ def main(argv: list[str] | None = None) -> int:
         pairs[int(size)] = data
     with ThreadPoolExecutor(args.parallel) as pool:
         runs = dict(zip(pairs, pool.map(lambda kv: train(kv[0], kv[1], out, args), pairs.items())))
-        evals = dict(zip(runs, pool.map(lambda kv: evaluate("network", kv[1] / "best.pt", out / f"eval-{kv[0]}", args),
-                                        runs.items())))
+        suffix = "" if args.rule == "argmax" else f"-{args.rule}"  # argmax keeps the folders of earlier curves
+        evals = dict(zip(runs, pool.map(lambda kv: evaluate("network", kv[1] / "best.pt",
+                                                            out / f"eval-{kv[0]}{suffix}", args), runs.items())))
         base = evaluate("antipodal", None, out / "eval-antipodal", args)
     rows = {s: {r["set"]: r["success"] for r in res} for s, res in evals.items()}
     baseline = {r["set"]: r["success"] for r in base}
@@ -144,11 +150,11 @@ def main(argv: list[str] | None = None) -> int:
     lines = [f"| training episodes | {' | '.join(sets)} |", "|---|" + "---|" * len(sets)]
     lines += [f"| {s:,} | {' | '.join(cell(rows[s][n]) for n in sets)} |" for s in sorted(rows)]
     lines += [f"| antipodal (no training) | {' | '.join(cell(baseline[n]) for n in sets)} |"]
-    write_text(out / "curve.md", "\n".join(lines) + "\n")
-    write_json(out / "curve.json", {"options": vars(args), "network": rows, "antipodal": baseline})
-    plot(rows, baseline, out / "curve.png")
+    write_text(out / f"curve{suffix}.md", "\n".join(lines) + "\n")
+    write_json(out / f"curve{suffix}.json", {"options": vars(args), "network": rows, "antipodal": baseline})
+    plot(rows, baseline, out / f"curve{suffix}.png")
     print("\n".join(lines))
-    print(f"wrote {out / 'curve.png'}, {out / 'curve.md'}, {out / 'curve.json'}")
+    print(f"wrote {out / f'curve{suffix}.png'}, {out / f'curve{suffix}.md'}, {out / f'curve{suffix}.json'}")
     return 0
 
 
