@@ -12,7 +12,8 @@ simulator, so the same policy object could drive a real arm.
 - ``network`` / ``mag``: a trained affordance network run over 16 rotations (:func:`mgmodel.infer.predict`);
   the two differ only in the checkpoint they accept. Their decision ``rule`` (:data:`RULES`) over the
   16 maps is the paper's ``argmax`` of every grasp, or ``clear``: the most graspable grasp centred
-  on a perceived object whose open fingers come down on none — the antipodal baseline's finger check —,
+  on a perceived object whose open fingers come down on none — the antipodal baseline's finger footprint,
+  over every perceived object at any height —,
   or ``ranked``: Dex-Net's candidate-and-rank scheme, the antipodal sampler proposing and the network
   choosing among the feasible, clear grasps it proposes.
 
