@@ -169,3 +169,16 @@ def test_bench_crop_and_the_data_efficiency_curve_run_real_trainings_and_evaluat
     assert (curve / "curve-ranked.md").read_text() in ranked + "\n" and (curve / "curve-ranked.png").is_file()
     assert json.loads((curve / "eval-24-ranked" / "results.json").read_text())["options"]["rule"] == "ranked"
     assert {n: (curve / f"run-{n}" / "best.pt").stat().st_mtime_ns for n in sizes} == trained  # the same trainings
+    seeded = tool("data_efficiency.py", "--data", f"24={tmp_path / 'd24'}", "--steps", "2", "--crop", "64",
+                  "--objects", "blocks", "--grasps", "1", "--parallel", "1", "--train-seeds", "0", "1",
+                  "--out", str(curve), timeout=540)
+    assert (curve / "run-24" / "best.pt").stat().st_mtime_ns == trained[24]  # seed 0 is the training above
+    import torch
+
+    second = torch.load(curve / "run-24-seed1" / "best.pt", map_location="cpu", weights_only=False)
+    assert second["train_config"]["seed"] == 1
+    both = json.loads((curve / "curve.json").read_text())
+    cells = [both["seeds"]["24"][s]["blocks"] for s in ("0", "1")]
+    assert both["network"]["24"]["blocks"]["attempts"] == sum(c["attempts"] for c in cells) == 16
+    assert both["network"]["24"]["blocks"]["successes"] == sum(c["successes"] for c in cells)
+    assert "| 24 (seeds pooled) |" in seeded and "| 24, seed 1 |" in seeded and "| 24, seed 0 |" in seeded

@@ -1,13 +1,14 @@
 """The data-efficiency curve: grasp success against training-set size at one fixed training budget.
 
 For each ``SIZE=COLLECTION`` it trains the same network with the same options and the same number
-of steps (``metagrasp train``, ``--parallel`` runs side by side, one thread each), then evaluates
-each run's ``best.pt`` with ``metagrasp evaluate`` on the same object sets and seed, and the
-antipodal baseline once beside them. Writes OUT/curve.png (success with 95 % Wilson intervals
-against size, log scale, the baseline as a band), OUT/curve.md (the table) and OUT/curve.json;
-under another ``--rule`` than the paper's argmax, OUT/curve-RULE.* from OUT/eval-SIZE-RULE. A run
-or an evaluation already complete in OUT is reused, so a stopped curve continues, and a second
-rule evaluates the same trainings.
+of steps (``metagrasp train``, ``--parallel`` runs side by side, one thread each), once per
+``--train-seeds`` seed (one training says much about its seed), then evaluates each run's
+``best.pt`` with ``metagrasp evaluate`` on the same object sets and seed, and the antipodal
+baseline once beside them. Writes OUT/curve.png (success with 95 % Wilson intervals against size,
+log scale, the baseline as a band; several seeds pooled, each one a hollow dot), OUT/curve.md
+(the table) and OUT/curve.json; under another ``--rule`` than the paper's argmax, OUT/curve-RULE.*
+from OUT/eval-SIZE-RULE. A run or an evaluation already complete in OUT is reused, so a stopped
+curve continues, a second rule evaluates the same trainings, and a second seed adds to the first.
 
     python tools/data_efficiency.py --data 1000=data/p1k 3000=data/p3k 6370=data/p6k 20000=data/p20k \\
         --steps 10000 --crop 128 --objects household ../shared/objects/kit --grasps 3 --out curve
@@ -46,16 +47,27 @@ def _metagrasp(args: list[str], log: Path) -> None:
         raise SystemExit(f"data_efficiency: `metagrasp {' '.join(args)}` failed ({rc}); see {log}")
 
 
-def train(size: int, data: str, out: Path, args) -> Path:
-    run = out / f"run-{size}"
+def tag(size: int, seed: int) -> str:
+    """A training's name in OUT: seed 0 keeps the bare size, so curves of one seed keep their folders."""
+    return f"{size}" if seed == 0 else f"{size}-seed{seed}"
+
+
+def train(size: int, seed: int, data: str, out: Path, args) -> Path:
+    run = out / f"run-{tag(size, seed)}"
     log = run / "metrics.jsonl"
     if (run / "best.pt").is_file() and json.loads(log.read_text().splitlines()[-1])["step"] >= args.steps:
         return run
     resume = ["--resume"] if (run / "last.pt").is_file() else []
     _metagrasp(["train", "--data", data, "--out", str(run), "--steps", str(args.steps), "--eval-every",
                 str(args.eval_every), "--threads", "1", *resume,
-                *([] if resume else train_settings(args.crop))], out / f"train-{size}.log")
+                *([] if resume else ["--seed", str(seed), *train_settings(args.crop)])],
+               out / f"train-{tag(size, seed)}.log")
     return run
+
+
+def pooled(cells: list[dict]) -> dict:
+    """One size's cell over its seeds: their attempts together (each seed's cell stays in the table)."""
+    return Rate(sum(c["successes"] for c in cells), sum(c["attempts"] for c in cells)).to_dict()
 
 
 def evaluate(policy: str, checkpoint: Path | None, out: Path, args) -> list[dict]:
@@ -66,8 +78,9 @@ def evaluate(policy: str, checkpoint: Path | None, out: Path, args) -> list[dict
     return json.loads((out / "results.json").read_text())["results"]
 
 
-def plot(rows: dict, baseline: dict, path: Path) -> None:
-    """Success against size per object set, intervals as bars, the baseline's interval as a band."""
+def plot(rows: dict, seeds: dict, baseline: dict, path: Path) -> None:
+    """Success against size per object set, intervals as bars, the baseline's interval as a band; with
+    several training seeds, the line joins their pooled rates and each seed is a hollow dot."""
     sets = list(baseline)
     w, h, m = 360 * len(sets), 380, 60
     img = np.full((h, w, 3), 255, np.uint8)
@@ -98,12 +111,16 @@ def plot(rows: dict, baseline: dict, path: Path) -> None:
             pts.append((X(s), Y(r["rate"])))
             label = f"{s / 1000:g}k" if s >= 1000 else str(s)
             cv2.putText(img, label, (X(s) - 12, y1 + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+            if len(seeds[s]) > 1:
+                for c in seeds[s].values():
+                    cv2.circle(img, (X(s), Y(c[name]["rate"])), 5, (40, 40, 200), 1, cv2.LINE_AA)
         cv2.polylines(img, [np.array(pts, np.int32)], False, (40, 40, 200), 2, cv2.LINE_AA)
         for p in pts:
             cv2.circle(img, p, 4, (40, 40, 200), -1, cv2.LINE_AA)
         cv2.putText(img, f"{name}: success % vs training episodes", (x0, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
                     (0, 0, 0), 1, cv2.LINE_AA)
-        cv2.putText(img, "network (blue, 95% CI) / antipodal (orange band)", (x0, h - 18),
+        legend = "network (blue, 95% CI" + (", o = one seed" if any(len(v) > 1 for v in seeds.values()) else "")
+        cv2.putText(img, legend + ") / antipodal (orange band)", (x0, h - 18),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.38, (90, 90, 90), 1, cv2.LINE_AA)
     write_png(path, img)
 
@@ -115,6 +132,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=10000, help="the fixed budget: steps of 8 per run (default 10000)")
     p.add_argument("--crop", type=int, default=CROP,
                    help=f"train --crop (default {CROP}, the recipe's; 0 whole images)")
+    p.add_argument("--train-seeds", type=int, nargs="+", default=[0], metavar="S",
+                   help="training seeds, one training per size and seed (default 0); with several, a size's cell "
+                        "pools its seeds' attempts and the table lists each seed")
     p.add_argument("--eval-every", type=int, default=2000, help="validation every N steps (best.pt; default 2000)")
     p.add_argument("--objects", nargs="+", default=["household"], help="evaluation sets (default household)")
     p.add_argument("--grasps", type=int, default=3, help="attempts per object (default 3)")
@@ -134,25 +154,34 @@ def main(argv: list[str] | None = None) -> int:
         if not size.isdigit() or not data:
             p.error(f"--data {item}: expected SIZE=COLLECTION")
         pairs[int(size)] = data
+    jobs = [(size, seed) for size in pairs for seed in dict.fromkeys(args.train_seeds)]
     with ThreadPoolExecutor(args.parallel) as pool:
-        runs = dict(zip(pairs, pool.map(lambda kv: train(kv[0], kv[1], out, args), pairs.items())))
+        runs = dict(zip(jobs, pool.map(lambda j: train(*j, pairs[j[0]], out, args), jobs)))
         suffix = "" if args.rule == "argmax" else f"-{args.rule}"  # argmax keeps the folders of earlier curves
-        evals = dict(zip(runs, pool.map(lambda kv: evaluate("network", kv[1] / "best.pt",
-                                                            out / f"eval-{kv[0]}{suffix}", args), runs.items())))
+        evals = dict(zip(runs, pool.map(lambda j: evaluate("network", runs[j] / "best.pt",
+                                                           out / f"eval-{tag(*j)}{suffix}", args), runs)))
         base = evaluate("antipodal", None, out / "eval-antipodal", args)
-    rows = {s: {r["set"]: r["success"] for r in res} for s, res in evals.items()}
+    seeds = {s: {seed: {r["set"]: r["success"] for r in evals[s, seed]} for (size, seed) in evals if size == s}
+             for s in pairs}
     baseline = {r["set"]: r["success"] for r in base}
     sets = list(baseline)
+    rows = {s: {n: pooled([c[n] for c in by_seed.values()]) for n in sets} for s, by_seed in seeds.items()}
 
     def cell(c):
         return f"{Rate(c['successes'], c['attempts']).cell()} ({c['successes']}/{c['attempts']})"
 
+    several = len(args.train_seeds) > 1
     lines = [f"| training episodes | {' | '.join(sets)} |", "|---|" + "---|" * len(sets)]
-    lines += [f"| {s:,} | {' | '.join(cell(rows[s][n]) for n in sets)} |" for s in sorted(rows)]
+    for s in sorted(rows):
+        lines.append(f"| {s:,}{' (seeds pooled)' if several else ''} | {' | '.join(cell(rows[s][n]) for n in sets)} |")
+        if several:
+            lines += [f"| {s:,}, seed {seed} | {' | '.join(cell(c[n]) for n in sets)} |"
+                      for seed, c in seeds[s].items()]
     lines += [f"| antipodal (no training) | {' | '.join(cell(baseline[n]) for n in sets)} |"]
     write_text(out / f"curve{suffix}.md", "\n".join(lines) + "\n")
-    write_json(out / f"curve{suffix}.json", {"options": vars(args), "network": rows, "antipodal": baseline})
-    plot(rows, baseline, out / f"curve{suffix}.png")
+    write_json(out / f"curve{suffix}.json", {"options": vars(args), "network": rows, "antipodal": baseline,
+                                             "seeds": {s: {str(k): v for k, v in c.items()} for s, c in seeds.items()}})
+    plot(rows, seeds, baseline, out / f"curve{suffix}.png")
     print("\n".join(lines))
     print(f"wrote {out / f'curve{suffix}.png'}, {out / f'curve{suffix}.md'}, {out / f'curve{suffix}.json'}")
     return 0
