@@ -157,6 +157,10 @@ def _train(args) -> int:
               f"{m['grasp_point_precision']:.3f} (aligned), {m.get(rot, float('nan')):.3f} "
               f"(16 rotations, {rot and rot[len('rot_precision_r'):]} px, {m.get('rot_samples', 0)} samples); "
               f"run in {args.out}")
+        if m.get("val_positives") and m.get("acc_graspable") == 0:  # seen: a 20,000-episode run stuck like this
+            print(f"metagrasp train: warning: at step {result['step']} the network calls none of the held-out "
+                  "graspable pixels graspable (acc_graspable 0): it has not learned the graspable class, and its "
+                  "grasps will be poor; train longer, or again with another --seed", file=sys.stderr)
     return 0
 
 

@@ -224,6 +224,7 @@ def test_init_starts_from_the_checkpoints_weights_with_a_fresh_optimizer(run, sh
     floats = [k for k, t in source["model_state"].items() if t.is_floating_point() and "running" not in k]
     assert all(torch.allclose(got["model_state"][k], source["model_state"][k], atol=1e-6) for k in floats)
     assert not all(torch.allclose(other["model_state"][k], source["model_state"][k], atol=1e-6) for k in floats)
+    capsys.readouterr()  # the trainings above may warn that a 2-step network has not learned the graspable class
     assert train_run(shards, tmp_path / "x", "--init", str(tmp_path / "no.pt")) == 2
     assert "--init" in one_line(capsys) and not (tmp_path / "x").exists()
     assert train_run(shards, tmp_path / "y", "--steps", "1", "--preset", "full", "--init", str(run / "best.pt")) == 2
@@ -345,6 +346,8 @@ def test_train_prints_progress_lines_when_its_output_is_a_log_file(shards, tmp_p
                                                   ("2/5 (40 %)", "4/5 (80 %)", "5/5 (100 %)")], proc.stderr
     assert "samples/s" in lines[0] and "loss " in lines[0] and "eta " in lines[0]
     assert "\r" not in proc.stderr  # no tqdm bar in a log file
+    last = _records(tmp_path / "r", "val")[-1]  # a network that calls no held-out graspable pixel graspable is flagged
+    assert ("has not learned the graspable class" in proc.stderr) == (last["acc_graspable"] == 0), proc.stderr
     quiet = cli("train", "--data", *shards, "--out", str(tmp_path / "q"), "--batch", "4", "--predict-episodes", "1",
                 "--steps", "2", "--log-every", "1", "--threads", "1", "--no-progress", check=0)
     assert "step 1" not in quiet.stderr
