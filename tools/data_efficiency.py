@@ -170,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     def cell(c):
         return f"{Rate(c['successes'], c['attempts']).cell()} ({c['successes']}/{c['attempts']})"
 
-    several = len(args.train_seeds) > 1
+    several = len(set(args.train_seeds)) > 1
     lines = [f"| training episodes | {' | '.join(sets)} |", "|---|" + "---|" * len(sets)]
     for s in sorted(rows):
         lines.append(f"| {s:,}{' (seeds pooled)' if several else ''} | {' | '.join(cell(rows[s][n]) for n in sets)} |")
