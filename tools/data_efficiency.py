@@ -119,8 +119,9 @@ def plot(rows: dict, seeds: dict, baseline: dict, path: Path) -> None:
             cv2.circle(img, p, 4, (40, 40, 200), -1, cv2.LINE_AA)
         cv2.putText(img, f"{name}: success % vs training episodes", (x0, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
                     (0, 0, 0), 1, cv2.LINE_AA)
-        legend = "network (blue, 95% CI" + (", o = one seed" if any(len(v) > 1 for v in seeds.values()) else "")
-        cv2.putText(img, legend + ") / antipodal (orange band)", (x0, h - 18),
+        legend = ("network, 95% CI (o: one seed) / antipodal (band)" if any(len(v) > 1 for v in seeds.values())
+                  else "network (blue, 95% CI) / antipodal (orange band)")
+        cv2.putText(img, legend, (x0, h - 18),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.38, (90, 90, 90), 1, cv2.LINE_AA)
     write_png(path, img)
 
