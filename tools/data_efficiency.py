@@ -82,6 +82,7 @@ def plot(rows: dict, seeds: dict, baseline: dict, path: Path) -> None:
     """Success against size per object set, intervals as bars, the baseline's interval as a band; with
     several training seeds, the line joins their pooled rates and each seed is a hollow dot."""
     sets = list(baseline)
+    several = any(len(by_seed) > 1 for by_seed in seeds.values())
     w, h, m = 360 * len(sets), 380, 60
     img = np.full((h, w, 3), 255, np.uint8)
     sizes = sorted(rows)
@@ -111,7 +112,7 @@ def plot(rows: dict, seeds: dict, baseline: dict, path: Path) -> None:
             pts.append((X(s), Y(r["rate"])))
             label = f"{s / 1000:g}k" if s >= 1000 else str(s)
             cv2.putText(img, label, (X(s) - 12, y1 + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-            if len(seeds[s]) > 1:
+            if several:
                 for c in seeds[s].values():
                     cv2.circle(img, (X(s), Y(c[name]["rate"])), 5, (40, 40, 200), 1, cv2.LINE_AA)
         cv2.polylines(img, [np.array(pts, np.int32)], False, (40, 40, 200), 2, cv2.LINE_AA)
@@ -119,7 +120,7 @@ def plot(rows: dict, seeds: dict, baseline: dict, path: Path) -> None:
             cv2.circle(img, p, 4, (40, 40, 200), -1, cv2.LINE_AA)
         cv2.putText(img, f"{name}: success % vs training episodes", (x0, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
                     (0, 0, 0), 1, cv2.LINE_AA)
-        legend = ("network, 95% CI (o: one seed) / antipodal (band)" if any(len(v) > 1 for v in seeds.values())
+        legend = ("network, 95% CI (o: one seed) / antipodal (band)" if several
                   else "network (blue, 95% CI) / antipodal (orange band)")
         cv2.putText(img, legend, (x0, h - 18),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.38, (90, 90, 90), 1, cv2.LINE_AA)
@@ -155,15 +156,15 @@ def main(argv: list[str] | None = None) -> int:
         if not size.isdigit() or not data:
             p.error(f"--data {item}: expected SIZE=COLLECTION")
         pairs[int(size)] = data
-    jobs = [(size, seed) for size in pairs for seed in dict.fromkeys(args.train_seeds)]
+    train_seeds = list(dict.fromkeys(args.train_seeds))
+    jobs = [(size, seed) for size in pairs for seed in train_seeds]
     with ThreadPoolExecutor(args.parallel) as pool:
         runs = dict(zip(jobs, pool.map(lambda j: train(*j, pairs[j[0]], out, args), jobs)))
         suffix = "" if args.rule == "argmax" else f"-{args.rule}"  # argmax keeps the folders of earlier curves
         evals = dict(zip(runs, pool.map(lambda j: evaluate("network", runs[j] / "best.pt",
                                                            out / f"eval-{tag(*j)}{suffix}", args), runs)))
         base = evaluate("antipodal", None, out / "eval-antipodal", args)
-    seeds = {s: {seed: {r["set"]: r["success"] for r in evals[s, seed]} for (size, seed) in evals if size == s}
-             for s in pairs}
+    seeds = {s: {seed: {r["set"]: r["success"] for r in evals[s, seed]} for seed in train_seeds} for s in pairs}
     baseline = {r["set"]: r["success"] for r in base}
     sets = list(baseline)
     rows = {s: {n: pooled([c[n] for c in by_seed.values()]) for n in sets} for s, by_seed in seeds.items()}
@@ -171,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     def cell(c):
         return f"{Rate(c['successes'], c['attempts']).cell()} ({c['successes']}/{c['attempts']})"
 
-    several = len(set(args.train_seeds)) > 1
+    several = len(train_seeds) > 1
     lines = [f"| training episodes | {' | '.join(sets)} |", "|---|" + "---|" * len(sets)]
     for s in sorted(rows):
         lines.append(f"| {s:,}{' (seeds pooled)' if several else ''} | {' | '.join(cell(rows[s][n]) for n in sets)} |")
