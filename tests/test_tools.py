@@ -136,6 +136,13 @@ def test_make_fixtures_makes_the_committed_fixtures(tmp_path):
         np.testing.assert_array_equal(made[name][:], kept[name][:], err_msg=name)
 
 
+@pytest.mark.parametrize("argv, message", [(["--data", "x24=d"], "--data x24=d: expected SIZE=COLLECTION"),
+                                           (["--data", "24=d", "--train-seeds", "-1"], "must be ≥ 0, got -1")])
+def test_the_data_efficiency_curve_refuses_bad_arguments_before_it_writes(tmp_path, argv, message):
+    proc = run_python(REPO / "tools" / "data_efficiency.py", *argv, "--out", tmp_path / "curve", check=2)
+    assert message in proc.stderr.splitlines()[-1] and not (tmp_path / "curve").exists()
+
+
 @pytest.mark.sim
 @pytest.mark.timeout(900)
 def test_bench_crop_and_the_data_efficiency_curve_run_real_trainings_and_evaluations(tmp_path):

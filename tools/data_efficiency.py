@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from metagrasp.recipe import CROP, train_settings  # noqa: E402
 from mgdata.atomic import write_json, write_text  # noqa: E402
+from mgdata.cliargs import at_least  # noqa: E402
 from mgdata.inspect import write_png  # noqa: E402
 from mgmodel.choices import TTA  # noqa: E402
 from mgrobot.evaluation.policies import RULES  # noqa: E402
@@ -134,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=10000, help="the fixed budget: steps of 8 per run (default 10000)")
     p.add_argument("--crop", type=int, default=CROP,
                    help=f"train --crop (default {CROP}, the recipe's; 0 whole images)")
-    p.add_argument("--train-seeds", type=int, nargs="+", default=[0], metavar="S",
+    p.add_argument("--train-seeds", type=at_least(0), nargs="+", default=[0], metavar="S",
                    help="training seeds, one training per size and seed (default 0); with several, a size's cell "
                         "pools its seeds' attempts and the table lists each seed")
     p.add_argument("--eval-every", type=int, default=2000, help="validation every N steps (best.pt; default 2000)")
@@ -148,14 +149,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--parallel", type=int, default=2, help="trainings side by side, one thread each (default 2)")
     p.add_argument("--out", required=True, help="folder for runs, evaluations and the curve")
     args = p.parse_args(argv)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     pairs = {}
     for item in args.data:
         size, _, data = item.partition("=")
         if not size.isdigit() or not data:
             p.error(f"--data {item}: expected SIZE=COLLECTION")
         pairs[int(size)] = data
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     train_seeds = list(dict.fromkeys(args.train_seeds))
     jobs = [(size, seed) for size in pairs for seed in train_seeds]
     with ThreadPoolExecutor(args.parallel) as pool:
