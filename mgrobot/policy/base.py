@@ -50,6 +50,9 @@ class PolicyObservation:
     metres_per_pixel: float
     pixel_to_world: Callable[..., np.ndarray]
     heights: np.ndarray | None = None  # height over the table of what each pixel sees (m)
+    #: The depth as the sensor returned it (m along the optical axis, 0 where it gave none), before
+    #: perception filled its holes; under the ideal sensor the rendered depth (None: not given).
+    raw_depth: np.ndarray | None = None
 
     @classmethod
     def from_scene(cls, scene, sensor: Sensor | None = None) -> "PolicyObservation":
@@ -65,13 +68,13 @@ class PolicyObservation:
             rgb, depth = sensor.capture(obs.rgb, obs.depth, camera.K)
             seen = segment(depth, camera.K, rgb=rgb)
             return cls(rgb, seen.depth, seen.masks, seen.mask, camera, scene.metres_per_pixel,
-                       functools.partial(camera_point, camera), seen.heights)
+                       functools.partial(camera_point, camera), seen.heights, depth)
         masks = {o.model.id: obs.mask(o) for o in scene.in_play()}
         union = np.zeros(obs.seg.shape, bool)
         for m in masks.values():
             union |= m
         return cls(obs.rgb, obs.depth, masks, union, scene.camera_record(), scene.metres_per_pixel,
-                   scene.pixel_to_world, scene.height_map(obs.depth))
+                   scene.pixel_to_world, scene.height_map(obs.depth), obs.depth)
 
     def height_map(self) -> np.ndarray:
         """``heights``, or where none were given the top-down camera's: its height less the depth."""

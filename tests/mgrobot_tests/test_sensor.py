@@ -218,6 +218,11 @@ def test_sensor_masks_of_a_real_scene_match_the_simulator(touching_scene):
     assert top.sum() > 50
     assert np.median(heights[top]) == pytest.approx(0.10, abs=0.006)
     assert not np.array_equal(seen.rgb, oracle.rgb) and not np.array_equal(seen.depth, oracle.depth)
+    # raw_depth keeps the sensor's holes (zeros) that perception filled in depth; ideal: the rendered depth
+    holes = seen.raw_depth == 0
+    assert 0 < holes.mean() < 0.5 and (seen.depth[holes] > 0).all()
+    assert np.array_equal(seen.raw_depth[~holes], seen.depth[~holes])
+    assert oracle.raw_depth is not None and np.array_equal(oracle.raw_depth, oracle.depth)
 
 
 @pytest.mark.sim
