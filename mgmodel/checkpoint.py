@@ -121,11 +121,8 @@ def load_checkpoint(path: str | os.PathLike, *, arch: str | None = None, preset:
                     map_location: str | torch.device = "cpu") -> dict:
     """Read and check a checkpoint; refuse a newer major format, or another arch/preset than asked.
 
-    ``"pretrained"`` names the shipped network (:mod:`mgmodel.pretrained`)."""
-    if os.fspath(path) == "pretrained":
-        from mgmodel.pretrained import resolve  # imports this module: resolved at call time
-
-        path = resolve(path)
+    ``path`` is a file: the word ``pretrained`` is resolved where flags become a config
+    (:func:`mgmodel.pretrained.resolve_checkpoint`)."""
     path = Path(path)
     if path.is_dir():
         raise DataError(f"{path}: is a folder; pass a checkpoint file (RUN/last.pt or RUN/best.pt)")

@@ -138,7 +138,11 @@ def _minutes(text: str) -> float:
 def _train(args) -> int:
     from dataclasses import fields
 
+    from mgmodel.pretrained import resolve_checkpoint
     from mgmodel.trainer import TrainConfig, TrainingInterrupted, resume_command, train
+
+    if args.init:
+        args.init = str(resolve_checkpoint(args.init, arch=args.arch or "metagrasp", flag="--init"))
 
     same = {f.name for f in fields(TrainConfig)} - {"out", "data", "progress"}  # argparse dest = field name
     cfg = TrainConfig(out=args.out, data=tuple(args.data) if args.data else None,
@@ -168,8 +172,10 @@ def _train(args) -> int:
 
 def _predict(args) -> int:
     from mgmodel.predict import predict_file
+    from mgmodel.pretrained import resolve_checkpoint
 
-    result = predict_file(args.image, args.checkpoint, args.out, grid=args.grid, size_mismatch=args.size_mismatch,
+    result = predict_file(args.image, resolve_checkpoint(args.checkpoint), args.out, grid=args.grid,
+                          size_mismatch=args.size_mismatch,
                           device=args.device, force=args.force, tta=args.tta)
     if args.json:
         import json

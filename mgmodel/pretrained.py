@@ -19,30 +19,41 @@ from mgdata.errors import DataError
 
 from mgmodel.checkpoint import FORMAT, FORMAT_VERSION, code_version, load_checkpoint, save_checkpoint
 
-__all__ = ["PRETRAINED", "REQUIRED_PROVENANCE", "current_commit", "export_weights", "pretrained_path", "provenance",
-           "resolve"]
+__all__ = ["PRETRAINED", "REQUIRED_PROVENANCE", "SHIPPED", "current_commit", "export_weights", "pretrained_path",
+           "provenance", "resolve", "resolve_checkpoint"]
 
 PRETRAINED = "pretrained"  # the --checkpoint word for the shipped network
 REQUIRED_PROVENANCE = ("command", "data_seed", "commit", "software_version", "created")
-_WEIGHTS = Path(__file__).resolve().parent / "weights" / "metagrasp.pt"
+#: The shipped network of each arch, a file under ``mgmodel/weights/`` (an install may lack one).
+SHIPPED = {"metagrasp": "metagrasp.pt", "mag-bg": "mag-bg.pt"}
+_WEIGHTS = Path(__file__).resolve().parent / "weights"
 _KEEP = ("format", "format_version", "code", "model_config", "model_state", "step", "epoch", "train_config",
          "data", "best", "metrics", "ensemble")
 
 
-def pretrained_path() -> Path:
-    """Where the shipped network lives (package data); ``METAGRASP_PRETRAINED`` points elsewhere."""
-    return Path(os.environ.get("METAGRASP_PRETRAINED") or _WEIGHTS)
+def pretrained_path(arch: str = "metagrasp") -> Path:
+    """Where the shipped network of ``arch`` lives (package data); ``METAGRASP_PRETRAINED`` points
+    the metagrasp one elsewhere."""
+    if arch not in SHIPPED:
+        raise DataError(f"pretrained: no network of arch {arch!r} is ever shipped (only {', '.join(SHIPPED)})")
+    if arch == "metagrasp" and os.environ.get("METAGRASP_PRETRAINED"):
+        return Path(os.environ["METAGRASP_PRETRAINED"])
+    return _WEIGHTS / SHIPPED[arch]
 
 
-def resolve(checkpoint: str | os.PathLike) -> Path:
-    """The file ``checkpoint`` names: the shipped network for ``pretrained``, else the path itself."""
+def resolve_checkpoint(checkpoint: str | os.PathLike, arch: str = "metagrasp", flag: str = "--checkpoint") -> Path:
+    """The file ``checkpoint`` names: the shipped network of ``arch`` for ``pretrained``, else the path
+    itself. The one place the word is read: every verb calls it where its flags become a config."""
     if os.fspath(checkpoint) != PRETRAINED:
         return Path(checkpoint)
-    path = pretrained_path()
+    path = pretrained_path(arch)
     if not path.is_file():
-        raise DataError(f"--checkpoint pretrained: this installation ships no network ({path} is missing); "
+        raise DataError(f"{flag} pretrained: this installation ships no {arch} network ({path} is missing); "
                         "train one with `metagrasp recipe` or pass a checkpoint file")
     return path
+
+
+resolve = resolve_checkpoint  # the name callers outside mgmodel have used
 
 
 def export_weights(src: str | os.PathLike, dest: str | os.PathLike, provenance: dict,
@@ -67,7 +78,7 @@ def export_weights(src: str | os.PathLike, dest: str | os.PathLike, provenance: 
 
 def provenance(path: str | os.PathLike = PRETRAINED) -> dict:
     """The provenance record of a shipped (or exported) network; a training checkpoint has none."""
-    ckpt = load_checkpoint(resolve(path))
+    ckpt = load_checkpoint(resolve_checkpoint(path))
     if ckpt.get("format") != FORMAT or "provenance" not in ckpt:
         raise DataError(f"{path}: a training checkpoint, not an exported network (no provenance)")
     return ckpt["provenance"]

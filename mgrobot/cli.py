@@ -352,9 +352,9 @@ def _collect_into(args, out: str, stage) -> int:
 def _collect_checkpoint(path: str, policy: str | None) -> str:
     """``collect --checkpoint``: the resolved path of a network checkpoint, checked before any trial by
     building the evaluation's network policy from it (the file exists, loads, and is of its arch)."""
-    from mgmodel.pretrained import resolve as resolve_checkpoint
+    from mgmodel.pretrained import resolve_checkpoint
 
-    resolved = resolve_checkpoint(path).resolve()
+    resolved = resolve_checkpoint(path, arch=_pretrained_arch(policy or "network")).resolve()
     make_policy(policy or "network", checkpoint=resolved)
     return str(resolved)
 
@@ -362,7 +362,7 @@ def _collect_checkpoint(path: str, policy: str | None) -> str:
 def _checkpoints(policies: list[str], given: list[str]) -> dict[str, str]:
     """Map each network policy to its checkpoint path from ``--checkpoint [POLICY=]PATH`` flags
     (``pretrained``: the shipped network)."""
-    from mgmodel.pretrained import PRETRAINED, resolve as resolve_checkpoint
+    from mgmodel.pretrained import resolve_checkpoint
 
     wanted = [p for p in dict.fromkeys(policies) if p in NETWORK_POLICIES]
     plain, named = [], {}
@@ -382,10 +382,18 @@ def _checkpoints(policies: list[str], given: list[str]) -> dict[str, str]:
         path = named.get(name) or (plain[0] if plain else None)
         if not path:
             raise DataError(f"--policy {name} needs a checkpoint: pass --checkpoint PATH")
-        if path != PRETRAINED and not Path(path).is_file():
+        resolved = resolve_checkpoint(path, arch=_pretrained_arch(name))
+        if not resolved.is_file():
             raise DataError(f"--checkpoint {path}: no such file")
-        out[name] = str(resolve_checkpoint(path))
+        out[name] = str(resolved)
     return out
+
+
+def _pretrained_arch(policy: str) -> str:
+    """The arch whose shipped network ``--checkpoint pretrained`` means for ``policy`` (mag: mag-bg's)."""
+    from mgmodel.pretrained import SHIPPED
+
+    return next((arch for arch in NETWORK_POLICIES.get(policy, ()) if arch in SHIPPED), "metagrasp")
 
 
 def _claim_evaluation_outputs(args, inputs: list[str]) -> None:

@@ -9,7 +9,7 @@ import torch
 
 from helpers import REPO, cli, run_python
 from mgmodel.checkpoint import load_model
-from mgmodel.pretrained import REQUIRED_PROVENANCE, provenance
+from mgmodel.pretrained import REQUIRED_PROVENANCE, provenance, resolve_checkpoint
 
 
 @pytest.mark.sim
@@ -42,7 +42,7 @@ def test_tiny_recipe_collects_trains_and_exports_a_network_with_its_provenance(t
     run_python(REPO / "tools" / "ship_pretrained.py", weights, "--dest", shipped, check=0)
     monkeypatch.setenv("METAGRASP_PRETRAINED", str(shipped))
     assert provenance()["command"] == prov["command"]
-    model, ckpt = load_model("pretrained")
+    model, ckpt = load_model(resolve_checkpoint("pretrained"))
     assert ckpt["step"] == 2  # the fine-tuning's steps
     again = cli("recipe", "--scale", "tiny", "--out", str(out), "--objects", "train", "--workers", "1", check=0)
     assert "--resume" in again.stderr  # a second run continues, it does not start over

@@ -30,7 +30,7 @@ FORBIDDEN = {
     "mgrobot": ("metagrasp",),
 }
 #: Late imports known to close a loop between two rooms, (importer, imported), while they are taken apart.
-KNOWN_LATE_LOOPS = {("mgmodel.checkpoint", "mgmodel.pretrained")}
+KNOWN_LATE_LOOPS: set[tuple[str, str]] = set()
 
 
 @dataclass

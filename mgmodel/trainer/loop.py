@@ -59,7 +59,6 @@ from mgdata.progress import Progress
 from mgmodel.checkpoint import load_checkpoint, make_checkpoint, rng_state, save_checkpoint, set_rng_state
 from mgmodel.loader import TrainingData, open_training_data, resolve_shards
 from mgmodel.nets import ModelConfig
-from mgmodel.pretrained import resolve as resolve_checkpoint
 from mgmodel.trainer.config import TrainConfig
 from mgmodel.trainer.curves import write_curves
 from mgmodel.trainer.distributed import (DistEnv, agree, amp_dtype, average, gather, pick_device, process_group,
@@ -345,8 +344,8 @@ def train(cfg: TrainConfig, data: TrainingData | None = None) -> dict:
     out = Path(cfg.out)
     if cfg.data:
         cfg = replace(cfg, data=tuple(resolve_shards(cfg.data)))
-    if cfg.init:  # recorded as the file it was, and checked before any work
-        cfg = replace(cfg, init=str(resolve_checkpoint(cfg.init).resolve()))
+    if cfg.init:  # recorded as the file it was, and checked before any work ("pretrained": resolved by the CLI)
+        cfg = replace(cfg, init=str(Path(cfg.init).resolve()))
         if not Path(cfg.init).is_file():
             raise DataError(f"--init {cfg.init}: no such checkpoint")
         if Path(cfg.init).parent == out.resolve():  # best.pt / last.pt there are rewritten by this run

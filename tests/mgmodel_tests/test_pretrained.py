@@ -11,7 +11,7 @@ import pytest
 from helpers import cli
 from mgdata.errors import DataError
 from mgmodel.checkpoint import load_checkpoint, load_model
-from mgmodel.pretrained import REQUIRED_PROVENANCE, export_weights, pretrained_path, provenance
+from mgmodel.pretrained import REQUIRED_PROVENANCE, export_weights, pretrained_path, provenance, resolve_checkpoint
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -21,7 +21,7 @@ def test_the_shipped_network_loads_and_its_provenance_is_complete():
     assert path.is_file() and path.stat().st_size <= 10 * 2**20
     prov = provenance()
     assert all(prov.get(k) not in (None, "") for k in REQUIRED_PROVENANCE), prov
-    model, ckpt = load_model("pretrained")
+    model, ckpt = load_model(resolve_checkpoint("pretrained"))
     assert ckpt["model_config"].arch == "metagrasp" and "optimizer_state" not in ckpt
     assert (ckpt["data"] or {}).get("image_size"), "predict needs the trained image size"
     x = np.zeros((1, 3, 64, 64), np.float32)
@@ -32,7 +32,7 @@ def test_the_shipped_network_loads_and_its_provenance_is_complete():
 
 
 def test_predict_with_the_pretrained_network_from_a_fresh_process(tmp_path):
-    h, w = load_checkpoint("pretrained")["data"]["image_size"]
+    h, w = load_checkpoint(resolve_checkpoint("pretrained"))["data"]["image_size"]
     rgb = np.full((h, w, 3), 128, np.uint8)
     cv2.rectangle(rgb, (w // 2 - 15, h // 2 - 30), (w // 2 + 15, h // 2 + 30), (200, 60, 40), -1)
     image = tmp_path / "scene.png"
@@ -54,13 +54,13 @@ def test_export_keeps_what_inference_needs_and_refuses_missing_provenance(run, t
     monkeypatch.setenv("METAGRASP_PRETRAINED", str(dest))
     assert provenance() == full
     a, _ = load_model(run / "last.pt")
-    b, _ = load_model("pretrained")
+    b, _ = load_model(resolve_checkpoint("pretrained"))
     assert all((pa == pb).all() for pa, pb in zip(a.state_dict().values(), b.state_dict().values()))
     with pytest.raises(DataError, match="a training checkpoint"):
         provenance(run / "last.pt")
     monkeypatch.setenv("METAGRASP_PRETRAINED", str(tmp_path / "missing.pt"))
-    with pytest.raises(DataError, match="ships no network"):
-        load_model("pretrained")
+    with pytest.raises(DataError, match="ships no metagrasp network"):
+        resolve_checkpoint("pretrained")
 
 
 def test_an_exported_ensemble_predicts_its_members_mean_softmax(run, tmp_path):
@@ -88,3 +88,16 @@ def test_an_exported_ensemble_predicts_its_members_mean_softmax(run, tmp_path):
     with pytest.raises(DataError, match="another model config"):
         export_weights(run / "last.pt", tmp_path / "x.pt", full, members=[tmp_path / "other.pt"])
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_pretrained_names_each_archs_shipped_file_and_a_missing_one_in_one_line(tmp_path):
+    from mgmodel.pretrained import SHIPPED
+
+    assert resolve_checkpoint("pretrained") == pretrained_path("metagrasp")
+    assert pretrained_path("mag-bg").name == SHIPPED["mag-bg"] == "mag-bg.pt"
+    assert resolve_checkpoint(tmp_path / "x.pt", arch="mag-bg") == tmp_path / "x.pt"  # a path is itself
+    with pytest.raises(DataError, match="no network of arch 'mag'"):
+        pretrained_path("mag")
+    if not pretrained_path("mag-bg").is_file():
+        proc = cli("evaluate", "--policy", "mag", "--checkpoint", "mag=pretrained", "--objects", "blocks", check=2)
+        assert proc.stderr.count("\n") == 1 and "ships no mag-bg network" in proc.stderr, proc.stderr
