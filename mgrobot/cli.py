@@ -31,7 +31,7 @@ __all__ = ["register", "register_evaluate"]
 #: Flags that shape the dataset; with --resume they default to what the folder was collected with.
 _CONFIG_FLAGS = ("objects", "samples", "workers", "collector", "seed", "confirm", "image_size", "profile",
                  "continuous_angle", "block", "pile", "units", "collision", "rest", "randomize", "policy", "checkpoint",
-                 "tta", "rule")
+                 "tta", "rule", "sensor")
 #: What ``--randomize`` says in collect and evaluate (mgrobot.sim.randomize).
 _RANDOMIZE_HELP = ("domain randomization, drawn per trial and recorded in each episode's scene.randomization: none "
                    "(the paper's plain grey workspace and fixed light), or standard (procedural table textures and "
@@ -126,6 +126,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rule", choices=RULES,
                    help="with --policy network: its decision rule over the 16 maps, as in evaluate (default "
                         "argmax; ranked: the grasps the headline evaluation makes)")
+    p.add_argument("--sensor", choices=SENSORS,
+                   help="the camera the recorded images come from: realistic (default: a structured-light RGB-D "
+                        "camera's noisy colour, and its noisy, holed depth recorded beside it; mgrobot.sim.sensor) "
+                        "or ideal (the rendered images). Labels and the stored masks stay the simulator's; every "
+                        "episode records the sensor's parameters")
     p.add_argument("--resume", action="store_true",
                    help="continue the collection in DIR (recovering episodes a killed run logged, and "
                         "rewriting its cut MCAP parts closed), with the settings it was started with")
@@ -270,11 +275,11 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
                         "whose open fingers come down on none (the antipodal baseline's finger check), or ranked: "
                         "the antipodal baseline's feasible grasps with fingers clear, the network choosing among "
                         "them (Dex-Net's candidate-and-rank; README Evaluation)")
-    p.add_argument("--sensor", choices=SENSORS, default="ideal",
-                   help="the camera every policy sees through: ideal (default: the rendered images and the "
-                        "simulator's object masks) or realistic (a structured-light RGB-D camera's noisy, holed "
-                        "depth and noisy colour, object masks segmented from that depth and colour; "
-                        "mgrobot.sim.sensor); antipodal-oracle always sees the ideal view")
+    p.add_argument("--sensor", choices=SENSORS, default="realistic",
+                   help="the camera every policy sees through: realistic (default: a structured-light RGB-D "
+                        "camera's noisy, holed depth and noisy colour, object masks segmented from that depth and "
+                        "colour; mgrobot.sim.sensor) or ideal (the rendered images and the simulator's object "
+                        "masks); antipodal-oracle always sees the ideal view")
     p.add_argument("--out", metavar="DIR",
                    help=f"write {RESULTS_NAME} and the plot here (made if missing; results already there are "
                         "replaced only with --force)")

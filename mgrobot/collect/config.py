@@ -30,6 +30,7 @@ from mgrobot.errors import FieldError
 from mgrobot.policy import RULES, policy_names, policy_options
 from mgrobot.sim.randomize import parse_randomize
 from mgrobot.sim.constants import COLLECTORS, COLLISIONS, PROFILES, RESTS, UNITS
+from mgrobot.sim.sensor import SENSORS
 
 __all__ = ["COLLECT_FILE", "MAX_PILE", "CollectConfig", "check_run", "pin_checkpoint",
            "prepare_run", "shard_name", "stored_config", "write_record"]
@@ -63,6 +64,7 @@ class CollectConfig:
     checkpoint_sha256: str = ""  # ... and its content: a resume refuses the same path holding another network
     tta: str = "none"  # the network policy's test-time augmentation (mgmodel.choices.TTA), as evaluate's --tta
     rule: str = "argmax"  # ... and its decision rule over the 16 maps (mgrobot.policy.RULES)
+    sensor: str = "realistic"  # the camera the recorded images come from (mgrobot.sim.sensor.SENSORS)
     out: str = ""
 
     def __post_init__(self):
@@ -91,6 +93,7 @@ class CollectConfig:
             (self.rule in RULES, "rule", f"{self.rule!r} is not one of {', '.join(RULES)}"),
             ("tta" in takes or self.tta == "none", "tta", _only_with("tta")),
             ("rule" in takes or self.rule == "argmax", "rule", _only_with("rule")),
+            (self.sensor in SENSORS, "sensor", f"{self.sensor!r} is not one of {', '.join(SENSORS)}"),
         ]
         for ok, name, problem in checks:
             if not ok:
@@ -107,8 +110,8 @@ class CollectConfig:
         if unknown:
             raise DataError(f"collect config: unknown keys {', '.join(unknown)} (written by a newer metagrasp?)")
         # collected before --collision and --rest: meshes collided as hulls, objects lay broadest side down
-        # and before --randomize: rendered unrandomized
-        return cls(**{"collision": "hull", "rest": "broadest", "randomize": "none", **data})
+        # and before --randomize: rendered unrandomized; before --sensor: recorded the rendered images
+        return cls(**{"collision": "hull", "rest": "broadest", "randomize": "none", "sensor": "ideal", **data})
 
     def settings(self) -> dict:
         """The fields that decide the contents: all but ``out`` (a collection may move)."""

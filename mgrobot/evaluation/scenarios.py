@@ -93,7 +93,7 @@ class ScenarioConfig:
     randomize: str = "none"  # domain randomization per attempt (mgrobot.sim.randomize); the paper's scenes: none
     tta: str = "none"  # the network policies' test-time augmentation (mgmodel.choices.TTA); the paper's: none
     rule: str = "argmax"  # the network policies' decision rule over the 16 maps (mgrobot.policy.RULES); paper: argmax
-    sensor: str = "ideal"  # the camera the policies observe through (mgrobot.sim.sensor.SENSORS)
+    sensor: str = "realistic"  # the camera the policies observe through (mgrobot.sim.sensor.SENSORS)
 
     def __post_init__(self):
         object.__setattr__(self, "textures", tuple(self.textures))
