@@ -28,6 +28,7 @@ class Stats:
     per_object: dict[str, list[int]] = field(default_factory=lambda: collections.defaultdict(lambda: [0, 0]))
     reasons: collections.Counter = field(default_factory=collections.Counter)
     collectors: collections.Counter = field(default_factory=collections.Counter)
+    sensors: collections.Counter = field(default_factory=collections.Counter)  # the camera presets recorded
     ids: set[int] = field(default_factory=set)
     duplicate_ids: int = 0
 
@@ -38,6 +39,7 @@ class Stats:
         self.per_object[ep.objects[0].id][1 - ep.label] += 1
         self.reasons[ep.grasp.reason] += 1
         self.collectors[ep.collector] += 1
+        self.sensors[ep.sensor["name"] + (" with depth" if ep.depth is not None else "")] += 1
         if ep.episode_id in self.ids:
             self.duplicate_ids += 1
         self.ids.add(ep.episode_id)
@@ -50,7 +52,7 @@ class Stats:
         return {
             "episodes": self.episodes, "positives": self.positives, "negatives": self.negatives,
             "image_sizes": {f"{w}x{h}": n for (w, h), n in self.image_sizes.items()},
-            "collectors": dict(self.collectors), "reasons": dict(self.reasons),
+            "collectors": dict(self.collectors), "sensors": dict(self.sensors), "reasons": dict(self.reasons),
             "duplicate_ids": self.duplicate_ids,
             "per_object": {k: {"positives": p, "negatives": n} for k, (p, n) in sorted(self.per_object.items())},
         }
@@ -64,6 +66,7 @@ class Stats:
             f"negatives     {self.negatives}",
             f"image size    {sizes}",
             f"collectors    {', '.join(f'{k} ({v})' for k, v in self.collectors.items()) or '-'}",
+            f"sensors       {', '.join(f'{k} ({v})' for k, v in self.sensors.items()) or '-'}",
             f"reasons       {', '.join(f'{k} ({v})' for k, v in self.reasons.most_common()) or '-'}",
             f"objects       {len(self.per_object)}",
         ]

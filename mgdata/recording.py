@@ -44,14 +44,17 @@ class ShardSink:
     :attr:`done` episodes of ``ids`` are in the shard. ``attrs`` go into a new shard's root attributes.
     ``meshes`` (content hash → :class:`~mgdata.meshes.Mesh`): every part then carries the meshes of
     its own episodes (each part is readable alone), see :class:`~mgdata.mcap.McapWriter`.
+    ``has_depth``: every episode carries its pre-grasp depth (a new shard's layout; an existing one must match).
     """
 
     def __init__(self, out_dir: str | os.PathLike, worker: int, ids: range, *, image_size: int,
-                 block: int = DEFAULT_BLOCK, attrs: dict | None = None, meshes: Mapping[str, Mesh] | None = None):
+                 block: int = DEFAULT_BLOCK, attrs: dict | None = None, meshes: Mapping[str, Mesh] | None = None,
+                 has_depth: bool = False):
         self.dir, self.worker, self.ids, self.meshes = Path(out_dir), worker, ids, meshes
         self.name = shard_name(worker)
         self.path = self.dir / f"{self.name}.zarr"
-        self.zarr = ZarrWriter(self.path, block=block, attrs=attrs, image_size=(image_size, image_size))
+        self.zarr = ZarrWriter(self.path, block=block, attrs=attrs, image_size=(image_size, image_size),
+                               has_depth=has_depth)
         self.committed = self.zarr.count
         self.positives = 0
         if self.committed:

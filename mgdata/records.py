@@ -17,7 +17,8 @@ from mgdata import __version__
 from mgdata.errors import DataError
 from mgdata.schema import CURRENT, validate
 
-__all__ = ["ANGLE_STEP", "AUGMENTED_SCHEMA", "EPISODE_SCHEMA", "IMAGE_FIELDS", "NO_RANDOMIZATION", "N_ANGLES",
+__all__ = ["ANGLE_STEP", "AUGMENTED_SCHEMA", "EPISODE_SCHEMA", "IDEAL_SENSOR", "IMAGE_FIELDS", "NO_RANDOMIZATION",
+           "N_ANGLES",
            "REASONS", "Camera", "Episode", "Grasp", "SceneObject", "TrainingSample", "Trajectory", "angle_of_index",
            "episodes_equal", "index_of_angle", "provenance"]
 
@@ -30,6 +31,9 @@ IMAGE_FIELDS = ("pre_rgb", "pre_mask", "post_rgb", "post_mask")
 REASONS = ("ok", "blocked", "empty", "slipped", "unconfirmed", "too_wide", "collision")
 #: ``scene.randomization`` of an episode rendered as its scene was configured (and of every one before v1.3).
 NO_RANDOMIZATION = {"profile": "none"}
+#: ``sensor`` of an episode recorded from the rendered images (and of every one before v1.4): the shape of
+#: ``mgrobot.sim.sensor.SensorModel.to_dict()`` for its ``ideal`` preset.
+IDEAL_SENSOR = {"name": "ideal", "depth": None, "colour": None}
 
 
 def _finite(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
@@ -142,7 +146,7 @@ class Episode:
     pre_mask: np.ndarray
     post_rgb: np.ndarray
     post_mask: np.ndarray
-    depth: np.ndarray | None = None  # pre-grasp depth in metres, float32
+    depth: np.ndarray | None = None  # pre-grasp depth as the sensor gave it: metres, float32, 0 = no reading
     trajectory: Trajectory = field(default_factory=Trajectory)
     workspace_size: float = 0.4
     texture_id: str = "grey"
@@ -150,6 +154,8 @@ class Episode:
     stamp_ns: int = 0
     #: The domain randomization values of this trial (mgrobot.sim.randomize); {"profile": "none"}: none.
     randomization: dict = field(default_factory=lambda: dict(NO_RANDOMIZATION))
+    #: The camera the images came from and every parameter of it (mgrobot.sim.sensor.SensorModel.to_dict()).
+    sensor: dict = field(default_factory=lambda: dict(IDEAL_SENSOR))
 
     def __post_init__(self):
         h, w = self.camera.height, self.camera.width
@@ -223,6 +229,7 @@ class Episode:
             "images": {"has_depth": self.depth is not None},
             "trajectory": {"t_ns": t.t_ns.tolist(), "pose": t.pose.tolist(), "width": t.width.tolist(),
                            "object_pose": t.object_pose.tolist()},
+            "sensor": self.sensor,
         }
 
     @classmethod
@@ -239,7 +246,7 @@ class Episode:
                 objects=[SceneObject(o["id"], o["set"], o["mesh_hash"], o["scale"], np.array(o["pose"]), o["source"])
                          for o in s["objects"]],
                 workspace_size=s["workspace_size"], texture_id=s["texture_id"], lighting_id=s["lighting_id"],
-                randomization=s["randomization"],
+                randomization=s["randomization"], sensor=meta["sensor"],
                 camera=Camera(np.array(c["K"]), np.array(c["world_T_camera"]), c["width"], c["height"]),
                 grasp=Grasp(g["u"], g["v"], g["angle_index"], g["angle"], np.array(g["world_point"]),
                             g["approach_height"], g["width"], g["success"], g["reason"]),

@@ -12,10 +12,11 @@ from dataclasses import dataclass
 from typing import Callable
 
 from mgdata.errors import VersionError
+from mgdata.records import IDEAL_SENSOR
 from mgdata.schema import CURRENT, parse_version
 
 __all__ = ["HOPS", "Hop", "chain", "dataset_v1_0_to_v1_1", "episode_v1_0_to_v1_1", "episode_v1_1_to_v1_2",
-           "episode_v1_2_to_v1_3", "hop", "upgrade"]
+           "episode_v1_2_to_v1_3", "episode_v1_3_to_v1_4", "hop", "upgrade"]
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,12 @@ def episode_v1_2_to_v1_3(doc: dict) -> dict:
     scene.setdefault("randomization", {"profile": "none"})  # every episode before 1.3 was rendered unrandomized
     scene["objects"] = [{"source": "", **o} for o in scene["objects"]]
     return {**doc, "scene": scene, "schema_version": "1.3"}
+
+
+@hop("metagrasp.grasp_episode", "1.3", "1.4", "gained sensor (the camera model and its parameters)")
+def episode_v1_3_to_v1_4(doc: dict) -> dict:
+    # every episode before 1.4 was recorded from the rendered images
+    return {**doc, "sensor": doc.get("sensor", dict(IDEAL_SENSOR)), "schema_version": "1.4"}
 
 
 @hop("metagrasp.dataset", "1.0", "1.1", "root gained next_episode_id (resume) and episode_schema_version")

@@ -124,3 +124,27 @@ def test_episode_hop_v1_2_to_v1_3_fills_no_randomization_and_empty_sources():
     kept = upgrade({**old, "scene": {**old["scene"], "objects": [{**o, "source": "a.obj"} for o in
                                                                    old["scene"]["objects"]]}})
     assert all(o["source"] == "a.obj" for o in kept["scene"]["objects"]), "the hop keeps what is there"
+
+
+def test_episode_hop_v1_3_to_v1_4_records_the_ideal_sensor():
+    """Recordings before 1.4 were made from the rendered images: the hop says so, and 1.4 requires the field."""
+    import json
+
+    from mgdata.migrate import HOPS, upgrade
+    from mgdata.migrate.hops import episode_v1_3_to_v1_4
+    from mgdata.records import IDEAL_SENSOR
+
+    meta = synthetic_episode(0, size=32).meta()
+    assert meta["sensor"] == IDEAL_SENSOR
+    old = json.loads(json.dumps(meta))
+    del old["sensor"]
+    with pytest.raises(DataError, match="sensor"):
+        validate("metagrasp.grasp_episode", old)
+    old["schema_version"] = "1.3"
+    assert HOPS[("metagrasp.grasp_episode", "1.3")].upgrade is episode_v1_3_to_v1_4
+    new = upgrade(old)
+    validate("metagrasp.grasp_episode", new)
+    assert new == meta
+    partial = {**meta, "sensor": {"name": "realistic", "depth": {"baseline_m": 0.075}, "colour": None}}
+    with pytest.raises(DataError, match="sensor"):
+        validate("metagrasp.grasp_episode", partial)
