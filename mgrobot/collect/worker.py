@@ -9,6 +9,12 @@ fingers). Pile trials (``pile``) are the same bit for bit in an uninterrupted ru
 interruption a pile comes to rest differently: its many contacts amplify that noise (the objects
 drawn for it stay the same).
 
+Sensing: the recorded colour images, and the depth recorded beside them, are what the
+collection's ``sensor`` (:mod:`mgrobot.sim.sensor`) gives of the rendered ones, its noise seeded
+from the trial like everything else; an on-policy grasp is planned on that same view. The
+labels and the stored masks stay the simulator's: they are the teacher, not what a robot sees.
+Under the ideal sensor the rendered images are recorded as before, without depth.
+
 :func:`collect_worker` is a plain function of plain arguments so any engine (the local process
 pool of :mod:`mgrobot.collect.pool`, Ray tasks) can run it. SAPIEN is imported only when a
 :class:`Collector` is built, so ``LP_NUM_THREADS`` set by the worker applies.
@@ -27,6 +33,7 @@ from mgdata.recording import ShardSink, shard_name
 
 from mgrobot.collect.config import CollectConfig
 from mgrobot.policy import Policy, PolicyObservation, make_policy
+from mgrobot.sim.sensor import Sensor, sensor_model
 
 __all__ = ["MAX_ATTEMPTS", "MAX_UNPLACEABLE", "Collector", "Progress", "WorkerStats", "collect_worker", "fill"]
 
@@ -57,8 +64,9 @@ class Collector:
         _, self.models = resolve_objects(config.objects, units=config.units, collision=config.collision)
         self.scene, self.gripper = build_workspace(config.image_size, config.profile, rest=config.rest)
         self.randomization = parse_randomize(config.randomize)
+        self.sensor = Sensor(sensor_model(config.sensor))
         self.policy = _on_policy(config)
-        self.choose = _chooser(self.policy) if self.policy is not None else None
+        self.choose = _chooser(self.policy, self.sensor) if self.policy is not None else None
         self._base = replace(self.scene.stats)
 
     def warm_up(self) -> float:
@@ -103,9 +111,13 @@ class Collector:
             self.scene.place_object(obj, rng)
         # its own stream (spawn draws nothing from rng): the objects and poses do not depend on the profile
         randomize(self.scene, self.randomization, rng.spawn(1)[0])
-        return run_trial(self.scene, self.gripper, obj, rng, c.collector, c.confirm, episode_id=episode_id,
-                         shard=self.shard, seed=c.seed, continuous_angle=c.continuous_angle, replace=False,
-                         choose=self.choose)
+        sensor_seed = [c.seed, episode_id, attempt, 2]
+        self.sensor.reset(sensor_seed)  # an on-policy choice sees the very frame the episode records
+        episode = run_trial(self.scene, self.gripper, obj, rng, c.collector, c.confirm, episode_id=episode_id,
+                            shard=self.shard, seed=c.seed, continuous_angle=c.continuous_angle, replace=False,
+                            choose=self.choose, with_depth=not self.sensor.ideal)
+        self.sensor.reset(sensor_seed)
+        return _sensed(episode, self.sensor)
 
     def episode(self, episode_id: int, stats: WorkerStats, progress: Progress | None = None):
         """The first trainable trial for ``episode_id``; unconfirmed first successes are dropped and counted,
@@ -157,11 +169,23 @@ def _on_policy(config: CollectConfig) -> Policy | None:
     return policy
 
 
-def _chooser(policy: Policy):
-    """The on-policy grasp choice: ``policy``'s plan on the ideal camera's view of the scene."""
+def _sensed(episode, sensor: Sensor):
+    """``episode`` as ``sensor`` records it: its colour images and pre-grasp depth (the rendered one in
+    ``episode.depth``) through the sensor, and the sensor's parameters; masks and labels as they were."""
+    if sensor.ideal:
+        return replace(episode, sensor=sensor.model.to_dict())
+    pre_rgb, depth = sensor.capture(episode.pre_rgb, episode.depth, episode.camera.K)
+    same = episode.post_rgb is episode.pre_rgb  # no corrected view: the sample reuses the pre-grasp one
+    post_rgb = pre_rgb if same else sensor.capture_colour(episode.post_rgb)
+    return replace(episode, pre_rgb=pre_rgb, post_rgb=post_rgb, depth=depth, sensor=sensor.model.to_dict())
+
+
+def _chooser(policy: Policy, sensor: Sensor):
+    """The on-policy grasp choice: ``policy``'s plan on ``sensor``'s view of the scene (an oracle policy's
+    on the ideal one)."""
 
     def choose(scene):
-        plan = policy.plan(PolicyObservation.from_scene(scene))
+        plan = policy.plan(PolicyObservation.from_scene(scene, None if policy.oracle else sensor))
         if plan is None:
             raise DataError(f"on-policy trial: the {policy.name} policy planned no grasp on a scene with its "
                             "object in view")
@@ -197,7 +221,7 @@ def collect_worker(config: dict, worker: int, ids: range, out_dir: str, progress
 
     meshes = model_meshes(collector.models)  # each MCAP part carries the meshes of its episodes
     with ShardSink(out_dir, worker, ids, image_size=cfg.image_size, block=cfg.block, attrs=attrs,
-                   meshes=meshes) as sink:
+                   meshes=meshes, has_depth=not collector.sensor.ideal) as sink:
         if progress is not None:
             progress({"event": "start", "done": sink.done, "positives": sink.positives,
                       "negatives": sink.negatives, "recovered": sink.recovered})

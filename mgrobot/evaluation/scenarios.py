@@ -396,11 +396,16 @@ class ScenarioRun:
         after = ws.scene.observe()
         post_mask = np.isin(after.seg, [o.seg_id for o in ws.in_play()])
         self._episode_id += 1
-        return grasp_episode(ws.scene, outcome, plan.u, plan.v, plan.angle_index, plan.angle, objects=objects,
-                             pre_rgb=obs.rgb, pre_mask=pre_mask, post_rgb=after.rgb, post_mask=post_mask,
-                             episode_id=self._episode_id - 1,
-                             shard=f"eval-{self.policy.name}-{self.scenario}-{self.set_name}",
-                             seed=self.config.seed, collector="eval", depth=obs.depth)
+        model = SENSORS["ideal"] if self.policy.oracle else self._sensor.model
+        # the post view through the same camera, from its own stream: recording changes no frame a policy sees
+        post_rgb = Sensor(model, self._seed(self._episode_id, 4)).capture_colour(after.rgb)
+        episode = grasp_episode(ws.scene, outcome, plan.u, plan.v, plan.angle_index, plan.angle, objects=objects,
+                                pre_rgb=obs.rgb, pre_mask=pre_mask, post_rgb=post_rgb, post_mask=post_mask,
+                                episode_id=self._episode_id - 1,
+                                shard=f"eval-{self.policy.name}-{self.scenario}-{self.set_name}",
+                                seed=self.config.seed, collector="eval",
+                                depth=obs.depth if obs.raw_depth is None else obs.raw_depth)
+        return dataclasses.replace(episode, sensor=model.to_dict())
 
 
 def _nearest_object(masks: dict[str, np.ndarray], u: int, v: int) -> str:

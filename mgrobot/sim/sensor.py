@@ -170,6 +170,10 @@ class Sensor:
         out_rgb = rgb if m.colour is None else noisy_colour(rgb, m.colour, self.rng)
         return out_rgb, out_depth
 
+    def capture_colour(self, rgb: np.ndarray) -> np.ndarray:
+        """The colour image alone (uint8 H×W×3) as the sensor sees the rendered ``rgb``."""
+        return rgb if self.model.colour is None else noisy_colour(rgb, self.model.colour, self.rng)
+
 
 def surface_angle(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """θ (rad) between each pixel's surface normal and its viewing ray, from the depth image."""

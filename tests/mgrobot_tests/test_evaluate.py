@@ -352,12 +352,7 @@ class _TableGrasper(Policy):
 
     name = "table"
 
-    def __init__(self, seed):
-        self.seen = []
-        super().__init__(seed)
-
     def plan(self, obs):
-        self.seen.append(obs.mask.copy())
         vs, us = np.nonzero(~obs.mask)
         far = np.argmax((us - np.nonzero(obs.mask)[1].mean()) ** 2 + (vs - np.nonzero(obs.mask)[0].mean()) ** 2)
         return GraspPlan(int(us[far]), int(vs[far]), 0.0, 0.0)
@@ -375,12 +370,14 @@ def test_singular_counts_and_failure_guard(blocks):
     for k in (0, 1, 3, 4):  # a success re-places the object: the next image is not the after-grasp one
         assert np.array_equal(episodes[k + 1].pre_mask, episodes[k].post_mask) != r.attempts[k].success
 
-    policy = _TableGrasper(0)
     cfg = ScenarioConfig(grasps=4, replace_after_failures=2, image_size=SIZE, profile="fast")
-    failing = evaluate(policy, "singular", models[:1], config=cfg)
+    episodes = []
+    failing = evaluate(_TableGrasper(0), "singular", models[:1], config=cfg, on_episode=episodes.append)
     assert [a.success for a in failing.attempts] == [False] * 4
     assert {a.reason for a in failing.attempts} == {"empty"}
-    moved = [not np.array_equal(a, b) for a, b in zip(policy.seen, policy.seen[1:])]
+    # the object's pose before each attempt, as the simulator recorded it (every sensor frame is noisy)
+    poses = [e.objects[0].pose for e in episodes]
+    moved = [not np.allclose(a, b, atol=1e-4) for a, b in zip(poses, poses[1:])]
     assert moved == [False, True, False], "a failure leaves the object; the 2nd failure in a row re-places it"
 
 
@@ -486,7 +483,7 @@ def test_help_works(capsys):
     (["--policy", "greedy"], "invalid choice"),
     (["--policy", "random", "--grasps", "0"], "must be ≥ 1"),
     (["--policy", "random", "--objects", "/nonexistent"], "not a set"),
-    (["--policy", "random", "--scenario", "texture", "--textures", "marble"], "--textures: ['marble'] not among"),
+    (["--policy", "random", "--scenario", "texture", "--textures", "marble"], "invalid choice: 'marble'"),
 ])
 def test_bad_flags_are_one_line_errors(argv, needle, capsys):
     code = main_code(["evaluate", *argv])
