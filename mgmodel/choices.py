@@ -4,10 +4,13 @@ from __future__ import annotations
 
 from mgdata.sampler import AUGMENT_MODES
 
-__all__ = ["AMP_MODES", "ARCHS", "AUGMENT_CHOICES", "DEVICES", "PRESETS", "REDUCTIONS", "SIZE_MISMATCH", "TTA"]
+__all__ = ["AMP_MODES", "ARCHS", "AUGMENT_CHOICES", "DEVICES", "INPUTS", "PRESETS", "REDUCTIONS", "SIZE_MISMATCH",
+           "TTA"]
 
 ARCHS = ("metagrasp", "mag", "mag-bg")
 PRESETS = ("small", "full")
+#: What the network sees: the colour image (the paper's), colour and depth, or depth alone (mgmodel.depth).
+INPUTS = ("rgb", "rgbd", "depth")
 REDUCTIONS = ("official", "labeled", "weight", "sum")  # loss normalisations (mgmodel.loss)
 AMP_MODES = ("auto", "off", "bf16", "fp16")
 DEVICES = ("auto", "cpu", "cuda")

@@ -10,7 +10,8 @@ import sys
 from mgdata.cliargs import at_least
 from mgdata.splits import SPLITS
 
-from mgmodel.choices import AMP_MODES, ARCHS, AUGMENT_CHOICES, DEVICES, PRESETS, REDUCTIONS, SIZE_MISMATCH, TTA
+from mgmodel.choices import (AMP_MODES, ARCHS, AUGMENT_CHOICES, DEVICES, INPUTS, PRESETS, REDUCTIONS, SIZE_MISMATCH,
+                             TTA)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -32,6 +33,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "being read)")
     p.add_argument("--preset", choices=PRESETS, help="network size (default small; full = ResNet-50)")
     p.add_argument("--arch", choices=ARCHS, help="network (default metagrasp)")
+    p.add_argument("--input", choices=INPUTS,
+                   help="what the network sees: rgb (default, the paper's), rgbd (colour and depth) or depth; depth "
+                        "enters as height above the table with the sensor's holes filled (mgmodel.depth), and needs "
+                        "shards that carry depth")
     p.add_argument("--input-noise", type=float, metavar="SIGMA",
                    help="multiply the normalised input by N(1, SIGMA) in training (default 0; official 0.01)")
     length = p.add_mutually_exclusive_group()
@@ -112,6 +117,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "file only with --force; written to a temporary name and renamed)")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.add_argument("--grid", action="store_true", help="write the 16 orientations as a grid")
+    p.add_argument("--depth", metavar="FILE",
+                   help="the depth image of IMAGE, for a checkpoint trained with --input rgbd or depth: .npy of float "
+                        "metres or a 16-bit PNG of millimetres, 0 where the sensor gave no reading (refused for an "
+                        "rgb checkpoint, which would ignore it)")
     p.add_argument("--size-mismatch", choices=SIZE_MISMATCH, default="refuse",
                    help="image not at the trained size: refuse (default), resize to it, or run at native size")
     p.add_argument("--device", choices=DEVICES, default="auto")
@@ -176,7 +185,7 @@ def _predict(args) -> int:
 
     result = predict_file(args.image, resolve_checkpoint(args.checkpoint), args.out, grid=args.grid,
                           size_mismatch=args.size_mismatch,
-                          device=args.device, force=args.force, tta=args.tta)
+                          device=args.device, force=args.force, tta=args.tta, depth=args.depth)
     if args.json:
         import json
 

@@ -14,6 +14,11 @@ which keeps the closing direction horizontal) and the two softmax maps are avera
 back: the flip the training augmentation applies, used at inference to steady the argmax against
 isolated spurious peaks (measured on the KIT scans: docs/DESIGN.md §6, README Evaluation).
 
+A network that sees depth (``config.input`` "rgbd" or "depth", :mod:`mgmodel.depth`) takes the raw
+depth image beside the colour one (metres, 0 where the sensor gave no reading): it goes through
+:func:`mgmodel.depth.height_image`, the preprocessing the loader applies in training, then turns
+with the colour, the area rotated in at height 0 (the table).
+
 All 16 orientations go through the network as one batch; rotation uses ``affine_grid`` +
 ``grid_sample`` on that batch (bilinear), on whatever device the model is on. Area rotated in
 from outside the image is filled with the table grey, as in training; input-frame pixels that the
@@ -41,6 +46,7 @@ from mgdata.labels import TABLE_GREY
 from mgdata.records import N_ANGLES
 
 from mgmodel.choices import TTA
+from mgmodel.depth import compose, height_image
 
 GREEN, RED, BLUE = (0, 255, 0), (255, 0, 0), (0, 0, 255)  # RGB: graspable, ungraspable, background
 
@@ -134,6 +140,32 @@ def rotated_batch(image: np.ndarray, n_angles: int = N_ANGLES, device: torch.dev
     return out.add_(f)
 
 
+def network_input(image: np.ndarray, depth: np.ndarray | None, input: str = "rgb",
+                  device: torch.device | str = "cpu") -> torch.Tensor:
+    """(1, C, H, W): the colour image in [0, 1] and/or the heights of the raw ``depth`` (m), as ``input`` says."""
+    if input != "rgb":
+        if depth is None:
+            raise DataError(f"the network sees {input!r} and needs the depth image; none was given")
+        if np.shape(depth) != image.shape[:2]:
+            raise DataError(f"depth: a {np.shape(depth)} image beside a {image.shape[:2]} colour image; "
+                            f"they must be the same size")
+    rgb = image_tensor(image, device)
+    heights = None if input == "rgb" else torch.from_numpy(height_image(depth)).to(device).unsqueeze(0)
+    return compose(rgb, heights, input)
+
+
+def rotated_input(image: np.ndarray, depth: np.ndarray | None, input: str, n_angles: int = N_ANGLES,
+                  device: torch.device | str = "cpu", fill=TABLE_GREY) -> torch.Tensor:
+    """:func:`rotated_batch` of :func:`network_input`: the colour's outside is ``fill``, the heights' 0."""
+    if input == "rgb":
+        return rotated_batch(image, n_angles, device, fill)
+    x = network_input(image, depth, input, device)
+    grid = _grid(n_angles, x.shape[2], x.shape[3], str(x.device), False)
+    grey = [0.0] * 3 if fill is None else [c / 255 for c in fill]
+    f = torch.tensor([*(grey if input == "rgbd" else []), 0.0], dtype=torch.float32, device=x.device).view(1, -1, 1, 1)
+    return F.grid_sample((x - f).expand(n_angles, -1, -1, -1), grid, align_corners=False).add_(f)
+
+
 def _device(model: torch.nn.Module) -> torch.device:
     p = next(model.parameters(), None)
     return p.device if p is not None else torch.device("cpu")
@@ -142,14 +174,15 @@ def _device(model: torch.nn.Module) -> torch.device:
 @torch.inference_mode()
 def predict(model: torch.nn.Module, image: np.ndarray, n_angles: int = N_ANGLES, return_maps: bool = True,
             batch_size: int | None = None, fill=TABLE_GREY, exclude: np.ndarray | None = None,
-            tta: str = "none") -> Prediction:
+            tta: str = "none", depth: np.ndarray | None = None) -> Prediction:
     """Best grasp over n orientations and all pixels (paper eq. 1), one forward of n images.
 
     ``batch_size`` splits the n rotations into several forwards (memory); None = one batch.
     With ``return_maps=False`` only the graspable channel is turned back, and ``maps`` is None.
     ``exclude``, a bool (n, H, W) array, marks grasps that may not be chosen (a policy's memory of
     grasps that just failed); when it excludes everything the plain best grasp is returned.
-    ``tta``: "none" or "flip" (module docstring; twice the forwards).
+    ``tta``: "none" or "flip" (module docstring; twice the forwards). ``depth``: the raw depth image
+    (m, 0 = no reading) a network that sees depth needs; a colour-only network leaves it unread.
     The model runs in eval mode (batch norm on running statistics) and gets its mode back after.
     """
     if tta not in TTA:
@@ -158,7 +191,7 @@ def predict(model: torch.nn.Module, image: np.ndarray, n_angles: int = N_ANGLES,
     model.eval()
     try:
         device = _device(model)
-        x = rotated_batch(image, n_angles, device, fill)
+        x = rotated_input(image, depth, getattr(getattr(model, "config", None), "input", "rgb"), n_angles, device, fill)
         step = batch_size or n_angles
 
         def maps(inputs: torch.Tensor) -> torch.Tensor:

@@ -4,7 +4,9 @@ Both map a batch of RGB images, float in [0, 1], shape (B, 3, H, W), to per-pixe
 shape (B, 3, H, W) over the channels 0 graspable, 1 ungraspable, 2 background, for a
 *horizontal* grasp (closing direction along +x). The ImageNet mean/std normalisation happens
 inside the module, so every caller (training, inference, benchmarks) feeds the same thing:
-``uint8 / 255``.
+``uint8 / 255``. With ``ModelConfig.input`` "rgbd" a fourth channel follows the colour, "depth"
+is that channel alone: height above the table in metres (:func:`mgmodel.depth.height_image`),
+divided by :data:`mgmodel.depth.HEIGHT_SCALE_M` inside the module. Only the first layer differs.
 
 Layout (official release, docs/DESIGN.md §6):
 
@@ -32,11 +34,14 @@ from torch import nn
 
 from mgdata.errors import DataError
 
-from mgmodel.choices import ARCHS, PRESETS
+from mgmodel.choices import ARCHS, INPUTS, PRESETS
+from mgmodel.depth import HEIGHT_SCALE_M
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 N_CLASSES = 3
+#: Input channels per ``ModelConfig.input``.
+CHANNELS = {"rgb": 3, "rgbd": 4, "depth": 1}
 
 
 @dataclass(frozen=True)
@@ -47,7 +52,8 @@ class ModelConfig:
     preset is retuned. ``class_scale`` multiplies the data pipeline's per-pixel weight by the
     pixel's target class: ``mag`` trains with no background loss (paper Fig. 6a), ``mag-bg`` with
     it (Fig. 6b). ``input_noise`` is the official release's N(1, σ) multiplicative noise on the
-    normalised input (σ = 0.01 there); we apply it in training mode only.
+    normalised input (σ = 0.01 there); we apply it in training mode only. ``input`` is what the
+    network sees (:data:`CHANNELS`); a checkpoint written before it existed reads as "rgb".
     """
 
     arch: str = "metagrasp"
@@ -63,8 +69,11 @@ class ModelConfig:
     input_size: int = 224
     input_noise: float = 0.0
     class_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    input: str = "rgb"
 
     def __post_init__(self):
+        if self.input not in INPUTS:
+            raise DataError(f"ModelConfig.input: {self.input!r} is not one of {', '.join(INPUTS)}")
         if self.arch not in ARCHS:
             raise DataError(f"ModelConfig.arch: {self.arch!r} is not one of {', '.join(ARCHS)}")
         if self.block not in ("basic", "bottleneck"):
@@ -97,6 +106,10 @@ class ModelConfig:
         if unknown:
             raise DataError(f"ModelConfig: unknown keys {sorted(unknown)}")
         return cls(**d)
+
+    @property
+    def channels(self) -> int:
+        return CHANNELS[self.input]
 
     def build(self) -> nn.Module:
         return AffordanceNet(self) if self.arch == "metagrasp" else MAGNet(self)
@@ -181,7 +194,7 @@ class Encoder(nn.Module):
         super().__init__()
         block = Bottleneck if cfg.block == "bottleneck" else BasicBlock
         k = cfg.stem_kernel
-        self.stem = nn.Sequential(nn.Conv2d(3, cfg.stem_width, k, 2, k // 2, bias=False),
+        self.stem = nn.Sequential(nn.Conv2d(cfg.channels, cfg.stem_width, k, 2, k // 2, bias=False),
                                   nn.BatchNorm2d(cfg.stem_width), nn.ReLU(inplace=True))
         self.pool = nn.MaxPool2d(3, 2, 1) if cfg.stem_pool else nn.Identity()
         # With the pool the stem already reaches stride 4; without it the first stage strides.
@@ -218,18 +231,21 @@ def _init(module: nn.Module) -> None:
 
 
 class _Net(nn.Module):
-    """Shared input handling: [0, 1] RGB in, ImageNet normalisation and optional noise inside."""
+    """Shared input handling: [0, 1] RGB (and/or heights in m) in, normalisation and optional noise inside."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.config = cfg
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        mean = {"rgb": IMAGENET_MEAN, "rgbd": (*IMAGENET_MEAN, 0.0), "depth": (0.0,)}[cfg.input]
+        std = {"rgb": IMAGENET_STD, "rgbd": (*IMAGENET_STD, HEIGHT_SCALE_M), "depth": (HEIGHT_SCALE_M,)}[cfg.input]
+        self.register_buffer("mean", torch.tensor(mean).view(1, -1, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(std).view(1, -1, 1, 1), persistent=False)
         self.encoder = Encoder(cfg)
 
     def normalise(self, x: torch.Tensor) -> torch.Tensor:
-        if x.ndim != 4 or x.shape[1] != 3:
-            raise ValueError(f"expected a (B, 3, H, W) batch, got {tuple(x.shape)}")
+        c = self.config.channels
+        if x.ndim != 4 or x.shape[1] != c:
+            raise ValueError(f"expected a (B, {c}, H, W) batch for input {self.config.input!r}, got {tuple(x.shape)}")
         x = ((x - self.mean) / self.std).contiguous(memory_format=torch.channels_last)
         if self.training and self.config.input_noise > 0:
             x = x * (1 + self.config.input_noise * torch.randn_like(x))

@@ -14,11 +14,12 @@ from mgdata.errors import DataError
 from mgdata.outputs import claim_output
 
 from mgmodel.checkpoint import load_model
+from mgmodel.depth import pad_depth
 from mgmodel.infer import draw_affordance, predict, prediction_grid, write_image
 from mgmodel.loader import pad_image
 from mgmodel.trainer.resources import check_inference_memory
 
-__all__ = ["check_output", "load_image", "predict_file"]
+__all__ = ["check_output", "load_depth", "load_image", "predict_file"]
 
 
 def load_image(path: str):
@@ -33,6 +34,29 @@ def load_image(path: str):
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
+def load_depth(path: str) -> np.ndarray:
+    """A depth image in metres, float32, 0 where the sensor gave no reading: a ``.npy`` of float metres
+    (NaN and negatives read as no reading) or a 16-bit PNG of millimetres (as RGB-D drivers save it)."""
+    if not os.path.isfile(path):
+        raise DataError(f"{path}: no such depth file")
+    if path.lower().endswith(".npy"):
+        try:
+            depth = np.load(path, allow_pickle=False)
+        except (ValueError, OSError) as e:
+            raise DataError(f"{path}: not a readable .npy depth image ({e})") from None
+        if depth.ndim != 2 or not np.issubdtype(depth.dtype, np.floating):
+            raise DataError(f"{path}: a .npy depth image must be an H×W float array of metres, got "
+                            f"{depth.dtype} {depth.shape}")
+        depth = depth.astype(np.float32)
+        depth[~(np.isfinite(depth) & (depth > 0))] = 0
+        return depth
+    raw = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.ndim != 2 or raw.dtype != np.uint16:
+        raise DataError(f"{path}: not a depth image (a .npy of float metres, or a single-channel 16-bit PNG of "
+                        f"millimetres)")
+    return raw.astype(np.float32) / 1000
+
+
 def check_output(out: str, inputs=(), force: bool = False) -> None:
     """Refuse, before any work, a picture ``out`` that is one of ``inputs``, exists (unless ``force``), is a
     folder, lies in a missing folder or has no image format (:func:`mgdata.outputs.claim_output`)."""
@@ -45,7 +69,7 @@ def check_output(out: str, inputs=(), force: bool = False) -> None:
 
 
 def predict_file(image_path: str, checkpoint: str, out: str, grid: bool = False, size_mismatch: str = "refuse",
-                 device: str = "auto", force: bool = False, tta: str = "none") -> dict:
+                 device: str = "auto", force: bool = False, tta: str = "none", depth: str | None = None) -> dict:
     """Load, check the size, predict, write the picture; the grasp in the original image's pixels.
 
     The trained size is the shards' image size the checkpoint records (the network's input may be
@@ -56,13 +80,25 @@ def predict_file(image_path: str, checkpoint: str, out: str, grid: bool = False,
     fully convolutional; right only when the mm per pixel is the same). ``out`` is checked
     (:func:`check_output`) before the model is loaded and written atomically; an image whose inference
     cannot fit in the free memory is refused before it runs. ``tta``: as :func:`mgmodel.infer.predict`.
+    ``depth``: the depth image file (:func:`load_depth`) a checkpoint that sees depth needs, of the
+    image's size; refused for a colour-only checkpoint, which would not read it.
     """
     image = load_image(image_path)
+    depth_image = None if depth is None else load_depth(depth)
+    if depth_image is not None and depth_image.shape != image.shape[:2]:
+        raise DataError(f"{depth}: the depth image is {depth_image.shape[1]}x{depth_image.shape[0]}, the colour "
+                        f"image {image.shape[1]}x{image.shape[0]}; they must be the same size")
     if device == "cuda" and not torch.cuda.is_available():
         raise DataError("device: cuda asked for, but torch sees no CUDA device; use --device cpu or auto")
     check_output(out, (image_path, checkpoint), force)
     dev = "cuda" if device in ("auto", "cuda") and torch.cuda.is_available() else "cpu"
     model, ckpt = load_model(checkpoint, dev)
+    seen = ckpt["model_config"].input
+    if seen != "rgb" and depth_image is None:
+        raise DataError(f"{checkpoint}: the network sees {seen!r} and needs the depth image; pass --depth FILE")
+    if seen == "rgb" and depth_image is not None:
+        raise DataError(f"{checkpoint}: the network sees colour only (input 'rgb') and would ignore --depth; "
+                        f"leave it out, or use a checkpoint trained with --input rgbd or depth")
     size = ckpt["model_config"].input_size
     th, tw = (ckpt.get("data") or {}).get("image_size") or (size, size)
     h, w = image.shape[:2]
@@ -74,13 +110,17 @@ def predict_file(image_path: str, checkpoint: str, out: str, grid: bool = False,
                         f"pass --size-mismatch resize (or native) to run anyway")
     if (h, w) != (th, tw) and size_mismatch == "resize":
         net_image = cv2.resize(image, (tw, th), interpolation=cv2.INTER_AREA)
+        if depth_image is not None:  # nearest: a hole stays a hole, never blends into its neighbours
+            depth_image = cv2.resize(depth_image, (tw, th), interpolation=cv2.INTER_NEAREST)
         sx, sy = w / tw, h / th
     if net_image.shape[:2] == (th, tw) and (th, tw) != (size, size):
         top, left = (size - th) // 2, (size - tw) // 2
         net_image = pad_image(net_image, size, (top, left))
+        if depth_image is not None:
+            depth_image = pad_depth(depth_image, size, (top, left))
     check_inference_memory(model, *net_image.shape[:2], torch.device(dev), tta=tta,
                            fix="pass --size-mismatch resize or give a smaller image")
-    pred = predict(model, net_image, return_maps=True, tta=tta)
+    pred = predict(model, net_image, return_maps=True, tta=tta, depth=depth_image)
     nh, nw = net_image.shape[:2] if (top, left) == (0, 0) else (th, tw)
     if (top, left) != (0, 0):  # the best grasp inside the camera's image, not on the padding
         g = pred.maps[:, 0, top:top + nh, left:left + nw]

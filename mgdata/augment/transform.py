@@ -10,6 +10,10 @@ centre and angle all go through the same 2×3 affine matrix, so they stay consis
 
 The augmented centre is kept as a float and the angle continuous (±5° is off the 16-bin grid);
 :func:`mgdata.labels.label_map` takes both as they are.
+
+Depth (:func:`augment_depth`) goes through the same matrix by nearest neighbour: a pixel without a
+reading (0) stays one and never blends into its neighbours, and the area rotated in from outside
+the image has no reading either.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from mgdata.errors import DataError
 from mgdata.labels import TABLE_GREY, wrap
 from mgdata.records import TrainingSample
 
-__all__ = ["DEGREES", "FLIP_VARIANTS", "VARIANTS", "augment", "item", "matrix"]
+__all__ = ["DEGREES", "FLIP_VARIANTS", "VARIANTS", "augment", "augment_depth", "item", "matrix"]
 
 DEGREES = tuple(range(-5, 6))
 #: Variant k ↔ (flip, degrees): k = 11·flip + (degrees + 5), i.e. the unflipped −5…+5 then the flipped.
@@ -70,3 +74,14 @@ def augment(sample: TrainingSample, flip: bool, degrees: float) -> TrainingSampl
         mask = cv2.warpAffine(mask, M, (w, h), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     angle = wrap((-sample.angle if flip else sample.angle) - math.radians(degrees))
     return TrainingSample(rgb, mask.view(np.bool_), float(u), float(v), angle, sample.label)
+
+
+def augment_depth(depth: np.ndarray, flip: bool, degrees: float) -> np.ndarray:
+    """A sample's depth image (H×W float32 metres, 0 = no reading) under the variant :func:`augment` gives its image."""
+    if depth.ndim != 2 or depth.dtype != np.float32:
+        raise DataError(f"augment: depth {depth.dtype} {depth.shape} is not an H×W float32 image")
+    if degrees == 0:
+        return np.ascontiguousarray(depth[::-1] if flip else depth.copy())
+    h, w = depth.shape
+    return cv2.warpAffine(np.ascontiguousarray(depth), matrix(h, w, flip, degrees), (w, h), flags=cv2.INTER_NEAREST,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mgdata.augment.transform import VARIANTS, augment, matrix
+from mgdata.augment.transform import VARIANTS, augment, augment_depth, matrix
 from mgdata.errors import DataError
 from mgdata.records import TrainingSample, provenance
 from mgdata.zarr.episodes import Dataset, ZarrShard, open_dataset
@@ -85,6 +85,7 @@ class EpisodeTable:
     angle: np.ndarray
     trainable: np.ndarray
     objects: tuple[tuple[str, ...], ...]
+    has_depth: bool = False  # every shard carries the pre-grasp depth
 
     @classmethod
     def read(cls, dataset: Dataset) -> "EpisodeTable":
@@ -98,7 +99,8 @@ class EpisodeTable:
             episode_id=dataset.column("episode_id"), label=dataset.column("label"), u=dataset.column("u"),
             v=dataset.column("v"), angle=dataset.column("angle"),
             trainable=np.concatenate([t for t, _ in scenes]) if scenes else np.zeros(0, bool),
-            objects=tuple(ids for _, objects in scenes for ids in objects))
+            objects=tuple(ids for _, objects in scenes for ids in objects),
+            has_depth=bool(dataset.shards) and all(s.attrs["has_depth"] for s in dataset.shards))
 
     def __len__(self) -> int:
         return int(self.starts[-1])
@@ -201,6 +203,15 @@ class AugmentedView(Sequence):
         k, local = self.table.locate(i)
         rgb, mask = read_training(self._shards()[k], local, local + 1, self.table.label[i:i + 1])
         return augment(self.table.sample(i, rgb[0], mask[0]), flip, degrees)
+
+    def depth(self, j: int) -> np.ndarray | None:
+        """Item j's depth (m, 0 = no reading) under its variant, as :meth:`__getitem__` gives its image;
+        None where the shards carry no depth. The episode's one depth image is the pre-grasp view's."""
+        if not self.table.has_depth:
+            return None
+        i, flip, degrees = self.item(j)
+        k, local = self.table.locate(i)
+        return augment_depth(self._shards()[k].block(local, local + 1, ["depth"])["depth"][0], flip, degrees)
 
     def provenance(self, j: int) -> dict:
         """The schema-valid provenance record (metagrasp.augmented_sample) of item j."""

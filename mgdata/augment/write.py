@@ -30,7 +30,7 @@ import zarr
 from zarr.codecs import ZstdCodec
 
 from mgdata import __version__
-from mgdata.augment.transform import VARIANTS, augment
+from mgdata.augment.transform import VARIANTS, augment, augment_depth
 from mgdata.augment.view import AugmentedView, EpisodeTable, read_training
 from mgdata.errors import DataError
 from mgdata.records import AUGMENTED_SCHEMA
@@ -67,7 +67,7 @@ class _Task:
         t, src = view.table, view.source[j0:j1]
         lo, hi = int(src[0]), int(src[-1]) + 1
         sub = EpisodeTable(t.paths, t.names, t.starts - lo, t.blocks, t.height, t.width, t.episode_id[lo:hi],
-                           t.label[lo:hi], t.u[lo:hi], t.v[lo:hi], t.angle[lo:hi], t.trainable[lo:hi], ())
+                           t.label[lo:hi], t.u[lo:hi], t.v[lo:hi], t.angle[lo:hi], t.trainable[lo:hi], (), t.has_depth)
         return cls(t.paths, partial, view.variants, block, j0, j1, src - lo, view.variant[j0:j1], sub)
 
 
@@ -84,41 +84,52 @@ def _opened(task: _Task):
     key = (task.paths, task.partial)
     if _OPEN.get("key") != key:
         group = zarr.open_group(store=open_store(task.partial, read_only=False), mode="r+", zarr_format=3)
-        arrays = {n: group[n].with_config({"write_empty_chunks": True}) for n in AUG_IMAGES}
+        arrays = {n: group[n].with_config({"write_empty_chunks": True}) for n in (*AUG_IMAGES, "depth")
+                  if n in group}
         _OPEN.update(key=key, shards=open_dataset(list(task.paths)).shards, arrays=arrays)
     return _OPEN["shards"], _OPEN["arrays"]
 
 
-def _read_sources(shards, table: EpisodeTable, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
-    """Training rgb/mask of sources [lo, hi) of ``table``, one contiguous read per shard touched."""
+def _read_sources(shards, table: EpisodeTable, lo: int, hi: int) -> tuple[np.ndarray, ...]:
+    """Training rgb/mask (and the depth, where the table has it) of sources [lo, hi) of ``table``, one
+    contiguous read per shard touched."""
     parts = []
     for k, shard in enumerate(shards):
         a, b = max(lo, table.starts[k]), min(hi, table.starts[k + 1])
         if a < b:
             off = table.starts[k]
-            parts.append(read_training(shard, int(a - off), int(b - off), table.label[a - lo:b - lo]))
+            part = read_training(shard, int(a - off), int(b - off), table.label[a - lo:b - lo])
+            if table.has_depth:
+                part = (*part, shard.block(int(a - off), int(b - off), ["depth"])["depth"])
+            parts.append(part)
     if len(parts) == 1:
         return parts[0]
-    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+    return tuple(np.concatenate(column) for column in zip(*parts))
 
 
 def _write_task(task: _Task) -> tuple[int, int, np.ndarray]:
     """Augment and write items [j0, j1), one whole shard file per array per block; returns (u, v, angle)."""
     shards, arrays = _opened(task)
-    rgb, mask = _read_sources(shards, task.table, 0, len(task.table.label))
+    rgb, mask, *depth = _read_sources(shards, task.table, 0, len(task.table.label))
     n = task.j1 - task.j0
     grasp = np.empty((n, 3), np.float64)
     img = np.empty((min(task.block, n), *rgb.shape[1:]), np.uint8)
     msk = np.empty((min(task.block, n), *mask.shape[1:]), np.bool_)
+    dep = np.empty((min(task.block, n), *mask.shape[1:]), np.float32) if depth else None
     for b0 in range(0, n, task.block):
         b1 = min(b0 + task.block, n)
         for q in range(b0, b1):
             i = int(task.source[q])
-            s = augment(task.table.sample(i, rgb[i], mask[i]), *task.variants[task.variant[q]])
+            variant = task.variants[task.variant[q]]
+            s = augment(task.table.sample(i, rgb[i], mask[i]), *variant)
             img[q - b0], msk[q - b0] = s.rgb, s.mask
+            if dep is not None:
+                dep[q - b0] = augment_depth(depth[0][i], *variant)
             grasp[q] = s.u, s.v, s.angle
         arrays["image"][task.j0 + b0:task.j0 + b1] = img[:b1 - b0]
         arrays["mask"][task.j0 + b0:task.j0 + b1] = msk[:b1 - b0]
+        if dep is not None:
+            arrays["depth"][task.j0 + b0:task.j0 + b1] = dep[:b1 - b0]
     return task.j0, task.j1, grasp
 
 
@@ -236,7 +247,8 @@ def _create(partial: str, dest: str, view: AugmentedView, block: int, codec: str
     attrs = {"schema": DATASET_SCHEMA, "schema_version": CURRENT[DATASET_SCHEMA], "software_version": __version__,
              "kind": AUGMENTED_KIND, "shard": default_name(dest), "count": 0,
              "next_episode_id": int(table.episode_id.max()) + 1 if len(table) else 0,
-             "image_height": h, "image_width": w, "has_depth": False, "arrays": [*AUG_IMAGES, *AUG_COLUMNS],
+             "image_height": h, "image_width": w, "has_depth": table.has_depth,
+             "arrays": [*AUG_IMAGES, *(["depth"] if table.has_depth else []), *AUG_COLUMNS],
              "provenance_schema": AUGMENTED_SCHEMA, "provenance_schema_version": CURRENT[AUGMENTED_SCHEMA],
              "sources": [{"shard": name, "path": path, "count": int(table.starts[k + 1] - table.starts[k])}
                          for k, (name, path) in enumerate(zip(table.names, table.paths))],
@@ -245,8 +257,11 @@ def _create(partial: str, dest: str, view: AugmentedView, block: int, codec: str
              "skipped_outside": [list(s) for s in view.skipped]}
     check_attrs(attrs, partial, AUGMENTED_KIND)
     group = zarr.open_group(store=open_store(partial, read_only=False), mode="w-", zarr_format=3, attributes=attrs)
-    for name, sample in (("image", (h, w, 3)), ("mask", (h, w))):
-        group.create_array(name, shape=(n, *sample), dtype="uint8" if name == "image" else "bool",
+    images = [("image", (h, w, 3), "uint8"), ("mask", (h, w), "bool")]
+    if table.has_depth:
+        images.append(("depth", (h, w), "float32"))
+    for name, sample, dtype in images:
+        group.create_array(name, shape=(n, *sample), dtype=dtype,
                            chunks=(1, *sample), shards=(block, *sample), compressors=image_codecs(name, codec),
                            fill_value=0)
     for name, dtype in AUG_COLUMNS.items():

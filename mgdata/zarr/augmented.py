@@ -4,6 +4,8 @@ Item j of the shard is item j of :class:`mgdata.augment.AugmentedView` over the 
 images and masks one chunk per sample in shard files of ``block`` samples, per-item columns
 (the augmented grasp and the provenance: source shard, episode and index, variant), and the
 root attribute ``count`` as the commit marker. :func:`mgdata.augment.materialize` writes it.
+A shard made from episodes with depth (``has_depth``) also holds ``depth``: each item's raw depth
+(m, 0 = no reading) under its variant (:func:`mgdata.augment.augment_depth`).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ AUGMENTED_KIND = "augmented"
 AUG_COLUMNS = {"u": "float64", "v": "float64", "angle": "float64", "label": "uint8", "source_episode_id": "int64",
                "source_shard": "int16", "source_index": "int64", "variant": "int16", "flip": "bool",
                "degrees": "float64", "object": "int32"}
-#: The image arrays of an augmented shard: the augmented training rgb and mask.
+#: The image arrays of an augmented shard: the augmented training rgb and mask (and ``depth`` with has_depth).
 AUG_IMAGES = ("image", "mask")
 
 
@@ -40,6 +42,7 @@ class AugmentedShard(ShardReader):
         attrs, group = self._attrs, self._group
         h, w = attrs["image_height"], attrs["image_width"]
         layout = {"image": ((h, w, 3), "uint8"), "mask": ((h, w), "bool"),
+                  **({"depth": ((h, w), "float32")} if attrs.get("has_depth") else {}),
                   **{name: ((), dtype) for name, dtype in AUG_COLUMNS.items()}}
         self._arrays = {}
         for name, (sample, dtype) in layout.items():
@@ -58,7 +61,7 @@ class AugmentedShard(ShardReader):
 
     @property
     def fields(self) -> tuple[str, ...]:
-        return (*AUG_IMAGES, *AUG_COLUMNS)
+        return (*AUG_IMAGES, *(("depth",) if "depth" in self._arrays else ()), *AUG_COLUMNS)
 
     @property
     def block_size(self) -> int:
@@ -86,6 +89,13 @@ class AugmentedShard(ShardReader):
         d = self.block(j, j + 1)
         return TrainingSample(d["image"][0], d["mask"][0], float(d["u"][0]), float(d["v"][0]), float(d["angle"][0]),
                               int(d["label"][0]))
+
+    def depth(self, j: int) -> np.ndarray | None:
+        """Item j's raw depth (m, 0 = no reading) under its variant; None where the shard has no depth."""
+        if "depth" not in self._arrays:
+            return None
+        j = int(j) + (self._count if int(j) < 0 else 0)
+        return self.block(j, j + 1, ["depth"])["depth"][0]
 
     def provenance(self, j: int) -> dict:
         j = int(j) + (self._count if int(j) < 0 else 0)

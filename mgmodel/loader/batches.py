@@ -1,9 +1,10 @@
 """The tensor layout of the loader's items and batches, and how they cross from a worker process.
 
 An item (or a batch, stacked along a first dimension) is a dict of tensors (:mod:`mgmodel.loader`):
-the big fields (image, cls, weight) as tensors of their own, in shared memory inside a worker; the
-small per-sample rest packed into one bytes object (:class:`Packed`). :func:`expand` makes a
-compact batch (uint8 image, uint8 cls, no weight) whole on the training device.
+the big fields (image, cls, weight, and depth — float32 heights in m — where the dataset reads
+depth) as tensors of their own, in shared memory inside a worker; the small per-sample rest packed
+into one bytes object (:class:`Packed`). :func:`expand` makes a compact batch (uint8 image, uint8
+cls, no weight) whole on the training device.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ __all__ = ["BIG_FIELDS", "META_FIELDS", "Packed", "expand", "labeled_batch", "la
 #: The per-sample provenance tuple a dataset hands with each label map, in this order.
 META_FIELDS = ("index", "episode_id", "flip", "degrees", "angle", "label")
 #: Fields that cross processes as tensors of their own; the small per-sample rest travels packed.
-BIG_FIELDS = ("image", "cls", "weight")
+BIG_FIELDS = ("image", "cls", "weight", "depth")
 
 
 def _image(lab: LabeledSample, out: np.ndarray) -> None:
@@ -33,8 +34,9 @@ def _image(lab: LabeledSample, out: np.ndarray) -> None:
         np.divide(chw, np.float32(255), out=out)
 
 
-def labeled_item(lab: LabeledSample, meta: tuple, image_dtype: str = "float32", targets: str = "full") -> "Packed":
-    """One label map as the dict of tensors of :mod:`mgmodel.loader`'s docstring."""
+def labeled_item(lab: LabeledSample, meta: tuple, image_dtype: str = "float32", targets: str = "full",
+                 depth: np.ndarray | None = None) -> "Packed":
+    """One label map (and its aligned heights) as the dict of tensors of :mod:`mgmodel.loader`'s docstring."""
     h, w = lab.cls.shape
     image = np.empty((3, h, w), np.uint8 if image_dtype == "uint8" else np.float32)
     _image(lab, image)
@@ -42,6 +44,8 @@ def labeled_item(lab: LabeledSample, meta: tuple, image_dtype: str = "float32", 
     big = {"image": torch.from_numpy(image), "cls": torch.from_numpy(lab.cls)} if targets == "compact" else \
         {"image": torch.from_numpy(image), "cls": torch.from_numpy(lab.cls.astype(np.int64)),
          "weight": torch.from_numpy(lab.weight)}
+    if depth is not None:
+        big["depth"] = torch.from_numpy(np.ascontiguousarray(depth, np.float32))
     return Packed(**big, **{"label": torch.tensor(label, dtype=torch.int64),
             "centre": torch.tensor(lab.centre, dtype=torch.int64),
             "residual": torch.tensor(lab.residual, dtype=torch.float64),
@@ -61,14 +65,20 @@ def _empty(shape: tuple[int, ...], dtype, shared: bool):
 
 
 def labeled_batch(labs: Sequence[LabeledSample], metas: Sequence[tuple], image_dtype: str = "float32",
-                  targets: str = "full", shared: bool = False) -> "Packed":
-    """Label maps stacked into one batch, each big field allocated once and filled in place."""
+                  targets: str = "full", shared: bool = False, depths: Sequence[np.ndarray] | None = None) -> "Packed":
+    """Label maps (and their aligned heights) stacked into one batch, each big field allocated once and
+    filled in place."""
     n, (h, w) = len(labs), labs[0].cls.shape
     compact = targets == "compact"
     out = Packed(image=_empty((n, 3, h, w), torch.uint8 if image_dtype == "uint8" else torch.float32, shared),
                  cls=_empty((n, h, w), torch.uint8 if compact else torch.int64, shared))
     if not compact:
         out["weight"] = _empty((n, h, w), torch.float32, shared)
+    if depths is not None:
+        out["depth"] = _empty((n, h, w), torch.float32, shared)
+        heights = out["depth"].numpy()
+        for b, d in enumerate(depths):
+            heights[b] = d
     image, cls = out["image"].numpy(), out["cls"].numpy()
     weight = None if compact else out["weight"].numpy()
     for b, lab in enumerate(labs):

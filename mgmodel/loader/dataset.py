@@ -20,7 +20,7 @@ from mgdata.zarr import ZarrShard
 
 from mgmodel.loader.batches import labeled_batch, labeled_item
 from mgmodel.loader.decode import labeled_sample, read_block
-from mgmodel.loader.index import ShardIndex
+from mgmodel.loader.index import ShardIndex, require_depth
 
 __all__ = ["BUFFER_BLOCKS", "GraspDataset"]
 
@@ -37,13 +37,15 @@ class GraspDataset(torch.utils.data.IterableDataset):
     ``batch_size``/``drop_last``/``balanced``: yield whole batches. ``image_dtype``/``targets``:
     the output layout. ``objects``: keep only samples whose objects are all in this set (one side
     of :func:`mgdata.splits.split_by_object`; ``split`` says which objects of a scene count).
+    ``depth``: each item also carries ``depth``, its heights above the table (m) aligned with its image
+    (:mod:`mgmodel.loader.decode`); shards without depth are refused, named.
     """
 
     def __init__(self, paths, *, augment=False, variants: Sequence = VARIANTS,
                  label_config: LabelConfig = LabelConfig(), shuffle: bool = True, seed: int = 0,
                  buffer_blocks: int | None = None, batch_size: int | None = None, balanced: bool = False,
                  drop_last: bool = False, image_dtype: str = "float32", targets: str = "full",
-                 objects: Iterable[str] | None = None, split: str = "scene"):
+                 objects: Iterable[str] | None = None, split: str = "scene", depth: bool = False):
         self.paths = [os.fspath(p) for p in ([paths] if isinstance(paths, (str, os.PathLike)) else paths)]
         if not self.paths:
             raise DataError("GraspDataset: no shard paths given")
@@ -79,6 +81,9 @@ class GraspDataset(torch.utils.data.IterableDataset):
         self._open: tuple[int, list] | None = None
         self.index = ShardIndex.episodes(self.paths, variants, self.augment) if self.kind == "episodes" else \
             ShardIndex.augmented(self.paths)
+        self.depth = bool(depth)
+        if self.depth:
+            require_depth(self.paths)
         if objects is not None:
             self.index.restrict(objects, split)
         self.variants, self.height, self.width = self.index.variants, self.index.height, self.index.width
@@ -168,7 +173,7 @@ class GraspDataset(torch.utils.data.IterableDataset):
             datas, parts = [], []
             for w, unit in enumerate(window):
                 index, pos, var = self.index.items(unit, self.augment, choice)
-                datas.append(read_block(self.index, self._shards()[unit[0]], unit))
+                datas.append(read_block(self.index, self._shards()[unit[0]], unit, self.depth))
                 parts.append((np.full(len(index), w), pos, index, var, self.index.labels_of(unit, pos, index)))
             which, pos, index, var, labels = (np.concatenate(x) for x in zip(*parts))
             for q in self._order(labels, local):
@@ -180,17 +185,21 @@ class GraspDataset(torch.utils.data.IterableDataset):
         stream = self._stream(info)
         if self.batch_size is None:
             for args in stream:
-                yield labeled_item(*self._sample(*args), self.image_dtype, self.targets)
+                lab, meta, heights = self._sample(*args)
+                yield labeled_item(lab, meta, self.image_dtype, self.targets, heights)
             return
-        labs, metas, place = [], [], 0  # place: position in the global batch
+        labs, metas, depths, place = [], [], [], 0  # place: position in the global batch
         for args in stream:
             if place % self.world == self.rank:
-                lab, meta = self._sample(*args)
+                lab, meta, heights = self._sample(*args)
                 labs.append(lab)
                 metas.append(meta)
+                depths.append(heights)
             place += 1
             if place == self.batch_size:
-                yield labeled_batch(labs, metas, self.image_dtype, self.targets, shared=info is not None)
-                labs, metas, place = [], [], 0
+                yield labeled_batch(labs, metas, self.image_dtype, self.targets, info is not None,
+                                    depths if self.depth else None)
+                labs, metas, depths, place = [], [], [], 0
         if place >= self.world and not self.drop_last and not self.balanced:
-            yield labeled_batch(labs, metas, self.image_dtype, self.targets, shared=info is not None)
+            yield labeled_batch(labs, metas, self.image_dtype, self.targets, info is not None,
+                                depths if self.depth else None)

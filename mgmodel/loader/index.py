@@ -13,11 +13,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from mgdata import sampler
-from mgdata.augment import AUGMENTED_KIND, AugmentedShard, AugmentedView
+from mgdata.augment import AUGMENTED_KIND, AugmentedShard, AugmentedView, open_shard
 from mgdata.errors import DataError
 from mgdata.splits import object_mask
 
-__all__ = ["ShardIndex"]
+__all__ = ["ShardIndex", "require_depth"]
+
+
+def require_depth(paths: Sequence[str]) -> None:
+    """Refuse, naming it, the first shard that carries no depth images."""
+    for p in paths:
+        if not open_shard(p).attrs.get("has_depth"):
+            raise DataError(f"{p}: the shard carries no depth images (has_depth false), and the network's input "
+                            f"needs depth; collect with depth, or train with --input rgb")
 
 
 @dataclass

@@ -21,12 +21,14 @@ from mgdata.augment import AUGMENTED_KIND, AugmentedView, open_shard, shard_kind
 from mgdata.dataset import MANIFEST, iter_inputs
 from mgdata.errors import DataError
 from mgdata.formats import ZARR_SHARDS, formats
-from mgdata.labels import BACKGROUND, TABLE_GREY, LabelConfig
+from mgdata.labels import BACKGROUND, LabelConfig
 from mgdata.outputs import is_url
 from mgdata.sampler import AUGMENT_MODES
 from mgdata.splits import object_mask, split_by_object
 from mgdata.zarr import ZarrShard
 
+from mgmodel.choices import INPUTS
+from mgmodel.depth import compose, fill_values, pad_depth
 from mgmodel.loader.batches import BIG_FIELDS, expand
 from mgmodel.loader.dataset import GraspDataset
 from mgmodel.loader.frame import crop_batch, pad_sample
@@ -45,6 +47,7 @@ class TrainingData:
     info: dict
     _raw: object  # AugmentedView of identity variants, or the augmented shards
     _raw_index: np.ndarray  # raw indices of the held-out positives
+    input: str = "rgb"  # what the network sees (mgmodel.depth)
 
     def predict_samples(self, n: int, seed: int = 0) -> list:
         """``n`` held-out positives (a fixed choice per seed), unrotated, padded like the inputs."""
@@ -52,6 +55,22 @@ class TrainingData:
             return []
         chosen = np.sort(np.random.default_rng([seed, 2]).permutation(self._raw_index)[:n])
         return [pad_sample(self._raw_sample(int(j)), self.image_size, self.pad) for j in chosen]
+
+    def predict_inputs(self, n: int, seed: int = 0) -> list[tuple]:
+        """:meth:`predict_samples` with each sample's raw depth (m, 0 = no reading; padded as table), or
+        None beside each when the network sees colour only."""
+        samples = self.predict_samples(n, seed)
+        if self.input == "rgb" or not samples:
+            return [(s, None) for s in samples]
+        chosen = np.sort(np.random.default_rng([seed, 2]).permutation(self._raw_index)[:n])
+        return [(s, pad_depth(self._raw_depth(int(j)), self.image_size, self.pad)) for s, j in zip(samples, chosen)]
+
+    def _raw_depth(self, j: int) -> np.ndarray:
+        raw = self._raw
+        if isinstance(raw, list):  # augmented shards
+            k = int(np.searchsorted(np.cumsum([len(s) for s in raw]), j, side="right"))
+            return raw[k].depth(j - sum(len(s) for s in raw[:k]))
+        return raw.depth(j)
 
     def _raw_sample(self, j: int):
         raw = self._raw
@@ -61,15 +80,18 @@ class TrainingData:
         return raw[j]
 
     def batch_to(self, items: dict, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(image float [0, 1], cls int64, weight float32) on ``device`` (:func:`expand`), padded to ``image_size``."""
+        """(network input, cls int64, weight float32) on ``device`` (:func:`expand`), padded to ``image_size``;
+        the input is the image float in [0, 1] and/or the heights (m), as ``input`` says
+        (:func:`mgmodel.depth.compose`)."""
         whole = expand({k: items[k] for k in BIG_FIELDS if k in items}, device=device)
-        x, cls, weight = whole["image"], whole["cls"], whole["weight"]
+        x = compose(whole["image"], whole.get("depth"), self.input)
+        cls, weight = whole["cls"], whole["weight"]
         h, w = cls.shape[-2:]
         if (h, w) != (self.image_size, self.image_size):
             top, left = self.pad
             pads = (left, self.image_size - w - left, top, self.image_size - h - top)
-            grey = torch.tensor(TABLE_GREY, dtype=x.dtype, device=device).view(1, 3, 1, 1) / 255
-            x = F.pad(x - grey, pads) + grey
+            fill = torch.tensor(fill_values(self.input), dtype=x.dtype, device=device).view(1, -1, 1, 1)
+            x = F.pad(x - fill, pads) + fill
             cls = F.pad(cls, pads, value=BACKGROUND)
             weight = F.pad(weight, pads, value=LabelConfig().w_bg)
         return x, cls, weight
@@ -133,13 +155,15 @@ def resolve_shards(paths) -> list[str]:
 
 
 def open_training_data(paths, val_fraction: float = 0.15, seed: int = 0, augment=False, batch: int = 8,
-                       balanced: bool = False, image_size: int | None = None, split: str = "scene") -> TrainingData:
+                       balanced: bool = False, image_size: int | None = None, split: str = "scene",
+                       input: str = "rgb") -> TrainingData:
     """The train/val datasets of ``paths`` (episode or augmented shards, one kind), split by object.
 
     Validation reads episode shards: ``paths`` themselves, or the source shards an augmented
     shard names in its attributes. Where those are gone, all 22 variants of the held-out objects
     are validated instead (22x slower, same objects), with a warning. A collection folder stands
-    for its shards (:func:`resolve_shards`).
+    for its shards (:func:`resolve_shards`). ``input`` "rgbd" or "depth" reads each item's depth too
+    (:class:`GraspDataset` ``depth``) and refuses, naming it, a shard without depth.
     """
     paths = resolve_shards(paths)
     if augment not in (*AUGMENT_MODES, "flip"):
@@ -176,10 +200,13 @@ def open_training_data(paths, val_fraction: float = 0.15, seed: int = 0, augment
         raw = AugmentedView(episode_paths, variants=[(False, 0)])
         raw_index = np.flatnonzero(object_mask(raw.object_ids(), val_objects, split) & (raw.labels() == 1))
         val_paths = episode_paths
+    if input not in INPUTS:
+        raise DataError(f"input: {input!r} is not one of {', '.join(INPUTS)}")
+    depth = input != "rgb"
     train = GraspDataset(paths, augment=augment, seed=seed, batch_size=batch, balanced=balanced, drop_last=True,
-                         image_dtype="uint8", objects=train_objects, split=split)
+                         image_dtype="uint8", objects=train_objects, split=split, depth=depth)
     val = GraspDataset(val_paths, shuffle=False, batch_size=batch, image_dtype="uint8", objects=val_objects,
-                       split=split)
+                       split=split, depth=depth)
     h, w = train.height, train.width
     size = image_size or max(h, w)
     if size < max(h, w):
@@ -196,7 +223,7 @@ def open_training_data(paths, val_fraction: float = 0.15, seed: int = 0, augment
             "train_items": int(train.num_samples), "val_items": int(val.num_samples),
             "val_positives_checked_by_rotation": int(len(raw_index))}
     pad = ((size - h) // 2, (size - w) // 2)
-    return TrainingData(train, val, size, pad, info, raw, raw_index)
+    return TrainingData(train, val, size, pad, info, raw, raw_index, input)
 
 
 def _sources(shards) -> list[str] | None:

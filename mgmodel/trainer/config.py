@@ -15,7 +15,7 @@ from mgdata.errors import DataError
 from mgdata.machine import cpu_count
 from mgdata.splits import SPLITS
 
-from mgmodel.choices import AMP_MODES, ARCHS, AUGMENT_CHOICES, DEVICES, PRESETS, REDUCTIONS
+from mgmodel.choices import AMP_MODES, ARCHS, AUGMENT_CHOICES, DEVICES, INPUTS, PRESETS, REDUCTIONS
 
 __all__ = ["ARCH_DEFAULTS", "DEFAULTS", "MAX_EPOCHS", "MAX_STEPS", "PER_CPU", "RUN_FIELDS", "SESSION_FIELDS",
            "TrainConfig"]
@@ -24,14 +24,15 @@ __all__ = ["ARCH_DEFAULTS", "DEFAULTS", "MAX_EPOCHS", "MAX_STEPS", "PER_CPU", "R
 #: explicit value is refused.
 RUN_FIELDS = ("data", "arch", "preset", "input_noise", "batch", "balanced", "augment", "lr", "momentum", "decay",
               "decay_steps", "reduction", "clip", "val_fraction", "split", "seed", "image_size", "crop",
-              "init")
+              "init", "input")
 #: How this session runs and reports; on ``resume`` left-out ones come from the checkpoint, given ones win.
 SESSION_FIELDS = ("threads", "workers", "device", "amp", "eval_every", "save_every", "checkpoint_minutes", "log_every",
                   "predict_episodes", "radius")
 DEFAULTS = dict(arch="metagrasp", preset="small", input_noise=0.0, batch=8, balanced=False, augment="none", lr=1e-3,
                 momentum=0.0, decay=0.77, decay_steps=200_000, reduction="official", clip=True, val_fraction=0.15,
                 split="scene", seed=0, crop=0, init="", workers=0, device="auto", amp="auto", eval_every=0,
-                save_every=500, checkpoint_minutes=10.0, log_every=50, predict_episodes=16, radius=3)
+                save_every=500, checkpoint_minutes=10.0, log_every=50, predict_episodes=16, radius=3,
+                input="rgb")
 #: Defaults that differ by arch. MAG's loss is normalised as Zeng et al.'s trainer normalises it (the
 #: arc-robot-vision release: a class-weighted cross-entropy averaged over the summed weight of the
 #: labeled pixels). "official" (sum / B·H·W·3) divides mag-bg's loss by 27× more on 224² images
@@ -55,6 +56,7 @@ class TrainConfig:
     data: tuple[str, ...] | None = None
     arch: str | None = None
     preset: str | None = None
+    input: str | None = None  # what the network sees: "rgb" (the paper's), "rgbd" or "depth" (mgmodel.depth)
     input_noise: float | None = None  # the official release's N(1, σ) input noise, σ = 0.01 there; training only
     epochs: int | None = None
     steps: int | None = None
@@ -121,6 +123,7 @@ class TrainConfig:
             (bool(self.data), "data: give at least one shard (--data SHARD...)"),
             (self.arch in ARCHS, f"arch: {self.arch!r} is not one of {', '.join(ARCHS)}"),
             (self.preset in PRESETS, f"preset: {self.preset!r} is not one of {', '.join(PRESETS)}"),
+            (self.input in INPUTS, f"input: {self.input!r} is not one of {', '.join(INPUTS)}"),
             (0 <= self.input_noise < 1, f"input_noise: {self.input_noise} must be in [0, 1)"),
             (self.epochs is None or self.steps is None, "give --epochs or --steps, not both"),
             (self.epochs is None or 1 <= self.epochs <= MAX_EPOCHS,

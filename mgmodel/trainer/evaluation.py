@@ -72,7 +72,8 @@ def evaluate(model: torch.nn.Module, data: TrainingData, cfg: TrainConfig, devic
         out = {"val_loss": loss_sum / n if n else float("nan"), **meter.compute(),
                f"grasp_point_precision_r{cfg.radius}": hits_r / counted_r if counted_r else float("nan"),
                "val_items": n, "val_positives": counted_r}
-        out.update(rotation_check(model, data.predict_samples(cfg.predict_episodes, cfg.seed), cfg.radius))
+        inputs = data.predict_inputs(cfg.predict_episodes, cfg.seed)
+        out.update(rotation_check(model, [s for s, _ in inputs], cfg.radius, depths=[d for _, d in inputs]))
     finally:
         model.train(was)
     return out
@@ -96,11 +97,14 @@ def grasp_score(u: int, v: int, k: int, sample, radius: int = 3, half: int = 3,
 
 
 def rotation_check(model: torch.nn.Module, samples: list, radius: int = 3, half: int = 3,
-                   n_angles: int = 16) -> dict:
-    """16-rotation inference on positive samples (``TrainingSample``, label 1, unrotated)."""
+                   n_angles: int = 16, depths: list | None = None) -> dict:
+    """16-rotation inference on positive samples (``TrainingSample``, label 1, unrotated); ``depths``:
+    each sample's raw depth, for a network that sees depth."""
+    depths = depths or [None] * len(samples)
     scores = np.array([grasp_score(p.u, p.v, p.angle_index, s, radius, half, n_angles)
-                       for s in samples
-                       for p in [predict(model, s.rgb, n_angles=n_angles, return_maps=False)]], bool).reshape(-1, 3)
+                       for s, d in zip(samples, depths)
+                       for p in [predict(model, s.rgb, n_angles=n_angles, return_maps=False, depth=d)]],
+                      bool).reshape(-1, 3)
     rates = scores.mean(0) if len(scores) else [float("nan")] * 3
     return {f"rot_point_r{radius}": float(rates[0]), f"rot_precision_r{radius}": float(rates[1]),
             f"rot_precision_exact_r{radius}": float(rates[2]), "rot_samples": len(samples)}

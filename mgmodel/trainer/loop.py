@@ -113,12 +113,18 @@ class Trainer:
         self.out = Path(cfg.out)
         if cfg.batch % self.env.world:
             raise DataError(f"batch: {cfg.batch} is not divisible by the {self.env.world} processes")
-        mcfg = ModelConfig.from_preset(cfg.preset, cfg.arch, input_size=data.image_size, input_noise=cfg.input_noise)
+        if data.input != cfg.input:
+            raise DataError(f"input: the run sees {cfg.input!r} but its data was opened for {data.input!r}")
+        mcfg = ModelConfig.from_preset(cfg.preset, cfg.arch, input_size=data.image_size, input_noise=cfg.input_noise,
+                                       input=cfg.input)
         check_memory(mcfg, data.image_size, cfg.batch, self.device, self.amp, self.env.world)
         torch.manual_seed(cfg.seed)
         model = mcfg.build().to(self.device)
         if cfg.init and checkpoint is None:
             init = load_checkpoint(cfg.init, arch=cfg.arch, preset=cfg.preset, map_location=self.device)
+            if init["model_config"].input != cfg.input:
+                raise DataError(f"--init {cfg.init}: the network sees input {init['model_config'].input!r}, this "
+                                f"run {cfg.input!r}; pass --input {init['model_config'].input} or leave out --init")
             if init.get("ensemble"):
                 raise DataError(f"--init {cfg.init}: an ensemble of {1 + len(init['ensemble'])} networks; "
                                 "fine-tune one of them (its training run's best.pt) instead")
@@ -408,7 +414,7 @@ def _train(cfg: TrainConfig, data: TrainingData | None, env: DistEnv, out: Path)
         data = data or open_training_data(cfg.data, val_fraction=cfg.val_fraction, seed=cfg.seed,
                                           augment=False if cfg.augment == "none" else cfg.augment,
                                           batch=cfg.batch, balanced=cfg.balanced, image_size=cfg.image_size,
-                                          split=cfg.split)
+                                          split=cfg.split, input=cfg.input)
         if checkpoint is not None:
             _check_same_data(checkpoint["data"], data.info)
         return Trainer(cfg, data, env, checkpoint).fit()

@@ -57,7 +57,7 @@ def activation_bytes(model_config: ModelConfig, size: int) -> int | None:
 
         with torch.device("meta"):
             model = model_config.build().train()
-            x = torch.empty(batch, 3, size, size)
+            x = torch.empty(batch, model_config.channels, size, size)
         with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
             model(x)
         return sum(seen.values())
@@ -164,7 +164,7 @@ def inference_bytes(model: torch.nn.Module, height: int, width: int, n_angles: i
     try:
         meta = copy.deepcopy(model).to("meta").eval()
         with torch.device("meta"):
-            x = torch.empty(n_angles, 3, height, width)
+            x = torch.empty(n_angles, getattr(getattr(model, "config", None), "channels", 3), height, width)
         mode = _LiveBytes()
         with torch.inference_mode(), mode:
             torch.softmax(meta(x).float(), dim=1)
