@@ -87,7 +87,9 @@ def classify(scene, obj, test: str) -> str:
     :func:`~mgrobot.sim.layouts.keep_in_view` applies: the centre of the object's bounding box)."""
     from scipy.spatial.transform import Rotation
 
-    on = scene.on_table(obj) if test == "frame" else layouts.on_table(scene, obj)
+    x, y, z = obj.pose7[:3]
+    frame = max(abs(x), abs(y)) < scene.config.workspace / 2 and z > -0.01
+    on = frame if test == "frame" else layouts.on_table(scene, obj)
     if obj.body.kinematic or not on:
         return "off_table"
     if scene.observe().mask(obj).sum() >= layouts.min_visible(scene):

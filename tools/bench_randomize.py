@@ -42,9 +42,9 @@ def main() -> None:
     for name in (args.randomize, "camera fixed"):
         scene = runs[name].scene
         for family, variant in tables:  # what a long collection pays once per worker: every table made
-            scene.set_table(table_texture(family, variant), (1, 1, 1), key=f"{family}-{variant}")
+            scene.appearance.set_table(table_texture(family, variant), (1, 1, 1), key=f"{family}-{variant}")
             scene.observe()  # the upload happens at the first render that shows it
-        scene.reset_randomization()
+        scene.appearance.reset()
     first_use = (time.perf_counter() - t) / 2
     for c in runs.values():
         c.warm_up()  # the time totals start here
@@ -70,15 +70,15 @@ def main() -> None:
 
     print(f"first use of the {len(tables)} tables (made once per worker, before the timed trials): "
           f"{first_use:.1f} s")
-    scene = runs["none"].scene
+    looks = runs["none"].scene.appearance
     n = 40
     t = time.perf_counter()
     for k in range(n):
-        scene.set_table(table_texture.__wrapped__(TABLE_FAMILIES[k % len(TABLE_FAMILIES)], 10_000 + k), (1, 1, 1))
+        looks.set_table(table_texture.__wrapped__(TABLE_FAMILIES[k % len(TABLE_FAMILIES)], 10_000 + k), (1, 1, 1))
     fresh = (time.perf_counter() - t) / n
     t = time.perf_counter()
     for k in range(n):
-        scene.set_table(table_texture(TABLE_FAMILIES[k % len(TABLE_FAMILIES)], 0), (1, 1, 1))
+        looks.set_table(table_texture(TABLE_FAMILIES[k % len(TABLE_FAMILIES)], 0), (1, 1, 1))
     cached = (time.perf_counter() - t) / n
     t = time.perf_counter()
     rebuilt = GraspScene(SceneConfig(image_size=args.image_size, texture_id="wood"))

@@ -28,9 +28,10 @@ import numpy as np
 from mgdata.records import N_ANGLES, Camera, angle_of_index
 
 from mgrobot.policy.perception import segment
+from mgrobot.sim.camera import height_map, metres_per_pixel, pixel_to_world
 from mgrobot.sim.sensor import Sensor
 
-__all__ = ["GraspPlan", "Policy", "PolicyObservation", "camera_point"]
+__all__ = ["GraspPlan", "Policy", "PolicyObservation"]
 
 
 @dataclass
@@ -63,23 +64,24 @@ class PolicyObservation:
         simulator's masks of the objects in play (parked ones excluded) — the oracle.
         """
         obs = scene.observe()
+        camera = scene.camera_record()
+        to_world = functools.partial(pixel_to_world, camera)
         if sensor is not None and not sensor.ideal:
-            camera = scene.camera_record()
             rgb, depth = sensor.capture(obs.rgb, obs.depth, camera.K)
             seen = segment(depth, camera.K, rgb=rgb)
-            return cls(rgb, seen.depth, seen.masks, seen.mask, camera, scene.metres_per_pixel,
-                       functools.partial(camera_point, camera), seen.heights, depth)
+            return cls(rgb, seen.depth, seen.masks, seen.mask, camera, metres_per_pixel(camera), to_world,
+                       seen.heights, depth)
         masks = {o.model.id: obs.mask(o) for o in scene.in_play()}
         union = np.zeros(obs.seg.shape, bool)
         for m in masks.values():
             union |= m
-        return cls(obs.rgb, obs.depth, masks, union, scene.camera_record(), scene.metres_per_pixel,
-                   scene.pixel_to_world, scene.height_map(obs.depth), obs.depth)
+        return cls(obs.rgb, obs.depth, masks, union, camera, metres_per_pixel(camera), to_world,
+                   height_map(camera, obs.depth), obs.depth)
 
     def height_map(self) -> np.ndarray:
-        """``heights``, or where none were given the top-down camera's: its height less the depth."""
+        """``heights``, or where none were given the camera's (:func:`mgrobot.sim.camera.height_map`)."""
         if self.heights is None:
-            self.heights = float(self.camera.world_T_camera[2, 3]) - self.depth.astype(np.float32)
+            self.heights = height_map(self.camera, self.depth)
         return self.heights
 
     def object_at(self, u: int, v: int) -> str | None:
@@ -92,16 +94,6 @@ class PolicyObservation:
     def world_point(self, u: int, v: int) -> np.ndarray:
         """The surface point seen at (u, v): depth on an object, the table plane elsewhere."""
         return self.pixel_to_world(u, v, float(self.depth[v, u]) if self.mask[v, u] else None)
-
-
-def camera_point(camera: Camera, u: float, v: float, depth: float | None = None) -> np.ndarray:
-    """World point seen at pixel (u, v) of ``camera``: at ``depth`` (m along the optical axis) or,
-    without one, where the ray meets the table plane z = 0 (the calibration a robot has, no scene)."""
-    R, t = camera.world_T_camera[:3, :3], camera.world_T_camera[:3, 3]
-    ray = R @ np.linalg.solve(camera.K, np.array([u, v, 1.0]))
-    if depth is None:
-        depth = -t[2] / ray[2]
-    return t + ray * float(depth)
 
 
 @dataclass

@@ -19,6 +19,7 @@ from scipy.spatial.transform import Rotation
 
 from mgdata.inspect import write_png
 
+from mgrobot.sim.bodies import render_body
 from mgrobot.sim.objects import ObjectModel
 
 __all__ = ["SPACING", "gallery", "write_gallery"]
@@ -41,7 +42,7 @@ def gallery(models: Sequence[ObjectModel], tile: int = 192, columns: int | None 
     scene.add_directional_light([0.3, 0.4, -1.0], [0.8, 0.8, 0.8], shadow=False)
     rows = math.ceil(len(models) / columns)
     ground = sapien.Entity()
-    ground.add_component(_mesh_component(*_ground(columns, rows), (0.82, 0.82, 0.8, 1.0), smooth=True))
+    ground.add_component(render_body(*_ground(columns, rows), (0.82, 0.82, 0.8, 1.0), smooth=True))
     scene.add_entity(ground)
     centres = []
     for i, model in enumerate(models):
@@ -51,7 +52,7 @@ def gallery(models: Sequence[ObjectModel], tile: int = 192, columns: int | None 
         pts = rot.apply(model.vertices)
         lo, hi = pts.min(0), pts.max(0)
         cell = np.array([(i % columns) * SPACING, -(i // columns) * SPACING, 0.0])
-        entity.add_component(_mesh_component(model.vertices, model.faces, model.color, model.smooth))
+        entity.add_component(render_body(model.vertices, model.faces, model.color, model.smooth))
         entity.set_pose(sapien.Pose(cell - [(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]],
                                     np.roll(rot.as_quat(), 1)))
         scene.add_entity(entity)
@@ -103,24 +104,3 @@ def _look_at(eye: np.ndarray, target: np.ndarray) -> sapien.Pose:
     up = np.cross(forward, left)
     q = Rotation.from_matrix(np.c_[forward, left, up]).as_quat()
     return sapien.Pose(eye, np.roll(q, 1))
-
-
-def _mesh_component(vertices: np.ndarray, faces: np.ndarray, color, smooth: bool) -> render.RenderBodyComponent:
-    """A render body of the mesh: shared vertices with averaged normals if ``smooth``, else flat faces."""
-    v, f = np.asarray(vertices, np.float32), np.asarray(faces, np.uint32)
-    tri = v[f]
-    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-    if smooth:
-        vn = np.zeros_like(v)
-        np.add.at(vn, f.reshape(-1), np.repeat(normals, 3, axis=0))
-        vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
-    else:
-        v, vn = tri.reshape(-1, 3), np.repeat(normals, 3, axis=0)
-        f = np.arange(len(v), dtype=np.uint32).reshape(-1, 3)
-    material = render.RenderMaterial(base_color=list(color), roughness=0.6, specular=0.3)
-    shape = render.RenderShapeTriangleMesh(v.astype(np.float32), f, vn.astype(np.float32),
-                                           np.zeros((len(v), 2), np.float32), material)
-    comp = render.RenderBodyComponent()
-    comp.attach(shape)
-    return comp

@@ -19,6 +19,7 @@ import sapien.physx as physx
 from mgdata.records import Trajectory
 
 from mgrobot.sim.antipodal import chord, fingertip_height
+from mgrobot.sim.camera import height_map, metres_per_pixel, pixel_to_world
 from mgrobot.sim.constants import (DEPTH_FRACTION, FINGER_THICKNESS, GRASP_DEPTH, MAX_OPENING, MIN_GAP,
                                    MIN_TIP_HEIGHT, PAD_WIDTH)
 from mgrobot.sim.scene import GraspScene, Observation
@@ -169,13 +170,13 @@ class Gripper:
 
         Heights come from the depth image over the strip the open fingers sweep while closing.
         """
-        c, scene = self.config, self.scene
-        tip, top = fingertip_height(scene.height_map(obs.depth), obs.mask(), u, v, angle, scene.metres_per_pixel,
+        c, camera = self.config, self.scene.camera_record()
+        tip, top = fingertip_height(height_map(camera, obs.depth), obs.mask(), u, v, angle, metres_per_pixel(camera),
                                     opening=c.max_opening, finger_thickness=c.finger_thickness,
                                     pad_width=c.pad_width, grasp_depth=c.grasp_depth,
                                     depth_fraction=c.depth_fraction, min_tip_height=c.min_tip_height)
         seen = obs.depth[v, u] if obs.mask()[v, u] else None  # centre on the surface point seen at p
-        x, y, _ = scene.pixel_to_world(u, v, seen)
+        x, y, _ = pixel_to_world(camera, u, v, seen)
         return np.array([x, y, tip]), top + c.clearance, top
 
     def execute_grasp(self, u: int, v: int, angle: float, track=None) -> GraspOutcome:
@@ -224,7 +225,7 @@ class Gripper:
     def _blocked_reason(self, obs: Observation, u: int, v: int, angle: float) -> str:
         """A finger landed on the object: 'too_wide' if the object spans the opening there, else 'blocked'."""
         across = chord(obs.mask(), u, v, angle)
-        wide = across is not None and across * self.scene.metres_per_pixel >= self.config.max_opening
+        wide = across is not None and across * metres_per_pixel(self.scene.camera_record()) >= self.config.max_opening
         return "too_wide" if wide else "blocked"
 
     def _move_lift(self, q0: float, q1: float, speed: float, rec: "_Recorder", watch_block: bool = False) -> bool:

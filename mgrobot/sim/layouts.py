@@ -18,7 +18,8 @@ from mgdata.errors import DataError
 
 if TYPE_CHECKING:
     from mgrobot.sim.objects import ObjectModel
-    from mgrobot.sim.scene import GraspScene, Observation, PlacedObject
+    from mgrobot.sim.bodies import PlacedObject
+    from mgrobot.sim.scene import GraspScene, Observation
 
 __all__ = ["APART_GAP", "MIN_VISIBLE", "PILE_BOX_HALF", "Unplaceable", "base_id", "clear", "drop_pile", "instances",
            "keep_in_view", "lost_why", "min_visible", "on_table", "place_apart", "remove_lost"]
@@ -48,7 +49,7 @@ def on_table(scene: GraspScene, obj: PlacedObject) -> bool:
 
     The centre, not the body's frame: a mesh file's origin lies wherever the file puts it, often
     beside or under a scanned object, and a flat object lying upside down then has its origin
-    under the table (:meth:`GraspScene.on_table` tests the origin, exact for centred models only).
+    under the table (a test of the origin is exact for centred models only).
     """
     p = obj.entity.pose
     lo, hi = obj.model.vertices.min(0), obj.model.vertices.max(0)

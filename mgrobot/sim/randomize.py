@@ -235,32 +235,33 @@ def sample(knobs: Randomization, rng: np.random.Generator, object_ids: list[str]
     rec["camera"] = {"height_offset": float(rng.uniform(-1, 1) * knobs.camera_height_jitter),
                      "tilt_deg": float(rng.uniform(0, knobs.camera_tilt_deg)),
                      "tilt_axis_deg": float(rng.uniform(0, 360))}
-    rec["noise_sigma"] = round(float(rng.uniform(*knobs.noise_sigma)) * 16) / 16  # as GraspScene.set_noise applies it
+    rec["noise_sigma"] = round(float(rng.uniform(*knobs.noise_sigma)) * 16) / 16  # as Appearance.set_noise applies it
     rec["noise_seed"] = int(rng.integers(2 ** 31))
     return rec
 
 
 def apply(scene: GraspScene, record: dict) -> None:
     """Put the values of ``record`` (from :func:`sample`, or :data:`NONE`) into ``scene``."""
+    looks = scene.appearance
     if record.get("profile", "none") == "none":
-        scene.reset_randomization()
+        looks.reset()
         return
     table = record.get("table")
     if table is not None:
         key = f"{table['family']}-{table['variant']}"
-        scene.set_table(table_texture(table["family"], table["variant"]), table["tint"], key=key)
+        looks.set_table(table_texture(table["family"], table["variant"]), table["tint"], key=key)
     else:
-        scene.set_table(None, None)
+        looks.set_table(None, None)
     by_id = {o.model.id: o for o in scene.objects}
     for item in record["objects"]:
         if item["id"] in by_id:
-            scene.set_object_colour(by_id[item["id"]], item["colour"])
+            looks.set_object_colour(by_id[item["id"]], item["colour"])
     light = record["light"]
-    scene.set_light(light["direction"], (np.asarray(light["colour"]) * light["intensity"]).tolist(), light["ambient"])
+    looks.set_light(light["direction"], (np.asarray(light["colour"]) * light["intensity"]).tolist(), light["ambient"])
     cam = record["camera"]
-    scene.set_camera(cam["height_offset"], cam["tilt_deg"], cam["tilt_axis_deg"])
-    scene.set_noise(record["noise_sigma"], record["noise_seed"])
-    scene.randomization = record
+    looks.set_camera(cam["height_offset"], cam["tilt_deg"], cam["tilt_axis_deg"])
+    looks.set_noise(record["noise_sigma"], record["noise_seed"])
+    looks.randomization = record
 
 
 def randomize(scene: GraspScene, knobs: Randomization | None, rng: np.random.Generator, table: bool = True) -> dict:

@@ -36,7 +36,8 @@ from mgrobot.sim.layouts import Unplaceable, keep_in_view, min_visible
 
 if TYPE_CHECKING:
     from mgrobot.sim.gripper import GraspOutcome, Gripper
-    from mgrobot.sim.scene import GraspScene, PlacedObject
+    from mgrobot.sim.bodies import PlacedObject
+    from mgrobot.sim.scene import GraspScene
 
 __all__ = ["Chooser", "grasp_episode", "run_trial"]
 
@@ -70,7 +71,7 @@ def grasp_episode(scene: GraspScene, outcome: GraspOutcome, u: int, v: int, angl
         pre_rgb=pre_rgb, pre_mask=pre_mask, post_rgb=post_rgb, post_mask=post_mask, depth=depth,
         trajectory=outcome.trajectory if trajectory is None else trajectory,
         workspace_size=scene.config.workspace, texture_id=scene.config.texture_id,
-        lighting_id=scene.config.lighting_id, randomization=dict(scene.randomization),
+        lighting_id=scene.config.lighting_id, randomization=dict(scene.appearance.randomization),
     )
 
 

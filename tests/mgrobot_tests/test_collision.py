@@ -209,6 +209,7 @@ def test_every_kit_scan_loads_and_cooks(own_cache):
 
 @pytest.mark.sim
 def test_a_grasp_through_the_gap_of_a_fork_needs_the_decomposition(tmp_path):
+    from mgrobot.sim.camera import world_to_pixel
     from mgrobot.sim.gripper import Gripper
     from mgrobot.sim.scene import GraspScene
 
@@ -225,7 +226,7 @@ def test_a_grasp_through_the_gap_of_a_fork_needs_the_decomposition(tmp_path):
         # one prong's middle; the fingers close across it, one of them lands in the gap beside it
         point = pose[:3, :3] @ [T / 2, (BASE + LENGTH) / 2 - 0.015, HEIGHT / 2] + pose[:3, 3]
         across = pose[:3, :3] @ [1.0, 0.0, 0.0]
-        u, v = scene.world_to_pixel(point)
+        u, v = world_to_pixel(scene.camera_record(), point)
         scene.render(obj)
         outcomes[mode] = gripper.execute_grasp(int(round(u)), int(round(v)), math.atan2(-across[1], across[0]),
                                                track=obj)

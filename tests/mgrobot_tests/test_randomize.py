@@ -132,7 +132,7 @@ def shared_scene():
 @pytest.fixture
 def scene(shared_scene):
     yield shared_scene
-    shared_scene.reset_randomization()
+    shared_scene.appearance.reset()
     for obj in list(shared_scene.objects):
         shared_scene.remove_object(obj)
 
@@ -193,25 +193,27 @@ def test_none_reproduces_the_plain_scene_and_reset_restores_it(scene):
 
 @pytest.mark.sim
 def test_tilted_camera_record_maps_pixels_to_the_world(scene):
+    from mgrobot.sim import camera as view
     from mgrobot.sim.objects import make_box
 
     box = scene.set_object(make_box((0.04, 0.04, 0.02), "b"))
     scene.place_object(box, np.random.default_rng(0), xy=(0.08, 0.05), yaw=0.0)
     nominal = np.linalg.inv(scene.camera_record().world_T_camera)
-    scene.set_camera(0.01, 3.0, 40.0)
+    scene.appearance.set_camera(0.01, 3.0, 40.0)
     obs = scene.observe()
     top = box.pose7[:3] + [0, 0, 0.01]
-    u, v = scene.world_to_pixel(top)
+    camera = scene.camera_record()
+    u, v = view.world_to_pixel(camera, top)
     vs, us = np.nonzero(obs.mask(box))
     assert abs(us.mean() - u) < 1.0 and abs(vs.mean() - v) < 1.0, "the jittered record projects where the box is seen"
     uvw = scene.K @ (nominal @ np.append(top, 1.0))[:3]
     assert np.hypot(*(uvw[:2] / uvw[2] - [u, v])) > 3, "the nominal camera would miss it by pixels"
     assert np.allclose(scene.camera_record().world_T_camera, scene.world_T_camera)
     ui, vi = int(round(us.mean())), int(round(vs.mean()))
-    heights = scene.height_map(obs.depth)
+    heights = view.height_map(camera, obs.depth)
     assert abs(heights[vi, ui] - 0.02) < 0.002, "height above the table through a tilted camera"
     assert abs(float(np.median(heights[~obs.mask()]))) < 0.002, "the table reads as height 0"
-    hit = scene.pixel_to_world(ui, vi, obs.depth[vi, ui])
+    hit = view.pixel_to_world(camera, ui, vi, obs.depth[vi, ui])
     assert np.linalg.norm(hit[:2] - box.pose7[:2]) < 0.006 and abs(hit[2] - 0.02) < 0.002
 
 
@@ -225,13 +227,13 @@ def test_the_recorded_table_tint_is_the_one_rendered(scene):
     table = ~scene.observe().mask()
 
     def mean_rgb(tint, key):
-        scene.set_table(texture, tint, key=key)
+        scene.appearance.set_table(texture, tint, key=key)
         return scene.observe().rgb[table].mean(0)
 
     white, red = mean_rgb((1, 1, 1), "p"), mean_rgb((1, 0.25, 0.25), "p")  # the same texture key, two tints
     assert abs(red[0] - white[0]) < 3 and red[1] < 0.7 * white[1] and red[2] < 0.7 * white[2]
     assert np.allclose(mean_rgb((1, 1, 1), "p"), white, atol=0.5), "the cached upload is the untinted one"
-    scene.reset_randomization()
+    scene.appearance.reset()
 
 
 @pytest.mark.sim
@@ -240,10 +242,10 @@ def test_pixel_noise_has_the_recorded_sigma(scene):
 
     scene.set_object(object_set("blocks")[0])
     clean = scene.observe().rgb.astype(float)
-    scene.set_noise(3.0, 11)
+    scene.appearance.set_noise(3.0, 11)
     noisy = scene.observe().rgb.astype(float)
     assert abs((noisy - clean).std() - 3.0) < 0.3
-    scene.set_noise(3.0, 11)
+    scene.appearance.set_noise(3.0, 11)
     assert np.array_equal(scene.observe().rgb, noisy), "the noise is drawn from its seed"
 
 

@@ -230,6 +230,7 @@ def test_a_realistic_observation_carries_no_simulator_ground_truth(touching_scen
     """Nothing in the observation names an object or leads back to the scene: masks are keyed by
     segment, the point lookup is the camera's, and only the ideal sensor gives the oracle's masks."""
     from mgrobot.policy import PolicyObservation
+    from mgrobot.sim.camera import world_to_pixel
 
     scene = touching_scene.scene
     obs = PolicyObservation.from_scene(scene, Sensor(sensor_model("realistic"), 2))
@@ -241,8 +242,9 @@ def test_a_realistic_observation_carries_no_simulator_ground_truth(touching_scen
     reachable = [getattr(obs.pixel_to_world, "__self__", None), *getattr(obs.pixel_to_world, "args", ()),
                  *vars(obs).values()]
     assert not any(x is scene for x in reachable)
-    u, v = 40, 180  # a table pixel: the camera's lookup agrees with the scene's
-    assert np.allclose(obs.pixel_to_world(u, v), scene.pixel_to_world(u, v), atol=1e-9)
+    u, v = 40, 180  # a table pixel: the camera record alone puts it on the table and back
+    on_table = obs.pixel_to_world(u, v)
+    assert abs(on_table[2]) < 1e-9 and np.allclose(world_to_pixel(obs.camera, on_table), (u, v), atol=1e-6)
     ideal = PolicyObservation.from_scene(scene, Sensor(sensor_model("ideal")))
     assert set(ideal.masks) == ids
 

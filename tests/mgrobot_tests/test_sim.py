@@ -17,6 +17,7 @@ pytestmark = pytest.mark.sim
 
 from mgdata.errors import DataError  # noqa: E402
 from mgdata.records import IMAGE_FIELDS, Episode, episodes_equal, index_of_angle  # noqa: E402
+from mgrobot.sim import camera as view, layouts  # noqa: E402
 from mgrobot.sim.gripper import Gripper  # noqa: E402
 from mgrobot.sim.objects import load_mesh_folder, make_box, object_set  # noqa: E402
 from mgrobot.sim.scene import GraspScene  # noqa: E402
@@ -51,11 +52,11 @@ def test_render_sees_the_object_where_it_is(sim):
     assert depth[mask].min() < 0.74  # the object is closer than the table
     u, v = centre_pixel(mask)
     assert u > 112 and v > 112  # +x is image right, −y is image down
-    seen = scene.pixel_to_world(u, v, depth[v, u])
+    seen = view.pixel_to_world(scene.camera_record(), u, v, depth[v, u])
     assert np.allclose(seen[:2], [0.08, -0.05], atol=0.015)
-    on_table = scene.pixel_to_world(10, 200)
+    on_table = view.pixel_to_world(scene.camera_record(), 10, 200)
     assert on_table[2] == pytest.approx(0.0, abs=1e-9)
-    assert np.allclose(scene.world_to_pixel(on_table), (10, 200), atol=1e-6)
+    assert np.allclose(view.world_to_pixel(scene.camera_record(), on_table), (10, 200), atol=1e-6)
     assert scene.render(obj)[0] is rgb  # nothing moved: the cached render is reused
     assert np.allclose(scene.world_T_camera[:3, 2], [0, 0, -1])  # OpenCV z looks down
 
@@ -159,7 +160,7 @@ def test_mesh_folder_loads_kit_scans_and_rejects_a_broken_file(sim, tmp_path):
         assert 0.03 < m.extents.max() < 0.25
         obj = scene.set_object(m)
         scene.place_object(obj, rng)
-        assert scene.on_table(obj) and scene.render(obj)[1].sum() > 100
+        assert layouts.on_table(scene, obj) and scene.render(obj)[1].sum() > 100
         episode = run_trial(scene, gripper, obj, rng)
         assert episode.objects[0].mesh_hash == m.mesh_hash
 
@@ -188,4 +189,4 @@ def test_an_inside_out_mesh_file_renders_its_top(sim, tmp_path):
     scene.place_object(obj, np.random.default_rng(0), xy=(0.0, 0.0))
     _, mask, depth = scene.render(obj)
     u, v = centre_pixel(mask)
-    assert scene.height_map(depth)[v, u] == pytest.approx(0.03, abs=0.004)
+    assert view.height_map(scene.camera_record(), depth)[v, u] == pytest.approx(0.03, abs=0.004)
