@@ -5,8 +5,11 @@ The two differ only in the checkpoint they accept (:data:`NETWORK_POLICIES`). Th
 the most graspable grasp centred on a perceived object whose open fingers come down on none — the
 antipodal baseline's finger footprint, over every perceived object at any height —, or
 ``ranked``: Dex-Net's candidate-and-rank scheme, the antipodal sampler proposing and the network
-choosing among the feasible, clear grasps it proposes. torch is imported when a network is
-loaded or run, not with this module, so the CLI starts without it.
+choosing among the feasible, clear grasps it proposes. A network trained to see depth
+(``--input rgbd`` or ``depth``, which its checkpoint records) gets the observation's depth as the
+sensor gave it (:attr:`PolicyObservation.raw_depth`: holes as zeros), and fills and scales it as
+its training did (:mod:`mgmodel.depth`). torch is imported when a network is loaded or run, not
+with this module, so the CLI starts without it.
 """
 
 from __future__ import annotations
@@ -106,6 +109,16 @@ class NetworkPolicy(Policy):
                         tta: str = "none", rule: str = "argmax") -> "NetworkPolicy":
         return cls(load_model(path), name, seed, tta=tta, rule=rule)
 
+    def _depth(self, obs: PolicyObservation) -> np.ndarray | None:
+        """The sensor's depth for a network that sees depth (None for a colour-only one)."""
+        seen = getattr(getattr(self.model, "config", None), "input", "rgb")
+        if seen == "rgb":
+            return None
+        if obs.raw_depth is None:
+            raise DataError(f"policy {self.name!r}: the network sees {seen!r}, and the observation carries no "
+                            f"sensor depth (raw_depth)")
+        return obs.raw_depth
+
     def reset(self, seed: int | list[int]) -> None:
         super().reset(seed)
         self._failed = []
@@ -117,7 +130,8 @@ class NetworkPolicy(Policy):
 
         exclude = self._excluded(obs.rgb)
         clear = self.rule in ("clear", "ranked")
-        pred = predict(self.model, obs.rgb, return_maps=self.keep_maps or clear, exclude=exclude, tta=self.tta)
+        pred = predict(self.model, obs.rgb, return_maps=self.keep_maps or clear, exclude=exclude, tta=self.tta,
+                       depth=self._depth(obs))
         u, v, angle, score = pred.u, pred.v, pred.angle, pred.score
         extras = {}
         if self.rule == "ranked":
