@@ -8,66 +8,37 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import asdict, fields
 from pathlib import Path
 
 from mgdata.cliargs import at_least, one_line_errors
 from mgdata.errors import DataError
+from mgdata.options import (IMAGE_SIZE, add_config_flag, add_options, declared, flag_of, given, read_config,
+                            write_config)
 from mgdata.outputs import claim_output, removed_if_failed
-
-from mgmodel.choices import TTA
 
 from mgrobot.errors import FieldError
 from mgrobot.evaluation.report import PLOT_NAME, RESULTS_NAME
-from mgrobot.evaluation.scenarios import SCENARIOS, UNSEEN_TEXTURES
-from mgrobot.policy import NETWORK_POLICIES, RULES, load_model, make_policy, policy_names
+from mgrobot.evaluation.scenarios import EvaluationRun, ScenarioConfig
+from mgrobot.options import ADDRESS_HELP, COLLISION_HELP, RECORDED_BEFORE, UNITS_HELP, CollectConfig
+from mgrobot.policy import NETWORK_POLICIES, load_model, make_policy
 from mgrobot.replay.select import LABELS, Selection, parse_ids
 from mgrobot.replay.server import DEFAULT_URL, require_listener
-from mgrobot.sim.constants import (AUTO_METRES_MAX, AUTO_MM_MIN, COLLECTORS, COLLISIONS, PROCEDURAL, PROCEDURAL_SIZE,
-                                   PROFILES, RESTS, SET_NAMES, UNITS, WORKERS_PER_CPU)
-from mgrobot.sim.sensor import SENSORS
+from mgrobot.sim.constants import COLLISIONS, PROCEDURAL, SET_NAMES, UNITS
 
 __all__ = ["register", "register_evaluate"]
 
-#: Flags that shape the dataset; with --resume they default to what the folder was collected with.
-_CONFIG_FLAGS = ("objects", "samples", "workers", "collector", "seed", "confirm", "image_size", "profile",
-                 "continuous_angle", "block", "pile", "units", "collision", "rest", "randomize", "policy", "checkpoint",
-                 "tta", "rule", "sensor")
-#: What ``--randomize`` says in collect and evaluate (mgrobot.sim.randomize).
-_RANDOMIZE_HELP = ("domain randomization, drawn per trial and recorded in each episode's scene.randomization: none "
-                   "(the paper's plain grey workspace and fixed light), or standard (procedural table textures and "
-                   "tints — never an evaluation texture —, object colours, light direction/intensity/colour, camera "
-                   "height ±1.5 cm and tilt ≤ 1°, pixel noise sigma ≤ 4); knobs as NAME,knob=value,... with ranges "
-                   "lo:hi, e.g. standard,noise_sigma=0:8,camera_tilt_deg=0")
-#: What ``--objects`` says of the generated set (mgrobot.sim.procedural).
-_PROCEDURAL_HELP = (f"{PROCEDURAL}[:N[:SEED]] (generated: N objects, default {PROCEDURAL_SIZE}, seed 0 — mugs, pans, "
-                    "tools, rings, hooks, flat and soft-looking shapes, random unions of convex parts, a few too wide "
-                    "or flat to grasp; `metagrasp objects procedural --sheet FILE.png` shows them)")
-#: What ``--units`` says in every verb that reads mesh folders.
-_UNITS_HELP = (f"length unit of mesh files: m, mm, or auto (default): at most {AUTO_METRES_MAX:g} unit across is "
-               f"metres, more than {AUTO_MM_MIN:g} millimetres (with a warning), in between refused as ambiguous")
-#: What ``--collision`` says in every verb that reads mesh folders.
-_ADDRESS_HELP = ("--engine ray: the Ray cluster to run on (auto: the one this machine belongs to); default: start a "
-                 "Ray runtime on this machine, bound to 127.0.0.1, for the run")
-_COLLISION_HELP = ("how a mesh file's object collides: auto (default): the file's convex pieces where it holds several "
-                   "(an OBJ with several o/g groups, as V-HACD writes), else coacd; coacd: CoACD convex decomposition "
-                   "(seconds per mesh, cached on disk under $METAGRASP_CACHE or ~/.cache/metagrasp); parts: the "
-                   "file's pieces; hull: one convex hull (fast, but it fills concavities: a fork's gap, a mug's "
-                   "inside). The embedded sets keep their exact convex parts")
-#: What ``--rest`` says in collect and evaluate.
-_REST_HELP = ("how each object comes to lie on the table: random (default; the paper's \"random pose\"): dropped "
-              "from a uniformly random 3-D orientation and left to settle (≤ 0.75 s simulated), re-placed broadest "
-              "side down where it keeps rolling or leaves the workspace; broadest: broadest side down with a random "
-              "yaw. Clutter piles are dropped in random orientations either way")
-#: ScenarioConfig fields that ``metagrasp evaluate`` sets from a flag of the same name.
-_SCENARIO_FLAGS = ("grasps", "rounds", "textures", "image_size", "profile", "seed", "rest", "randomize", "tta", "rule",
-                   "sensor")
+#: The resolved options an evaluation with --out writes beside its results (``--config`` reads it back).
+CONFIG_NAME = "config.json"
 
 
-def _as_flag(error: FieldError, flags: tuple[str, ...]) -> DataError:
-    """The error in the user's words: field ``image_size`` → flag ``--image-size``."""
+def _as_flag(error: FieldError) -> DataError:
+    """The error in the user's words: field ``image_size`` → flag ``--image-size`` (a declared
+    option's own flag, e.g. ``--no-confirm``)."""
+    flags = {f.name: flag_of(f) for cls in (CollectConfig, EvaluationRun, ScenarioConfig) for f in declared(cls)}
     if error.field not in flags:
         return error
-    return DataError(f"--{error.field.replace('_', '-')}: {error.problem}")
+    return DataError(f"{flags[error.field]}: {error.problem}")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -86,58 +57,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="with an s3:// --out: the local folder the run collects in before its upload (default: a "
                         "temporary folder, removed once uploaded; a run that stops keeps it and names it). With "
                         "--engine ray on several nodes, give one every node sees")
-    p.add_argument("--objects", metavar="SET|DIR",
-                   help=f"object set ({', '.join(SET_NAMES)}), {_PROCEDURAL_HELP}, or a folder of .obj/.stl/.glb "
-                        "meshes (default train)")
-    p.add_argument("--samples", type=at_least(1), metavar="N",
-                   help="episodes to collect (default 6370, the paper's); refused when the estimated size "
-                        "(≈ 560 kB per randomized episode at 224², 40 kB grey) exceeds the free disk space")
-    p.add_argument("--workers", type=at_least(1), metavar="N",
-                   help=f"worker processes (default 1); at most {WORKERS_PER_CPU} per CPU and as many as the "
-                        "available memory holds at ≈ 375 MB each (224²): more is refused, naming the bound")
-    p.add_argument("--collector", choices=COLLECTORS,
-                   help="cgs: corrective grasp strategy (default); random: the No-CGS ablation")
-    p.add_argument("--seed", type=at_least(0), metavar="S", help="seed of the whole run (default 0)")
-    p.add_argument("--no-confirm", dest="confirm", action="store_const", const=False,
-                   help="keep a CGS success without re-running it on the corrected pose")
-    p.add_argument("--profile", choices=PROFILES,
-                   help="physics and motion profile; fast ≈ 30 %% less physics per trial (default: default)")
-    p.add_argument("--image-size", type=at_least(16), metavar="PX", help="square image side (default 224)")
-    p.add_argument("--continuous-angle", action="store_const", const=True,
-                   help="draw the grasp angle uniformly instead of from the 16 bins")
-    p.add_argument("--block", type=at_least(1), metavar="N",
-                   help="samples per Zarr shard file and commit (default 64)")
-    p.add_argument("--pile", type=at_least(0), metavar="N",
-                   help="drop a fresh pile of 2..N objects for every trial and grasp a random pixel of any of "
-                        "them (clutter data; default 0: one object per trial, as in the paper)")
-    p.add_argument("--units", choices=UNITS, help=_UNITS_HELP)
-    p.add_argument("--collision", choices=COLLISIONS, help=_COLLISION_HELP)
-    p.add_argument("--rest", choices=RESTS, help=_REST_HELP)
-    p.add_argument("--randomize", metavar="PROFILE", help=_RANDOMIZE_HELP + " (default standard)")
-    p.add_argument("--policy", choices=policy_names(),
-                   help="who picks each trial's grasp: random (default: a random object pixel and angle bin, the "
-                        "paper's), or any other policy, e.g. network: the --checkpoint network's best grasp, "
-                        "labelled by the same --collector rule (on-policy data: the grasps it would make, and "
-                        "gets wrong)")
-    p.add_argument("--checkpoint", metavar="PATH",
-                   help="with --policy network: its checkpoint ('pretrained': the shipped network)")
-    p.add_argument("--tta", choices=TTA,
-                   help="with --policy network: its test-time augmentation, as in evaluate (default none)")
-    p.add_argument("--rule", choices=RULES,
-                   help="with --policy network: its decision rule over the 16 maps, as in evaluate (default "
-                        "argmax; ranked: the grasps the headline evaluation makes)")
-    p.add_argument("--sensor", choices=SENSORS,
-                   help="the camera the recorded images come from: realistic (default: a structured-light RGB-D "
-                        "camera's noisy colour, and its noisy, holed depth recorded beside it; mgrobot.sim.sensor) "
-                        "or ideal (the rendered images). Labels and the stored masks stay the simulator's; every "
-                        "episode records the sensor's parameters")
+    add_options(p, CollectConfig)
+    add_config_flag(p, "a collect.json, or its config object")
     p.add_argument("--resume", action="store_true",
                    help="continue the collection in DIR (recovering episodes a killed run logged, and "
                         "rewriting its cut MCAP parts closed), with the settings it was started with")
     p.add_argument("--engine", choices=("local", "ray"), default="local",
                    help="local: worker processes on this machine (default); ray: each worker a Ray task on any "
                         "node, retried where a node or process dies (needs pip install 'metagrasp[ray]')")
-    p.add_argument("--address", metavar="auto|HOST:PORT", help=_ADDRESS_HELP)
+    p.add_argument("--address", metavar="auto|HOST:PORT", help=ADDRESS_HELP)
     p.set_defaults(func=_collect)
     one_line_errors(p)
 
@@ -238,51 +166,14 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
                     "The same --seed gives the same scenes for every policy. Every set's name is unique in a run: "
                     "a mesh folder is named after itself, or by its path as given where that name is an embedded "
                     "set's or another folder's. Outputs are checked before anything is simulated.")
-    p.add_argument("--policy", nargs="+", required=True, choices=policy_names(), metavar="POLICY",
-                   help=f"one or more of {', '.join(policy_names())}")
-    p.add_argument("--checkpoint", action="append", default=[], metavar="[POLICY=]PATH",
-                   help="checkpoint for network/mag ('pretrained': the shipped network); a plain PATH serves every "
-                        "network policy listed, "
-                        "POLICY=PATH only that one (repeat the flag)")
-    p.add_argument("--scenario", nargs="+", default=["singular"], choices=SCENARIOS, metavar="SCENARIO",
-                   help=f"one or more of {', '.join(SCENARIOS)} (default singular)")
-    p.add_argument("--objects", nargs="+", default=["household"], metavar="SET|DIR",
-                   help=f"embedded object sets ({', '.join(SET_NAMES)}), {_PROCEDURAL_HELP}, or folders of "
-                        ".obj/.stl/.glb meshes (default household)")
-    p.add_argument("--grasps", type=at_least(1), default=20, metavar="N",
-                   help="singular/texture: attempts per object (default 20, the paper's)")
-    p.add_argument("--rounds", type=at_least(1), default=10, metavar="N",
-                   help="isolated/clutter: rounds (default 10, the paper's)")
-    p.add_argument("--textures", nargs="+", default=list(UNSEEN_TEXTURES), metavar="TEXTURE",
-                   help=f"texture scenario: workspace textures (default {' '.join(UNSEEN_TEXTURES)})")
-    p.add_argument("--image-size", type=at_least(32), metavar="PX",
-                   help="square image side (default: the network checkpoint's input size, else 224)")
-    p.add_argument("--profile", choices=PROFILES, default="default",
-                   help="physics and motion profile (default: default)")
-    p.add_argument("--seed", type=at_least(0), default=0, metavar="S", help="seed of scenes and policies (default 0)")
-    p.add_argument("--units", choices=UNITS, default="auto", help=_UNITS_HELP)
-    p.add_argument("--collision", choices=COLLISIONS, default="auto", help=_COLLISION_HELP)
-    p.add_argument("--rest", choices=RESTS, default="random", help=_REST_HELP)
-    p.add_argument("--randomize", default="none", metavar="PROFILE",
-                   help=_RANDOMIZE_HELP + " (default none: the paper's evaluation scenes)")
-    p.add_argument("--tta", choices=TTA, default="none",
-                   help="network/mag test-time augmentation: none (default, the paper's argmax over the 16 maps) "
-                        "or flip: each rotated image also upside down, the two maps averaged (twice the inference; "
-                        "steadier grasps, README Evaluation)")
-    p.add_argument("--rule", choices=RULES, default="argmax",
-                   help="network/mag decision rule over the 16 maps: argmax (default, the paper's eq. 1: the most "
-                        "graspable of every grasp) or clear: the most graspable one centred on a perceived object "
-                        "whose open fingers come down on none (the antipodal baseline's finger check), or ranked: "
-                        "the antipodal baseline's feasible grasps with fingers clear, the network choosing among "
-                        "them (Dex-Net's candidate-and-rank; README Evaluation)")
-    p.add_argument("--sensor", choices=SENSORS, default="realistic",
-                   help="the camera every policy sees through: realistic (default: a structured-light RGB-D "
-                        "camera's noisy, holed depth and noisy colour, object masks segmented from that depth and "
-                        "colour; mgrobot.sim.sensor) or ideal (the rendered images and the simulator's object "
-                        "masks); antipodal-oracle always sees the ideal view")
+    add_options(p, EvaluationRun, only=("policy", "checkpoint", "scenario", "objects"))
+    add_options(p, ScenarioConfig, only=("grasps", "rounds", "textures", "image_size", "profile", "seed"))
+    add_options(p, EvaluationRun, only=("units", "collision"))
+    add_options(p, ScenarioConfig, only=("rest", "randomize", "tta", "rule", "sensor"))
+    add_config_flag(p, f"an evaluation's DIR/{CONFIG_NAME}")
     p.add_argument("--out", metavar="DIR",
-                   help=f"write {RESULTS_NAME} and the plot here (made if missing; results already there are "
-                        "replaced only with --force)")
+                   help=f"write {RESULTS_NAME}, the plot and {CONFIG_NAME} (every resolved option, for --config) "
+                        "here (made if missing; results already there are replaced only with --force)")
     p.add_argument("--record", metavar="FILE.mcap",
                    help="also log every attempt as an episode (collector 'eval') to this MCAP file, and the "
                         "network policies' 16 affordance maps of the first --record-maps attempts to FILE.maps.npz; "
@@ -295,7 +186,7 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--engine", choices=("local", "ray"), default="local",
                    help="local: every run in this process (default); ray: each scenario × set × policy run a Ray "
                         "task on any node, same results (needs pip install 'metagrasp[ray]'; no --record)")
-    p.add_argument("--address", metavar="auto|HOST:PORT", help=_ADDRESS_HELP)
+    p.add_argument("--address", metavar="auto|HOST:PORT", help=ADDRESS_HELP)
     p.set_defaults(func=_evaluate)
     one_line_errors(p)
 
@@ -326,12 +217,14 @@ def _collect_into(args, out: str, stage) -> int:
     def warn(text: str) -> None:
         print(f"metagrasp collect: warning: {text}", file=sys.stderr)
 
-    given = {name: getattr(args, name) for name in _CONFIG_FLAGS if getattr(args, name) is not None}
-    if args.checkpoint is not None:
-        given["checkpoint"] = _collect_checkpoint(args.checkpoint, args.policy)
-    base = stored_config(out) if args.resume else None
+    flags = given(args, CollectConfig)
+    if "checkpoint" in flags:
+        flags["checkpoint"] = _collect_checkpoint(flags["checkpoint"], flags.get("policy"))
+    base = stored_config(out) if args.resume else None  # --resume keeps the stored settings
+    loaded = read_config(args.config, CollectConfig, nested="config", ignore=("out",),
+                         recorded_before=RECORDED_BEFORE) if args.config else {}
     try:
-        config = CollectConfig(**{**(base.to_dict() if base else {}), **given, "out": out})
+        config = CollectConfig(**{**(base.to_dict() if base else {}), **loaded, **flags, "out": out})
         if args.address and args.engine != "ray":
             raise DataError("--address: only with --engine ray")
         if args.engine == "ray":
@@ -339,7 +232,7 @@ def _collect_into(args, out: str, stage) -> int:
         else:
             summary = collect(config, resume=args.resume, warn=warn)
     except FieldError as e:
-        raise _as_flag(e, _CONFIG_FLAGS) from None
+        raise _as_flag(e) from None
     except KeyboardInterrupt:
         if stage is None:
             print(f"metagrasp collect: stopped; run it again with --resume to finish {args.out}", file=sys.stderr)
@@ -409,7 +302,7 @@ def _claim_evaluation_outputs(args, inputs: list[str]) -> None:
 
     if args.out:
         claim_output(args.out, inputs, force=True, folder=True)  # an existing folder takes new results
-        for name in (RESULTS_NAME, PLOT_NAME):
+        for name in (RESULTS_NAME, PLOT_NAME, CONFIG_NAME):
             claim_output(Path(args.out) / name, inputs, force=args.force)
     if args.record:
         if args.out and same_path(args.record, args.out):
@@ -423,44 +316,63 @@ def _evaluate(args) -> int:
         raise DataError("--address: only with --engine ray")
     if args.record and args.engine == "ray":
         raise DataError("--record: not with --engine ray (the attempts stay on the nodes); record a local run")
-    paths = _checkpoints(args.policy, args.checkpoint)
+    run, scenario = _evaluation_options(args)
+    paths = _checkpoints(list(run.policy), list(run.checkpoint))
     with removed_if_failed(args.out, Path(args.record).parent if args.record else None):
-        _claim_evaluation_outputs(args, [*paths.values(), *(s for s in args.objects if s not in SET_NAMES)])
-        return _run_evaluation(args, paths)
+        _claim_evaluation_outputs(args, [*paths.values(), *(s for s in run.objects if s not in SET_NAMES),
+                                         *([args.config] if args.config else [])])
+        return _run_evaluation(args, run, scenario, paths)
 
 
-def _run_evaluation(args, paths: dict) -> int:
+def _evaluation_options(args) -> tuple[EvaluationRun, dict]:
+    """The run's and its scenarios' options: --config's, with the flags given over them; checked
+    before any work (the image size may still be left to the checkpoint's)."""
+    loaded = read_config(args.config, (EvaluationRun, ScenarioConfig)) if args.config else {}
+    values = {**loaded, **given(args, EvaluationRun), **given(args, ScenarioConfig)}
+    mine = {f.name for f in fields(EvaluationRun)}
+    try:
+        run = EvaluationRun(**{k: v for k, v in values.items() if k in mine})
+        scenario = {k: v for k, v in values.items() if k not in mine}
+        ScenarioConfig(**scenario)
+    except FieldError as e:
+        raise _as_flag(e) from None
+    vars(args).update({**asdict(run), **scenario})  # results.json records the options as resolved
+    return run, scenario
+
+
+def _run_evaluation(args, run: EvaluationRun, scenario: dict, paths: dict) -> int:
     from contextlib import nullcontext
 
-    from mgrobot.evaluation import ScenarioConfig, TrialRecorder, evaluate_all, format_table, write_results
+    from mgrobot.evaluation import TrialRecorder, evaluate_all, format_table, write_results
     from mgrobot.sim.objects import resolve_sets
 
     models = {name: load_model(path) for name, path in paths.items()}
-    sets = resolve_sets(args.objects, skip_bad=True, units=args.units, collision=args.collision)
+    sets = resolve_sets(list(run.objects), skip_bad=True, units=run.units, collision=run.collision)
     trained_at = {name: m.config.input_size for name, m in models.items() if hasattr(m, "config")}
-    image_size = args.image_size or next(iter(trained_at.values()), 224)
+    image_size = scenario.get("image_size") or next(iter(trained_at.values()), IMAGE_SIZE)
     for name, size in trained_at.items():
         if size != image_size:
             print(f"metagrasp evaluate: note: {name} was trained on {size}² images, evaluated on {image_size}²",
                   file=sys.stderr)
     try:
-        config = ScenarioConfig(grasps=args.grasps, rounds=args.rounds, textures=tuple(args.textures),
-                                image_size=image_size, profile=args.profile, seed=args.seed, rest=args.rest,
-                                randomize=args.randomize, tta=args.tta, rule=args.rule, sensor=args.sensor)
+        config = ScenarioConfig(**{**scenario, "image_size": image_size})
     except FieldError as e:
-        raise _as_flag(e, _SCENARIO_FLAGS) from None
+        raise _as_flag(e) from None
+    policies, scenarios = list(run.policy), list(run.scenario)
     if args.engine == "ray":
         from mgrobot.evaluation.engine_ray import evaluate_all_ray
 
-        results = evaluate_all_ray(args.policy, args.scenario, sets, config, checkpoints=paths, address=args.address)
+        results = evaluate_all_ray(policies, scenarios, sets, config, checkpoints=paths, address=args.address)
     else:
         with TrialRecorder(args.record, args.record_maps) if args.record else nullcontext() as recorder:
-            results = evaluate_all(args.policy, args.scenario, sets, config, models=models, checkpoints=paths,
+            results = evaluate_all(policies, scenarios, sets, config, models=models, checkpoints=paths,
                                    recorder=recorder)
     print(format_table(results))
     if args.out:
         json_path, plot_path = write_results(results, args.out, {k: v for k, v in vars(args).items() if k != "func"})
-        print(f"wrote {json_path} and {plot_path}")
+        resolved = {**asdict(run), "checkpoint": tuple(f"{n}={p}" for n, p in paths.items()), **asdict(config)}
+        config_path = write_config(Path(args.out) / CONFIG_NAME, resolved)
+        print(f"wrote {json_path}, {plot_path} and {config_path}")
     for r in results:
         print(f"{r.policy} {r.scenario} {r.set}: {r.attempts_per_s:.1f} attempts/s "
               f"({r.run_s:.1f} s, set-up {r.setup_s:.1f} s)", file=sys.stderr)
@@ -549,8 +461,8 @@ def _register_objects(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sheet", metavar="OUT.png", help="also write the picture here (whole or not at all)")
     p.add_argument("--limit", type=at_least(1), metavar="N", help="only the first N objects (listed and drawn)")
     p.add_argument("--force", action="store_true", help="replace an existing --sheet file")
-    p.add_argument("--units", choices=UNITS, default="auto", help=_UNITS_HELP)
-    p.add_argument("--collision", choices=COLLISIONS, default="auto", help=_COLLISION_HELP)
+    p.add_argument("--units", choices=UNITS, default="auto", help=UNITS_HELP + " (default auto)")
+    p.add_argument("--collision", choices=COLLISIONS, default="auto", help=COLLISION_HELP + " (default auto)")
     p.set_defaults(func=_objects)
     one_line_errors(p)
 

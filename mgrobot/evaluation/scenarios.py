@@ -52,13 +52,15 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 
 from mgdata.errors import DataError
+from mgdata.options import IMAGE_SIZE, IMAGE_SIZES, option, problems
 from mgdata.records import Episode
 
 from mgmodel.choices import TTA
 
 from mgrobot.errors import FieldError
-from mgrobot.policy import RULES, GraspPlan, Policy, PolicyObservation
-from mgrobot.sim.constants import PROFILES, RESTS, TEXTURES
+from mgrobot.options import COLLISION_HELP, PROCEDURAL_HELP, RANDOMIZE_HELP, REST_HELP, UNITS_HELP
+from mgrobot.policy import RULES, GraspPlan, Policy, PolicyObservation, policy_names
+from mgrobot.sim.constants import COLLISIONS, PROFILES, RESTS, SET_NAMES, TEXTURES, UNITS
 from mgrobot.sim.randomize import parse_randomize, randomize
 from mgrobot.sim.sensor import SENSORS, Sensor, sensor_model
 from mgrobot.sim.layouts import (Unplaceable, base_id, clear, drop_pile, instances, keep_in_view, place_apart,
@@ -69,7 +71,8 @@ if TYPE_CHECKING:
     from mgrobot.sim.gripper import GraspOutcome
     from mgrobot.sim.objects import ObjectModel
 
-__all__ = ["SCENARIOS", "UNSEEN_TEXTURES", "Attempt", "Round", "ScenarioConfig", "ScenarioRun", "Workspace",
+__all__ = ["SCENARIOS", "UNSEEN_TEXTURES", "Attempt", "EvaluationRun", "Round", "ScenarioConfig", "ScenarioRun",
+           "Workspace",
            "counted_failures"]
 
 SCENARIOS = ("singular", "isolated", "clutter", "texture")
@@ -78,47 +81,78 @@ UNSEEN_TEXTURES = ("checker", "wood", "cloth")
 
 @dataclass(frozen=True)
 class ScenarioConfig:
-    grasps: int = 20
-    replace_after_failures: int = 3
-    rounds: int = 10
-    isolated_objects: int = 6
-    isolated_failures: int = 6
-    clutter_objects: int = 10
-    clutter_failures: int = 2
-    textures: tuple[str, ...] = UNSEEN_TEXTURES
-    image_size: int = 224
-    profile: str = "default"
-    seed: int = 0
-    rest: str = "random"  # objects dropped from a random orientation and settled, or "broadest" side down
-    randomize: str = "none"  # domain randomization per attempt (mgrobot.sim.randomize); the paper's scenes: none
-    tta: str = "none"  # the network policies' test-time augmentation (mgmodel.choices.TTA); the paper's: none
-    rule: str = "argmax"  # the network policies' decision rule over the 16 maps (mgrobot.policy.RULES); paper: argmax
-    sensor: str = "realistic"  # the camera the policies observe through (mgrobot.sim.sensor.SENSORS)
+    """How every scenario of an evaluation runs; each field declares its ``evaluate`` flag
+    (:func:`mgdata.options.option`), the round budgets without one."""
+
+    grasps: int = option(20, metavar="N", low=1, help="singular/texture: attempts per object (the paper's 20)")
+    replace_after_failures: int = option(3, low=1, cli=False, help="failures in a row that re-place an object")
+    rounds: int = option(10, metavar="N", low=1, help="isolated/clutter: rounds (the paper's 10)")
+    isolated_objects: int = option(6, low=1, cli=False, help="objects of an isolated round")
+    isolated_failures: int = option(6, low=1, cli=False, help="failures that end an isolated round")
+    clutter_objects: int = option(10, low=1, cli=False, help="objects of a clutter pile")
+    clutter_failures: int = option(2, low=1, cli=False, help="failures in a row that end a clutter round")
+    textures: tuple[str, ...] = option(UNSEEN_TEXTURES, nargs="+", choices=TEXTURES, metavar="TEXTURE",
+                                       help="texture scenario: workspace textures")
+    image_size: int = option(IMAGE_SIZE, metavar="PX", low=IMAGE_SIZES[0], high=IMAGE_SIZES[1],
+                             default_text=f"the network checkpoint's input size, else {IMAGE_SIZE}",
+                             help="square image side")
+    profile: str = option("default", choices=PROFILES, help="physics and motion profile")
+    seed: int = option(0, metavar="S", low=0, help="seed of scenes and policies")
+    rest: str = option("random", choices=RESTS, help=REST_HELP)
+    randomize: str = option("none", metavar="PROFILE", default_text="none: the paper's evaluation scenes",
+                            help=RANDOMIZE_HELP)
+    tta: str = option("none", choices=TTA,
+                      help="network/mag test-time augmentation: none (the paper's argmax over the 16 maps) or "
+                           "flip: each rotated image also upside down, the two maps averaged (twice the "
+                           "inference; steadier grasps, README Evaluation)")
+    rule: str = option("argmax", choices=RULES,
+                       help="network/mag decision rule over the 16 maps: argmax (the paper's eq. 1: the most "
+                            "graspable of every grasp) or clear: the most graspable one centred on a perceived "
+                            "object whose open fingers come down on none (the antipodal baseline's finger check), "
+                            "or ranked: the antipodal baseline's feasible grasps with fingers clear, the network "
+                            "choosing among them (Dex-Net's candidate-and-rank; README Evaluation)")
+    sensor: str = option("realistic", choices=SENSORS,
+                         help="the camera every policy sees through: realistic (a structured-light RGB-D camera's "
+                              "noisy, holed depth and noisy colour, object masks segmented from that depth and "
+                              "colour; mgrobot.sim.sensor) or ideal (the rendered images and the simulator's object "
+                              "masks); antipodal-oracle always sees the ideal view")
 
     def __post_init__(self):
         object.__setattr__(self, "textures", tuple(self.textures))
-        for name in ("grasps", "replace_after_failures", "rounds", "isolated_objects", "isolated_failures",
-                     "clutter_objects", "clutter_failures"):
-            if getattr(self, name) < 1:
-                raise FieldError(name, f"must be ≥ 1, got {getattr(self, name)}")
-        if self.image_size < 32:
-            raise FieldError("image_size", f"must be ≥ 32, got {self.image_size}")
-        if self.profile not in PROFILES:
-            raise FieldError("profile", f"{self.profile!r} is not one of {', '.join(PROFILES)}")
-        if self.seed < 0:
-            raise FieldError("seed", f"must be ≥ 0, got {self.seed}")
-        if self.rest not in RESTS:
-            raise FieldError("rest", f"{self.rest!r} is not one of {', '.join(RESTS)}")
+        for name, problem in problems(self):  # bounds and choices, as declared above
+            raise FieldError(name, problem)
+        if not self.textures:
+            raise FieldError("textures", f"none given; choose among {', '.join(TEXTURES)}")
         parse_randomize(self.randomize)
-        if self.tta not in TTA:
-            raise FieldError("tta", f"{self.tta!r} is not one of {', '.join(TTA)}")
-        if self.rule not in RULES:
-            raise FieldError("rule", f"{self.rule!r} is not one of {', '.join(RULES)}")
-        if self.sensor not in SENSORS:
-            raise FieldError("sensor", f"{self.sensor!r} is not one of {', '.join(SENSORS)}")
-        bad = [t for t in self.textures if t not in TEXTURES]
-        if bad or not self.textures:
-            raise FieldError("textures", f"{bad or 'none'} not among {', '.join(TEXTURES)}")
+
+
+@dataclass(frozen=True)
+class EvaluationRun:
+    """What ``metagrasp evaluate`` runs beside its scenarios' config: which policies (and their
+    checkpoints, ``POLICY=PATH``), scenarios and object sets."""
+
+    policy: tuple[str, ...] = option((), nargs="+", choices=policy_names, metavar="POLICY",
+                                     help=f"one or more of {', '.join(policy_names())} (required, here or in "
+                                          "--config)")
+    checkpoint: tuple[str, ...] = option((), action="append", metavar="[POLICY=]PATH",
+                                         help="checkpoint for network/mag ('pretrained': the shipped network of "
+                                              "its arch); a plain PATH serves every network policy listed, "
+                                              "POLICY=PATH only that one (repeat the flag)")
+    scenario: tuple[str, ...] = option(("singular",), nargs="+", choices=SCENARIOS, metavar="SCENARIO",
+                                       help=f"one or more of {', '.join(SCENARIOS)}")
+    objects: tuple[str, ...] = option(("household",), nargs="+", metavar="SET|DIR",
+                                      help=f"embedded object sets ({', '.join(SET_NAMES)}), {PROCEDURAL_HELP}, or "
+                                           "folders of .obj/.stl/.glb meshes")
+    units: str = option("auto", choices=UNITS, help=UNITS_HELP)
+    collision: str = option("auto", choices=COLLISIONS, help=COLLISION_HELP)
+
+    def __post_init__(self):
+        for name, value in vars(self).items():
+            object.__setattr__(self, name, tuple(value) if isinstance(value, list) else value)
+        for name, problem in problems(self):
+            raise FieldError(name, problem)
+        if not self.policy:
+            raise FieldError("policy", "give one or more policies")
 
 
 @dataclass
