@@ -45,7 +45,8 @@ def evaluate(policy: Policy, scenario: str, objects, *, config: ScenarioConfig |
     config = config or ScenarioConfig()
     run = ScenarioRun(policy, scenario, models, set_name, config, on_attempt, on_episode).run()
     return EvalResult(policy.name, scenario, set_name, config, run.attempts, run.rounds, len(models),
-                      run.setup_s, run.run_s, run.replaced_lost, checkpoint, run.unplaceable, run.unplaceable_why)
+                      run.setup_s, run.run_s, run.replaced_lost, checkpoint, run.unplaceable, run.unplaceable_why,
+                      policy.oracle)
 
 
 class TrialRecorder:

@@ -18,7 +18,7 @@ from mgrobot.evaluation.scenarios import ScenarioConfig
 from mgrobot.evaluation.stats import EvalResult, Rate
 
 __all__ = ["PLOT_NAME", "RESULTS_NAME", "RESULTS_SCHEMA", "RESULTS_VERSION", "format_table", "plot_results",
-           "write_results"]
+           "sensing", "write_results"]
 
 RESULTS_SCHEMA = "metagrasp.eval_results"
 RESULTS_VERSION = "1.0"
@@ -63,7 +63,19 @@ def format_table(results: list[EvalResult]) -> str:
                            for r in rs)
         lines.append(f"n = {counts}")
         blocks.append("\n".join(lines))
+    if results:
+        blocks.append(sensing(results))
     return "\n\n".join(blocks)
+
+
+def sensing(results: list[EvalResult]) -> str:
+    """What the policies saw: the sensor, and which of them are oracles (read the simulator's exact
+    images and object masks whatever the sensor), so no table passes an oracle off as deployable."""
+    line = f"Sensor: {results[0].config.sensor}"
+    oracles = list(dict.fromkeys(r.policy for r in results if r.oracle))
+    if oracles:
+        line += f"; ORACLE (the simulator's exact images and object masks): {', '.join(oracles)}"
+    return line
 
 
 def _grid(cells: dict[str, dict[str, Rate]], columns: list[str]) -> str:
@@ -95,12 +107,17 @@ def plot_results(results: list[EvalResult], path: str | Path) -> Path:
     cols = min(3, len(panels))
     rows = -(-len(panels) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(max(5.0, 4.6 * cols + 0.5), 4.4 * rows), squeeze=False)
+    marked = {r.policy for r in results if r.oracle}
     for ax, (title, ylabel, cells) in zip(axes.flat, panels):
-        _bars(ax, cells, title, ylabel)
+        _bars(ax, cells, title, ylabel, marked)
     for ax in list(axes.flat)[len(panels):]:
         ax.axis("off")
-    fig.suptitle("bars: rate; whiskers: 95 % Wilson interval; label: successes/attempts", fontsize=8, y=0.995)
-    fig.tight_layout()
+    oracles = ", ".join(dict.fromkeys(r.policy for r in results if r.oracle))
+    seen = f"sensor {results[0].config.sensor}" + (f"; ORACLE (exact simulator perception): {oracles}" if oracles
+                                                     else "") if results else ""
+    fig.suptitle(f"bars: rate; whiskers: 95 % Wilson interval; label: successes/attempts\n{seen}", fontsize=8,
+                 y=0.995)
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
     path = Path(path)
     try:
         with atomic_path(path) as tmp:
@@ -110,7 +127,8 @@ def plot_results(results: list[EvalResult], path: str | Path) -> Path:
     return path
 
 
-def _bars(ax, cells: dict[str, dict[str, Rate]], title: str, ylabel: str):
+def _bars(ax, cells: dict[str, dict[str, Rate]], title: str, ylabel: str, oracles: set[str]):
+    """One panel; an oracle policy's bars (and its texture columns) are hatched and labelled as such."""
     sets = list(cells)
     columns = list(dict.fromkeys(c for row in cells.values() for c in row))
     width = 0.8 / max(1, len(columns))
@@ -123,7 +141,10 @@ def _bars(ax, cells: dict[str, dict[str, Rate]], title: str, ylabel: str):
                 rates.append(rate)
         ys = [100 * r.rate for r in rates]
         err = [[100 * (r.rate - r.interval[0]) for r in rates], [100 * (r.interval[1] - r.rate) for r in rates]]
-        ax.bar(xs, ys, width * 0.92, yerr=err, capsize=3, label=column, error_kw={"elinewidth": 1})
+        oracle = column.split(" ")[0] in oracles
+        label = f"{column} (ORACLE)" if oracle and "oracle" not in column else column
+        ax.bar(xs, ys, width * 0.92, yerr=err, capsize=3, label=label, hatch="//" if oracle else None,
+               error_kw={"elinewidth": 1})
         for x, r in zip(xs, rates):
             ax.text(x, 100 * r.interval[1] + 1.5, f"{100 * r.rate:.0f}\n{r.successes}/{r.attempts}", ha="center",
                     va="bottom", fontsize=6.5)

@@ -112,6 +112,12 @@ class EvalResult:
     checkpoint: str | None = None
     unplaceable: dict[str, int] = field(default_factory=dict)  # attempts not made per object: never came into view
     unplaceable_why: dict[str, str] = field(default_factory=dict)
+    oracle: bool = False  # the policy read the simulator's exact images and masks, whatever config.sensor
+
+    @property
+    def sensor(self) -> str:
+        """The camera the policy really saw through: ``ideal`` for an oracle, else the configured one."""
+        return "ideal" if self.oracle else self.config.sensor
 
     @property
     def overall(self) -> Rate:
@@ -178,6 +184,7 @@ class EvalResult:
         mean, sd = self.object_spread()
         d = {
             "policy": self.policy, "scenario": self.scenario, "set": self.set, "checkpoint": self.checkpoint,
+            "oracle": self.oracle, "sensor": self.sensor,
             "objects_in_set": self.objects,
             "success": self.overall.to_dict(),
             "object_mean": _num(mean), "object_sd": _num(sd),

@@ -264,6 +264,7 @@ def test_an_evaluation_through_the_sensor_counts_attempts_by_the_real_object(tou
         result = evaluate(policy, "singular", models, config=config)
         assert [a.object_id for a in result.attempts] == [m.id for m in models for _ in range(2)]
         assert all(not a.extras.get("fallback") for a in result.attempts), policy.name
+        assert result.oracle == policy.oracle and result.sensor == ("ideal" if policy.oracle else "realistic")
     with pytest.raises(Exception, match="sensor"):
         ScenarioConfig(sensor="kinect")
 
