@@ -1,15 +1,16 @@
 """``metagrasp reproduce``: the paper's Table I and II comparisons and the augmentation ablation, one command.
 
 collect CGS episodes and as many with the random rule (the paper's "no CGS") on the procedural training
-set → train, on one budget (the recipe's settings: :func:`metagrasp.recipe.train_settings`), the AIN on
-each, MAG (``mag-bg``, the variant that learns) on the CGS data, and for the ablation the AIN on the
-same CGS data with flip-only and no augmentation → evaluate the paper's protocol through ``metagrasp
+set → train, on one budget (the recipe's settings: :func:`metagrasp.recipe.train_settings`, with each
+arch's :data:`TRAIN_FLAGS`), the AIN on each, MAG (``mag-bg``, the variant that learns)
+on the CGS data, and for the ablation the AIN on the same CGS data with flip-only and no augmentation →
+evaluate the paper's protocol through ``metagrasp
 evaluate`` (same seed, so every network meets the same scenes) → ``DIR/table1.md``, ``table2.md``,
 ``ablation.md`` and ``results.json``: the paper's number beside ours in every cell, 95 % Wilson
 intervals, and a verdict per claim of the paper. Every step resumes: a finished step is skipped, a killed one continued.
 
-The paper's sensing throughout: the RGB-only network, evaluated with ``--sensor ideal`` (the rendered
-image and the simulator's masks). The paper's T1/T2/T3 are real workspace textures; ours are the three
+The paper's sensing throughout: the RGB-only network, collected and evaluated with ``--sensor ideal``
+(the rendered image and the simulator's masks). The paper's T1/T2/T3 are real workspace textures; ours are the three
 unseen procedural ones of ``--scenario texture`` (checker, wood, cloth), in that order.
 """
 
@@ -26,7 +27,7 @@ from typing import NamedTuple
 from metagrasp.demo import run_step
 from metagrasp.recipe import CROP, train_settings
 
-__all__ = ["CLAIMS", "PAPER", "SCALES", "Scale", "cells_of", "register", "report", "verdict"]
+__all__ = ["CLAIMS", "PAPER", "SCALES", "TRAIN_FLAGS", "Scale", "cells_of", "register", "report", "verdict"]
 
 #: Household and adversarial: the paper's two test sets.
 SETS = ("household", "adversarial")
@@ -34,7 +35,13 @@ SETS = ("household", "adversarial")
 TEXTURES = {"T1": "checker", "T2": "wood", "T3": "cloth"}
 #: The training object set: the procedural stand-in for the paper's 35 3DNet objects, never an evaluation set.
 OBJECTS = "procedural"
-SENSING = "RGB-only network; evaluated with `--sensor ideal` (rendered RGB image, the simulator's object masks)"
+SENSING = ("RGB-only network; collected and evaluated with `--sensor ideal` (rendered RGB image, the simulator's "
+           "object masks)")
+#: Each arch's training flags beyond the recipe's, passed explicitly. The recipe's "official" loss
+#: (sum / B·H·W·3) and unbalanced batches were tuned for 10,000 steps and leave a 1,500-step AIN with no
+#: graspable pixel right; the AIN gets the per-labeled-pixel mean and the official release's balanced
+#: batches, MAG keeps Zeng et al.'s weighted mean, which made it learn (docs/results.md).
+TRAIN_FLAGS = {"metagrasp": ("--reduction", "labeled", "--balanced"), "mag-bg": ("--reduction", "weight")}
 
 
 class Scale(NamedTuple):
@@ -137,7 +144,7 @@ class _Run:
         self.step(f"collect-{collector}", f"collect {self.scale.samples} episodes ({collector})",
                   ["collect", "--objects", OBJECTS, "--collector", collector, "--samples", str(self.scale.samples),
                    "--image-size", str(self.scale.image_size), "--workers", str(self.args.workers),
-                   "--seed", str(self.args.seed), "--out", str(data), *resume])
+                   "--sensor", "ideal", "--seed", str(self.args.seed), "--out", str(data), *resume])
         return data
 
     def train(self, name: str, data: Path, arch: str = "metagrasp", augment: str = "random") -> Path:
@@ -146,7 +153,7 @@ class _Run:
         resume = ["--resume"] if (run / "last.pt").exists() else []
         self.step(f"train-{name}", f"train {arch} on {data.name} (augment {augment}, {self.scale.steps} steps)",
                   ["train", "--data", str(data), "--out", str(run), "--steps", str(self.scale.steps),
-                   "--seed", str(self.args.seed), *settings, *resume])
+                   "--seed", str(self.args.seed), *settings, *TRAIN_FLAGS[arch], *resume])
         return run / "best.pt" if (run / "best.pt").exists() else run / "last.pt"
 
     def evaluate(self, name: str, policy: str, checkpoint: Path, scenarios: list[str], sets: tuple[str, ...]) -> dict:
@@ -267,8 +274,9 @@ def run_reproduce(args) -> int:
             net = run.train(f"augment-{mode}", cgs, augment=mode)
             cells |= cells_of(mode, run.evaluate(f"augment-{mode}-singular", "network", net, ["singular"], SETS))
     command = f"metagrasp reproduce --table {' '.join(args.table)} --scale {args.scale} --seed {args.seed}"
-    header = (f"`{command}`: {scale.samples} episodes per collection, {scale.steps} steps per network, "
-              f"{scale.grasps} grasp(s) per object, {scale.rounds} round(s); {SENSING}.")
+    losses = ", ".join(f"{arch} `{' '.join(flags)}`" for arch, flags in TRAIN_FLAGS.items())
+    header = (f"`{command}`: {scale.samples} episodes per collection, {scale.steps} steps per network "
+              f"({losses}), {scale.grasps} grasp(s) per object, {scale.rounds} round(s); {SENSING}.")
     pages = report(cells, header)
     for name, text in pages.items():
         write_text(run.out / name, text)
