@@ -39,10 +39,14 @@ HEIGHT_SCALE_M = 0.05
 
 
 def table_distance(depth: np.ndarray) -> float | None:
-    """The median of the valid depth (m): the table's distance from the camera; None without valid depth."""
+    """The median of the valid depth (m), over every other pixel of every other row (a quarter of the
+    cost, the same table): the table's distance from the camera; None without valid depth."""
     d = np.asarray(depth, np.float32)
-    valid = np.isfinite(d) & (d > 0)
-    return float(np.median(d[valid])) if valid.any() else None
+    for grid in (d[::2, ::2], d):
+        seen = grid[np.isfinite(grid) & (grid > 0)]
+        if len(seen):
+            return float(np.median(seen))
+    return None
 
 
 def height_image(depth: np.ndarray) -> np.ndarray:

@@ -8,7 +8,10 @@ output layouts: "full" (float32 image, int64 cls, float32 weight: 1.2 MB a sampl
 wall-clock samples/s it reports CPU ms per sample over the main process and its workers, which
 other jobs on the machine disturb far less, and the 2-core ceiling that implies. It also times
 the materialization N → 22·N and each stage alone (zarr read, augment, label_map, batch fill,
-hand-over from a worker).
+hand-over from a worker). ``--input rgb rgbd`` also times the loaders reading depth (kinds
+``lazy-rgbd``, ``zarr-rgbd``: each item's depth augmented, filled and aligned, :mod:`mgmodel.loader.decode`)
+in the same interleaved run, and prints rgbd's samples/s as a ratio of rgb's; its synthetic episodes
+then carry a depth image with a structured-light sensor's holes.
 
 Source: ``--source`` shards; else the real collection in /tmp/mg6370 when present; else 6,370
 (or ``--n``) synthetic render-like episodes written to a temporary shard. cv2 runs one thread
@@ -18,6 +21,7 @@ per process (set before the first cv2 call, so forked workers inherit it).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import glob
 import json
 import os
@@ -40,7 +44,10 @@ from mgdata.augment import augment  # noqa: E402
 from mgdata.augment import AugmentedShard, AugmentedView, materialize, read_training  # noqa: E402
 from mgdata.labels import LabelConfig, label_map  # noqa: E402
 from mgdata.synthetic import synthetic_episode  # noqa: E402
+from mgmodel.choices import INPUTS  # noqa: E402
+from mgmodel.depth import height_image  # noqa: E402
 from mgmodel.loader import GraspDataset, labeled_batch  # noqa: E402
+from mgmodel.loader.decode import align  # noqa: E402
 from mgdata.zarr import ZarrWriter, open_dataset  # noqa: E402
 
 REAL = "/tmp/mg6370"
@@ -106,6 +113,37 @@ def measure(dataset, workers: int, items: int) -> tuple[float, float]:
     return n / wall, 1e3 * cpu / n
 
 
+def sensor_depth(mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A 4 cm object on a table 0.75 m below the camera, with a structured-light sensor's holes: most
+    edge pixels (grazing surfaces, projector shadow) and a few dropout patches."""
+    m = mask.astype(np.uint8)
+    d = np.where(m > 0, 0.71, 0.75).astype(np.float32)
+    kernel = np.ones((3, 3), np.uint8)
+    d[(cv2.dilate(m, kernel) != cv2.erode(m, kernel)) & (rng.random(m.shape) < 0.6)] = 0
+    for _ in range(6):
+        y, x = rng.integers(0, m.shape[0] - 8, 2)
+        d[y:y + 8, x:x + 8] = 0
+    return d
+
+
+def depth_cost(view: AugmentedView, reps: int = 3) -> float:
+    """CPU ms per augmented sample of its depth: read, augment, fill (height_image), align."""
+    from mgdata.augment import augment_depth
+
+    table, shard = view.table, open_dataset(list(view.table.paths)).shards[0]
+    b = min(shard.block_size, len(shard))
+    times = []
+    for _ in range(reps):
+        t = time.process_time()
+        depth = shard.block(0, b, ["depth"])["depth"]
+        for i in range(b):
+            flip, degrees = view.variants[i % len(view.variants)]
+            align(height_image(augment_depth(depth[i], flip, degrees)), table.u[i], table.v[i], table.angle[i],
+                  LabelConfig())
+        times.append((time.process_time() - t) / b)
+    return 1e3 * statistics.median(times)
+
+
 def stage_costs(view: AugmentedView, aug_path: str, reps: int = 3) -> dict:
     """Each stage alone, in this process, CPU ms per augmented sample (median of ``reps``): CPU time,
     not wall time, so that other jobs' time slices do not count."""
@@ -160,19 +198,22 @@ class _Empty(IterableDataset):
 
 
 def _source(args, root: str) -> tuple[list[str], str]:
+    depth = any(inp != "rgb" for inp in args.input)
     if args.source:
         return args.source, "given"
     real = sorted(glob.glob(os.path.join(REAL, "shard-*.zarr")))
-    if real and args.n is None:
+    if real and args.n is None and not depth:
         return real, f"real collection {REAL}"
     n = args.n or 6370
     path = os.path.join(root, "episodes.zarr")
     t = time.perf_counter()
-    with ZarrWriter(path, image_size=(224, 224), attrs={"object_set": "synthetic"}) as w:
+    rng = np.random.default_rng(0)
+    with ZarrWriter(path, image_size=(224, 224), attrs={"object_set": "synthetic"}, has_depth=depth) as w:
         for i in range(n):
-            w.append(synthetic_episode(i, realistic=True))
+            e = synthetic_episode(i, realistic=True)
+            w.append(dataclasses.replace(e, depth=sensor_depth(e.pre_mask, rng)) if depth else e)
     print(f"synthesized {n} render-like episodes in {time.perf_counter() - t:.1f} s", file=sys.stderr)
-    return [path], "synthetic (realistic=True)"
+    return [path], "synthetic (realistic=True" + (", with sensor-like depth)" if depth else ")")
 
 
 def main() -> None:
@@ -185,6 +226,9 @@ def main() -> None:
     ap.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--kinds", nargs="+", default=["lazy", "zarr", "numpy"], choices=["lazy", "zarr", "numpy"])
     ap.add_argument("--layouts", nargs="+", default=list(LAYOUTS), choices=list(LAYOUTS))
+    ap.add_argument("--input", nargs="+", default=["rgb"], choices=INPUTS,
+                    help="what the loaders read: rgb (default) and/or rgbd/depth, which read each item's depth "
+                         "too (the lazy and zarr kinds; the numpy baseline stays rgb)")
     ap.add_argument("--write-workers", type=int, default=2, help="processes for the materialization (default 2)")
     ap.add_argument("--aug", help="reuse this materialized shard instead of writing one (skips the write timing)")
     ap.add_argument("--json", help="also write the results here")
@@ -212,6 +256,8 @@ def main() -> None:
                                      "load_avg": os.getloadavg()}
             print(json.dumps(result["materialize"]), file=sys.stderr)
         result["stages_ms"] = stage_costs(view, aug)
+        if any(inp != "rgb" for inp in args.input):
+            result["stages_ms"]["depth (read, augment, fill, align)"] = depth_cost(view)
         h, w = view.table.height, view.table.width
         result["handover"] = {layout: measure(_Empty(h, w, layout), 1, args.items)[0] for layout in LAYOUTS}
         m = min(args.baseline, len(view)) if "numpy" in args.kinds else 1
@@ -221,10 +267,12 @@ def main() -> None:
         grasp = np.array([(s.u, s.v, s.angle) for s in samples])
         label = np.array([s.label for s in samples])
         del samples
-        make = {"lazy": lambda kw: GraspDataset(paths, augment="all", batch_size=BATCH, **kw),
-                "zarr": lambda kw: GraspDataset(aug, batch_size=BATCH, **kw),
-                "numpy": lambda kw: InMemory(rgb, mask, grasp, label, **kw)}
-        datasets = {(kind, layout): make[kind](LAYOUTS[layout]) for layout in args.layouts for kind in args.kinds}
+        make = {"lazy": lambda kw, d: GraspDataset(paths, augment="all", batch_size=BATCH, depth=d, **kw),
+                "zarr": lambda kw, d: GraspDataset(aug, batch_size=BATCH, depth=d, **kw),
+                "numpy": lambda kw, d: InMemory(rgb, mask, grasp, label, **kw)}
+        datasets = {(kind if inp == "rgb" else f"{kind}-{inp}", layout): make[kind](LAYOUTS[layout], inp != "rgb")
+                    for layout in args.layouts for inp in args.input for kind in args.kinds
+                    if inp == "rgb" or kind != "numpy"}
         runs: dict = {}
         keys = [(name, layout, w) for (name, layout) in datasets for w in args.workers]
         for rep in range(args.reps):
@@ -239,6 +287,14 @@ def main() -> None:
             cpu = statistics.median(r[1] for r in v)
             result["loader"][f"{n}/{lay}/w{w}"] = {"samples_per_s": statistics.median(r[0] for r in v),
                                                    "cpu_ms_per_sample": cpu, "ceiling": min(max(w, 1), 2) * 1e3 / cpu}
+        result["depth_ratio"] = {}
+        for key, v in result["loader"].items():
+            kind, rest = key.split("/", 1)
+            base, _, inp = kind.partition("-")
+            if inp and f"{base}/{rest}" in result["loader"]:  # same layout and workers, same run
+                result["depth_ratio"][f"{base}/{rest}"] = {
+                    "input": inp, "ratio": v["samples_per_s"] / result["loader"][f"{base}/{rest}"]["samples_per_s"],
+                    "cpu_ratio": v["cpu_ms_per_sample"] / result["loader"][f"{base}/{rest}"]["cpu_ms_per_sample"]}
     finally:
         shutil.rmtree(root, ignore_errors=True)
     _report(result)
@@ -269,6 +325,8 @@ def _report(r: dict) -> None:
         name, layout, w = k.split("/")
         print(f"{name:<8} {layout:<8} {w[1:]:>7} {v['samples_per_s']:>10.0f} {v['cpu_ms_per_sample']:>14.3f} "
               f"{v['ceiling']:>8.0f}")
+    for k, v in r.get("depth_ratio", {}).items():
+        print(f"{v['input']} / rgb, {k}: {v['ratio']:.2f}× samples/s, {v['cpu_ratio']:.2f}× CPU per sample")
 
 
 if __name__ == "__main__":
