@@ -1,6 +1,6 @@
 """MCAP logs (the collector's recording, docs/DESIGN.md §4) as a registered format.
 
-Read, written, validated and asked for its mesh attachments here; a URL is read from a local copy
+Read, written, validated, migrated and asked for its mesh attachments here; a URL is read from a local copy
 because the reader seeks. Validation checks the log times against the writer's time model
 (:class:`mgdata.mcap.TimeOrder`: an older file that breaks it reads the same, so that is a remark)
 and, for a file that carries its meshes, each mesh and that every object finds its own.
@@ -10,17 +10,25 @@ from __future__ import annotations
 
 import json
 import warnings
-from typing import Iterator
+from pathlib import Path
+from typing import Callable, Iterator
+
+from mcap.records import Attachment, Message, Metadata
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import CompressionType, Writer
 
 from mgdata import remote
 from mgdata.errors import DataError
-from mgdata.formats.registry import Format, WriteOptions, register_format, remote_head
+from mgdata.formats.registry import Format, Migration, WriteOptions, register_format, remote_head
 from mgdata.formats.report import Report, check_angle, count_episode, listed
-from mgdata.mcap import McapReader, McapWriter, TruncatedMcapWarning, read_mcap, read_meshes
+from mgdata.mcap import (EPISODE_TOPIC, McapReader, McapWriter, Scan, TruncatedMcapWarning, has_footer, read_mcap,
+                         read_meshes)
 from mgdata.mcap.topics import MAGIC
-from mgdata.records import Episode
+from mgdata.mcap.writer import CHUNK_SIZE, EPISODE_GAP_NS
+from mgdata.records import EPISODE_SCHEMA, Episode
+from mgdata.schema import CURRENT, load, parse_version
 
-__all__ = ["MCAP_LOG", "MCAP_MAGIC"]
+__all__ = ["MCAP_LOG", "MCAP_MAGIC", "mcap_is_cut", "mcap_version", "rewrite_mcap"]
 
 MCAP_MAGIC = MAGIC
 
@@ -118,5 +126,107 @@ def _validate_local(path: str, report: Report) -> None:
                               f"puts it on the model")
 
 
+def rewrite_mcap(src: str, dst: str, transform: Callable[[dict], dict], recover: bool = False) -> int:
+    """Copy every record of ``src`` into ``dst``, passing each episode JSON through ``transform``; returns
+    the number of episodes.
+
+    Images and transforms are copied byte for byte; the episode channel gets the current schema
+    file; a chunk ends after every episode as in :class:`mgdata.mcap.McapWriter`. The messages of
+    an episode are held until its ``/episode`` record arrives, so a truncated ``src`` ends ``dst``
+    after its last complete episode: with ``recover`` that is the result, without it a DataError.
+
+    The log times follow the time model of :class:`mgdata.mcap.McapWriter` (docs/DESIGN.md §4):
+    an episode's messages are written in time order and the whole episode is shifted, where it
+    would overlap the previous one, to start ``EPISODE_GAP_NS`` after it. Files written before the
+    time model (their trajectories ran past the next episode's start) come out with monotonic
+    channels and no overlapping chunks; the stamps inside the copied payloads keep their values.
+    Mesh attachments are carried over, each written before the episode it preceded.
+    """
+    scan = Scan(Path(src))
+    channels = {}
+    held: list = []  # (message, data) of the episode being read, written when its /episode arrives
+    attachments: list = []  # attachments met since the last complete episode
+    free = 0  # the earliest log time the next episode may start at
+    n = 0
+    with open(dst, "wb") as f:
+        w = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD, enable_crcs=True, enable_data_crcs=True)
+        w.start(profile="", library="metagrasp migrate")
+        for rec in scan:
+            if isinstance(rec, Metadata):
+                meta = dict(rec.metadata)
+                if rec.name == "metagrasp":
+                    meta["schema_version"] = CURRENT[EPISODE_SCHEMA]
+                w.add_metadata(rec.name, meta)
+            elif isinstance(rec, Attachment):
+                attachments.append(rec)
+            elif isinstance(rec, Message):
+                ch = scan.channels[rec.channel_id]
+                if ch.topic != EPISODE_TOPIC:
+                    held.append((rec, rec.data))
+                    continue
+                held.append((rec, json.dumps(transform(json.loads(rec.data)), separators=(",", ":")).encode()))
+                held.sort(key=lambda item: item[0].log_time)  # stable: ties keep the file's order
+                shift = max(0, free - held[0][0].log_time)
+                for a in attachments:
+                    w.add_attachment(log_time=held[0][0].log_time + shift, create_time=a.create_time, name=a.name,
+                                     media_type=a.media_type, data=a.data)
+                for msg, data in held:
+                    _copy_message(w, scan, channels, msg, data, shift)
+                free = held[-1][0].log_time + shift + EPISODE_GAP_NS
+                held.clear()
+                attachments.clear()
+                w.flush()
+                n += 1
+        w.finish()
+    if scan.truncated and not recover:
+        raise DataError(f"{src}: truncated MCAP; recover it with `metagrasp migrate {src} --out NEW.mcap` "
+                        f"(keeps every complete episode)")
+    return n
+
+
+def _copy_message(w, scan, channels: dict, rec, data: bytes, shift: int = 0) -> None:
+    """Write one message of ``scan`` into writer ``w``, ``shift`` ns later, registering its schema and
+    channel on first use."""
+    ch = scan.channels[rec.channel_id]
+    if rec.channel_id not in channels:
+        if ch.topic == EPISODE_TOPIC:
+            doc = load(EPISODE_SCHEMA, parse_version(CURRENT[EPISODE_SCHEMA])[0])
+            sid = w.register_schema(EPISODE_SCHEMA, SchemaEncoding.JSONSchema, json.dumps(doc).encode())
+            enc = MessageEncoding.JSON
+        else:
+            s = scan.schemas[ch.schema_id]
+            sid = w.register_schema(s.name, s.encoding, s.data)
+            enc = ch.message_encoding
+        channels[rec.channel_id] = w.register_channel(ch.topic, enc, sid, dict(ch.metadata))
+    w.add_message(channels[rec.channel_id], log_time=rec.log_time + shift, publish_time=rec.publish_time + shift,
+                  data=data, sequence=rec.sequence)
+
+
+def mcap_is_cut(path: str) -> bool:
+    """Whether an MCAP file lacks its closing magic: cut by a crash or a partial copy (read no further)."""
+    return not has_footer(path)
+
+
+def _cut(path: str) -> str | None:
+    return "truncated MCAP (no footer)" if mcap_is_cut(path) else None
+
+
+def mcap_version(path: str) -> str:
+    """The episode schema version of an MCAP file, from its first episode message."""
+    scan = Scan(Path(path))
+    for rec in scan:
+        if isinstance(rec, Message) and getattr(scan.channels.get(rec.channel_id), "topic", None) == EPISODE_TOPIC:
+            doc = json.loads(rec.data)
+            if doc.get("schema") != EPISODE_SCHEMA:
+                raise DataError(f"{path}: episode schema is {doc.get('schema')!r}, expected {EPISODE_SCHEMA!r}")
+            return str(doc.get("schema_version", "?"))
+    raise DataError(f"{path}: no episodes to migrate")
+
+
+def _versions(path: str) -> list[tuple[str, str]]:
+    return [(EPISODE_SCHEMA, mcap_version(path))]
+
+
 MCAP_LOG = register_format(Format("mcap", sniff, read=read, write=write, validate=validate, meshes=read_meshes,
+                                  migrate=Migration("MCAP logs", _versions, rewrite_mcap, _cut),
                                   suffix=".mcap", seeks=True))

@@ -2,7 +2,7 @@
 
 A format is found from a path's content (its :attr:`Format.sniff`), never from its name, so a
 renamed file still reads as what it is. Each verb asks the format for what it needs (read, write,
-validate, count, meshes) instead of branching on its name, so a new format is one module that
+validate, count, meshes, migrate) instead of branching on its name, so a new format is one module that
 builds a :class:`Format` and calls :func:`register_format` (docs/extending.md).
 """
 
@@ -17,8 +17,8 @@ from mgdata.errors import DataError
 from mgdata.formats.report import Report
 from mgdata.records import Episode
 
-__all__ = ["DEFAULT_OUTPUT", "Format", "WriteOptions", "format_of", "formats", "get_format", "kind", "local_path",
-           "output_format", "register_format", "remote_head"]
+__all__ = ["DEFAULT_OUTPUT", "Format", "Migration", "WriteOptions", "format_of", "formats", "get_format", "kind",
+           "local_path", "output_format", "register_format", "remote_head"]
 
 #: The format an output is written in when its name matches no format's :attr:`Format.suffix`.
 DEFAULT_OUTPUT = "zarr"
@@ -38,6 +38,24 @@ class WriteOptions:
 
 
 @dataclass(frozen=True)
+class Migration:
+    """How ``metagrasp migrate`` upgrades one format's files (:func:`mgdata.migrate.migrate_path`).
+
+    ``files`` names them for a message ("MCAP logs"). ``versions(path)``: the (schema, version) of
+    each kind of record the file holds, the one that names the file first (a shard's root, then its
+    episodes). ``rewrite(src, dst, transform, recover)``: write the upgraded copy at the fresh path
+    ``dst``, every record's JSON passed through ``transform``, and return how many episodes it
+    holds. ``cut(path)``: why the file is truncated, or None; a cut file is recovered (``recover``)
+    into a new file only, never in place. Formats that cannot be cut leave ``cut`` None.
+    """
+
+    files: str
+    versions: Callable[[str], list[tuple[str, str]]]
+    rewrite: Callable[[str, str, Callable[[dict], dict], bool], int]
+    cut: Callable[[str], str | None] | None = None
+
+
+@dataclass(frozen=True)
 class Format:
     """One recording format. Only ``name`` and ``sniff`` are required; a verb that needs a missing
     part refuses the file in one line. ``sniff(path)`` gets a local path or a URL and says, from
@@ -50,6 +68,7 @@ class Format:
     validate: Callable[[str, Report], None] | None = None
     count: Callable[[str], int] | None = None
     meshes: Callable[[str], object] | None = None
+    migrate: Migration | None = None
     suffix: str | None = None
     folder: bool = False
     seeks: bool = False

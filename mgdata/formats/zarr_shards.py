@@ -9,18 +9,23 @@ An augmented shard is checked as what it is: its columns against its own attribu
 
 from __future__ import annotations
 
+import json
 import math
 import os
-from typing import Iterator
+import shutil
+from typing import Callable, Iterator
 
 import numpy as np
+import zarr
 
 from mgdata import remote
 from mgdata.errors import DataError
-from mgdata.formats.registry import Format, WriteOptions, register_format
+from mgdata.formats.registry import Format, Migration, WriteOptions, register_format
 from mgdata.formats.report import Report, check_angle, count_episode
-from mgdata.records import Episode
-from mgdata.zarr import AUG_COLUMNS, AUGMENTED_KIND, COLUMNS, AugmentedShard, ZarrShard, ZarrWriter, open_dataset
+from mgdata.records import EPISODE_SCHEMA, Episode
+from mgdata.schema import CURRENT
+from mgdata.zarr import (AUG_COLUMNS, AUGMENTED_KIND, COLUMNS, DATASET_SCHEMA, AugmentedShard, ZarrShard, ZarrWriter,
+                         open_dataset)
 from mgdata.zarr.augmented import AUG_IMAGES
 from mgdata.zarr.episodes import parse_meta
 from mgdata.zarr.store import (META, error_line, has_checksums, missing_ranges, open_group, stored_keys,
@@ -269,5 +274,39 @@ def _validate_augmented(path: str, report: Report) -> None:
     arrays.remark()
 
 
+def _versions(path: str) -> list[tuple[str, str]]:
+    """The root's dataset version, then its episodes' (from the first record; current when empty)."""
+    try:
+        group = zarr.open_group(path, mode="r", zarr_format=3)
+        attrs = dict(group.attrs)
+    except Exception as e:  # zarr raises many types for a broken store
+        raise DataError(f"{path}: not a readable Zarr v3 group ({type(e).__name__})") from None
+    if attrs.get("schema") != DATASET_SCHEMA:
+        raise DataError(f"{path}: schema is {attrs.get('schema')!r}, expected {DATASET_SCHEMA!r}")
+    episodes = CURRENT[EPISODE_SCHEMA]
+    if int(attrs.get("count", 0)) and META in group:
+        episodes = str(json.loads(str(group[META][:1][0])).get("schema_version", "?"))
+    return [(DATASET_SCHEMA, str(attrs.get("schema_version", "?"))), (EPISODE_SCHEMA, episodes)]
+
+
+def _rewrite(src: str, dst: str, transform: Callable[[dict], dict], recover: bool = False) -> int:
+    """A copy of the shard at ``dst`` with every episode JSON, then the root attributes, passed through
+    ``transform`` (the root last: the commit order of a writer). A shard cannot be cut, so ``recover``
+    changes nothing."""
+    shutil.copytree(src, dst)
+    group = zarr.open_group(dst, mode="r+", zarr_format=3)
+    attrs = dict(group.attrs)
+    count = int(attrs["count"])
+    meta = group[META]
+    docs = [transform(json.loads(s)) for s in meta[:count]]
+    if count:
+        meta[:count] = np.array([json.dumps(d) for d in docs], dtype=object)
+    new = transform(attrs)
+    ids = group["episode_id"][:count]
+    new["next_episode_id"] = int(ids.max()) + 1 if count else 0
+    group.attrs.update(new)
+    return count
+
+
 ZARR_SHARDS = register_format(Format("zarr", sniff, read=read, write=write, validate=validate, count=count,
-                                     folder=True))
+                                     migrate=Migration("Zarr shards", _versions, _rewrite), folder=True))

@@ -9,8 +9,8 @@ import json
 
 import numpy as np
 
-from mgdata.formats import Format, register_format
-from mgdata.records import IMAGE_FIELDS, Episode
+from mgdata.formats import Format, Migration, register_format
+from mgdata.records import EPISODE_SCHEMA, IMAGE_FIELDS, Episode
 
 HEADER = '{"jsonl_episodes": 1}'
 
@@ -51,4 +51,23 @@ def write(target: str, episodes, options) -> int:
     return n
 
 
-JSONL = register_format(Format("jsonl", sniff, read=read, write=write, suffix=".jsonl"))
+def versions(path: str) -> list[tuple[str, str]]:
+    with open(path, encoding="utf-8") as f:
+        next(f)
+        first = f.readline()
+    return [(EPISODE_SCHEMA, json.loads(first)["meta"]["schema_version"] if first else "?")]
+
+
+def rewrite(src: str, dst: str, transform, recover: bool) -> int:
+    n = 0
+    with open(src, encoding="utf-8") as f, open(dst, "w", encoding="utf-8") as out:
+        out.write(next(f))
+        for line in f:
+            row = json.loads(line)
+            out.write(json.dumps({**row, "meta": transform(row["meta"])}) + "\n")
+            n += 1
+    return n
+
+
+JSONL = register_format(Format("jsonl", sniff, read=read, write=write, suffix=".jsonl",
+                               migrate=Migration("JSON-lines logs", versions, rewrite)))

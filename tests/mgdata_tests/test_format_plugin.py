@@ -1,6 +1,8 @@
 """A format added from outside mgdata (tests/mgdata_tests/jsonl_format.py) is read, written, validated,
 inspected and converted by the library and the CLI without any mgdata file knowing it."""
 
+import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -8,8 +10,8 @@ import sys
 import pytest
 from jsonl_format import JSONL
 
-from mgdata.errors import DataError
-from mgdata.formats import Merge, format_of, formats, iter_episodes, write_episodes
+from mgdata.errors import DataError, VersionError
+from mgdata.formats import Merge, format_of, formats, iter_episodes, register_format, write_episodes
 from mgdata.migrate import migrate_path
 from mgdata.records import episodes_equal
 from mgdata.synthetic import synthetic_episode
@@ -44,11 +46,33 @@ def test_validate_reports_a_bad_line(tmp_path):
     assert not report.ok and "episode_id 0 appears twice" in report.line()
 
 
-def test_migrate_refuses_a_format_it_has_no_hops_for(tmp_path):
+def test_migrate_upgrades_a_registered_format_through_its_migration(tmp_path):
     src = tmp_path / "log.jsonl"
     write_episodes(str(src), _episodes())
-    with pytest.raises(DataError, match="a jsonl file; migrate upgrades MCAP logs and Zarr shards only"):
-        list(migrate_path(str(src)))
+    header, *rows = src.read_text().splitlines()
+    old = []
+    for line in rows:  # back to v1.3: before the episodes recorded their sensor
+        row = json.loads(line)
+        row["meta"].pop("sensor")
+        old.append(json.dumps({**row, "meta": {**row["meta"], "schema_version": "1.3"}}))
+    src.write_text("\n".join([header, *old]) + "\n")
+    with pytest.raises(VersionError, match="migrate"):
+        list(iter_episodes(str(src)))
+    lines = list(migrate_path(str(src)))
+    assert any("v1.3 → v1.4" in line for line in lines) and lines[-1].startswith(f"migrated {src}")
+    assert [e.episode_id for e in iter_episodes(str(src))] == [0, 1, 2, 3]
+    assert "nothing to do" in next(migrate_path(str(src)))
+
+
+def test_migrate_refuses_a_format_without_a_migration(tmp_path):
+    src = tmp_path / "log.jsonl"
+    write_episodes(str(src), _episodes())
+    register_format(dataclasses.replace(JSONL, migrate=None))
+    try:
+        with pytest.raises(DataError, match="a jsonl file; migrate upgrades Zarr shards and MCAP logs only"):
+            list(migrate_path(str(src)))
+    finally:
+        register_format(JSONL)
 
 
 def test_cli_loads_a_format_from_an_entry_point(tmp_path):
