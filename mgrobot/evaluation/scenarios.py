@@ -17,7 +17,9 @@
 An object that cannot be brought into view (:func:`mgrobot.sim.layouts.keep_in_view`: fresh random
 rests, then broadest side down) costs that attempt, which is not made: it is counted per object in
 ``ScenarioRun.unplaceable`` (with the reason in ``unplaceable_why``), outside the success rate's
-attempts, and the run goes on.
+attempts, and the run goes on. A policy that finds nothing to grasp in a realistic sensor's view of
+an object in view has missed it: that is a failed attempt, reason ``unseen``, with nothing
+executed (under the ideal view, or for an oracle, it is an error: the policy's bug).
 
 ``sensor`` names the camera every policy observes through (:data:`mgrobot.sim.sensor.SENSORS`):
 ``ideal`` (the rendered images and the simulator's masks) or ``realistic`` (noisy depth and colour,
@@ -323,11 +325,14 @@ class ScenarioRun:
                     failures = 0
                     continue
                 plan, plan_s = self._plan(obs)
-                if plan is None:
+                if plan is None and (self.policy.oracle or self._sensor.ideal):
                     raise DataError(f"policy {self.policy.name!r} made no plan for {model.id}, which is in view")
-                outcome = self._execute(ws, obs, plan, plan_s, i, target=model.id)
-                failures = 0 if outcome.success else failures + 1
-                if outcome.success or failures >= c.replace_after_failures:
+                if plan is None:  # the sensor's view showed it nothing to grasp: a miss, as on a robot
+                    success = self._unseen(ws, plan_s, i, model.id)
+                else:
+                    success = bool(self._execute(ws, obs, plan, plan_s, i, target=model.id).success)
+                failures = 0 if success else failures + 1
+                if success or failures >= c.replace_after_failures:
                     scene.place_object(obj, rng)
                     failures = 0
             scene.remove_object(obj)
@@ -396,6 +401,16 @@ class ScenarioRun:
         start = time.perf_counter()
         plan = self.policy.plan(obs)
         return plan, time.perf_counter() - start
+
+    def _unseen(self, ws: Workspace, plan_s: float, index: int, target: str) -> bool:
+        """Record a failed attempt, reason ``unseen``, where the policy found nothing to grasp in the sensor's
+        view of an object the simulator has in view (perception missed it); nothing is executed."""
+        attempt = Attempt(self.policy.name, self.scenario, self.set_name, base_id(target), False, "unseen", -1, -1,
+                          0.0, 0, 0.0, ws.texture, index, None, 0.0, plan_s, 0.0)
+        self.attempts.append(attempt)
+        if self.on_attempt is not None:
+            self.on_attempt(attempt)
+        return False
 
     def _execute(self, ws: Workspace, obs: PolicyObservation, plan: GraspPlan, plan_s: float, index: int,
                  target: str | None = None) -> GraspOutcome:

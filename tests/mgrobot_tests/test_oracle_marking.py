@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
+from mgdata.errors import DataError
 from mgrobot.evaluation.report import format_table, write_results
 from mgrobot.evaluation.scenarios import Attempt, ScenarioConfig
 from mgrobot.evaluation.stats import EvalResult
@@ -25,3 +28,31 @@ def test_tables_and_results_mark_the_oracle(tmp_path):
     assert [(r["policy"], r["oracle"], r["sensor"]) for r in rows] == [
         ("antipodal", False, "realistic"), ("antipodal-oracle", True, "ideal")]
 
+
+
+class _Blind:
+    """Finds nothing to grasp, whatever it is shown (a perception that misses every object)."""
+
+    name, oracle = "blind", False
+
+    def reset(self, seed):
+        pass
+
+    def plan(self, obs):
+        return None
+
+    def feedback(self, obs, plan, success):
+        pass
+
+
+@pytest.mark.sim
+def test_an_object_the_sensor_misses_is_a_failed_attempt_and_under_the_ideal_view_an_error():
+    from mgrobot.evaluation.evaluate import evaluate
+    from mgrobot.sim.objects import object_set
+
+    models = object_set("blocks")[:1]
+    result = evaluate(_Blind(), "singular", models, config=ScenarioConfig(grasps=2, image_size=64, profile="fast"))
+    assert [(a.success, a.reason, a.u) for a in result.attempts] == [(False, "unseen", -1)] * 2
+    with pytest.raises(DataError, match="made no plan"):
+        evaluate(_Blind(), "singular", models, config=ScenarioConfig(grasps=2, image_size=64, profile="fast",
+                                                                       sensor="ideal"))
