@@ -61,7 +61,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "from --to or its name (.mcap → MCAP, anything else → Zarr shard).")
     p.add_argument("paths", nargs="+", metavar="SRC... DST",
                    help="inputs (files or collection folders, paths or s3:// URLs), then DST")
-    p.add_argument("--to", choices=("mcap", "zarr"), help="output format (default: from DST's name)")
+    p.add_argument("--to", metavar="FORMAT",
+                   help="output format: any registered format that writes, by name (built in: zarr, mcap; "
+                        "default: from DST's name)")
     p.add_argument("--renumber", action="store_true",
                    help="inputs whose episode ids repeat an earlier input's get their ids shifted past them (the "
                         "offsets are recorded in DST); without it such a merge is refused")
@@ -205,7 +207,7 @@ def _convert(args) -> int:
     from mgdata.progress import track
 
     from mgdata.errors import DataError
-    from mgdata.formats import MCAP_LOG, Merge, format_of, get_format, output_format, write_episodes
+    from mgdata.formats import MCAP_LOG, Merge, format_of, formats, get_format, output_format, write_episodes
     from mgdata.migrate import mcap_version
     from mgdata.remote import on_local
     from mgdata.schema import CURRENT, parse_version
@@ -216,7 +218,10 @@ def _convert(args) -> int:
 
     *given, dest = args.paths
     sources = expand_inputs(given, kind="zarr")
-    out = get_format(args.to) if args.to else output_format(dest)
+    out = get_format(args.to) if args.to else output_format(dest)  # the registry names the formats it knows
+    if out.write is None:
+        writers = ", ".join(f.name for f in formats() if f.write)
+        raise DataError(f"--to {args.to}: the {out.name} format is read only; write one of {writers}")
     found = {s: format_of(s) for s in sources}
     logs = [s for s in sources if found[s] is MCAP_LOG]
     _claim(dest, [*given, *sources], args.force, folder=out.folder)
