@@ -1,6 +1,6 @@
 """How often a thin flat object is lost after a random-rest placement, and why.
 
-Each placement drops one object with :meth:`GraspScene.place_object` under rest "random" (its
+Each placement drops one object with :func:`mgrobot.sim.layouts.place_object` under rest "random" (its
 broadest-side-down fallback included) and then applies the test that evaluation and collection
 apply before a grasp (:func:`mgrobot.sim.layouts.keep_in_view`): the object must be on the table and show
 enough pixels. A lost placement is classed by cause: its origin off the table, sunk into the table
@@ -119,7 +119,7 @@ def main(argv=None) -> int:
     for i, model in enumerate(models):
         obj = scene.set_object(model)
         for s in range(args.seeds):
-            scene.place_object(obj, np.random.default_rng([s, i, 0x9A]))
+            layouts.place_object(scene, obj, np.random.default_rng([s, i, 0x9A]))
             why = classify(scene, obj, args.test)
             counts[why] = counts.get(why, 0) + 1
             if why != "ok":

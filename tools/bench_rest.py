@@ -31,6 +31,7 @@ from mgrobot.sim.constants import RESTS  # noqa: E402
 
 def placements(sets: list[str], drops: int, image_size: int) -> list[tuple]:
     """(set, rest, placements, steps per placement, ms per placement, fallbacks) for each set and rest."""
+    from mgrobot.sim.layouts import place_object
     from mgrobot.sim.objects import object_set
     from mgrobot.sim.scene import GraspScene, SceneConfig
 
@@ -43,7 +44,7 @@ def placements(sets: list[str], drops: int, image_size: int) -> list[tuple]:
             t = time.perf_counter()
             for k in range(drops):
                 for i, model in enumerate(models):
-                    scene.place_object(scene.set_object(model), np.random.default_rng([k, i]))
+                    place_object(scene, scene.set_object(model), np.random.default_rng([k, i]))
             n = drops * len(models)
             rows.append((name, rest, n, (scene.stats.steps - steps) / n, 1e3 * (time.perf_counter() - t) / n,
                          scene.stats.rest_fallbacks - fallbacks))

@@ -106,9 +106,11 @@ class Collector:
                     break
             obj = None
         else:
+            from mgrobot.sim.layouts import place_object
+
             model = self.models[int(rng.integers(len(self.models)))]
             obj = self.scene.set_object(model)
-            self.scene.place_object(obj, rng)
+            place_object(self.scene, obj, rng)
         # its own stream (spawn draws nothing from rng): the objects and poses do not depend on the profile
         randomize(self.scene, self.randomization, rng.spawn(1)[0])
         sensor_seed = [c.seed, episode_id, attempt, 2]

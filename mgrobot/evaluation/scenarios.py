@@ -27,7 +27,7 @@ masks segmented from that depth); an oracle policy (:attr:`~mgrobot.policy.Polic
 always gets the ideal view. Which object an attempt counts under, and the masks recorded in its
 episode, come from the simulator either way: they are the judge, not the policy's perception.
 
-``rest`` says how singular and isolated objects come to lie (:meth:`mgrobot.sim.scene.GraspScene.place_object`):
+``rest`` says how singular and isolated objects come to lie (:func:`mgrobot.sim.layouts.place_object`):
 dropped from a random 3-D orientation and settled (the default, the paper's "random pose"), or
 broadest side down; clutter piles are dropped in random orientations either way.
 
@@ -66,7 +66,7 @@ from mgrobot.sim.constants import COLLISIONS, PROFILES, RESTS, SET_NAMES, TEXTUR
 from mgrobot.sim.randomize import parse_randomize, randomize
 from mgrobot.sim.sensor import SENSORS, Sensor, sensor_model
 from mgrobot.sim.layouts import (Unplaceable, base_id, clear, drop_pile, instances, keep_in_view, place_apart,
-                                 remove_lost)
+                                 place_object, remove_lost)
 from mgrobot.sim.trial import grasp_episode
 
 if TYPE_CHECKING:
@@ -312,7 +312,7 @@ class ScenarioRun:
             self._sensor.reset(self._seed(i, 3))
             scene = ws.scene
             obj = scene.set_object(model)
-            scene.place_object(obj, rng)
+            place_object(scene, obj, rng)
             knob_rng = np.random.default_rng(self._seed(i, 2))
             failures = 0
             for _ in range(c.grasps):
@@ -333,7 +333,7 @@ class ScenarioRun:
                     success = bool(self._execute(ws, obs, plan, plan_s, i, target=model.id).success)
                 failures = 0 if success else failures + 1
                 if success or failures >= c.replace_after_failures:
-                    scene.place_object(obj, rng)
+                    place_object(scene, obj, rng)
                     failures = 0
             scene.remove_object(obj)
 

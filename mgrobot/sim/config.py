@@ -39,5 +39,5 @@ class SceneConfig:
     place_margin: float = 0.02  # keep placed objects this far inside the workspace edge
     settle_max_s: float = 1.0
     settle_speed: float = 0.01  # m/s and rad/s·(0.05 m) below which an object counts as at rest
-    rest: str = "broadest"  # place_object: "broadest" side down, or "random" (dropped from any 3-D orientation)
+    rest: str = "broadest"  # layouts.place_object: "broadest" side down, or "random" (dropped from any 3-D orientation)
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)

@@ -67,7 +67,7 @@ def build_workspace(image_size: int, profile: str = "default",
                     texture_id: str = "grey", rest: str = "broadest") -> tuple[GraspScene, "Gripper"]:
     """A scene and its gripper for a physics and motion profile: "default", or "fast" (fewer
     solver iterations and :meth:`GripperConfig.fast` motions, docs/DESIGN.md §5); ``rest`` is how
-    :meth:`GraspScene.place_object` lays objects down (:data:`mgrobot.sim.constants.RESTS`)."""
+    :func:`mgrobot.sim.layouts.place_object` lays objects down (:data:`mgrobot.sim.constants.RESTS`)."""
     from mgrobot.sim.scene import PhysicsConfig, SceneConfig
 
     if profile == "fast":

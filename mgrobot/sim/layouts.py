@@ -1,7 +1,8 @@
-"""Scene layouts with several objects: drawn instances, placed apart, or dropped in a pile.
+"""Where objects lie: one placed on the table, several placed apart or dropped in a pile, and in view.
 
-Shared by the evaluation scenarios (isolated objects, clutter) and the pile collector, so the
-clutter a network is trained on is built exactly like the clutter it is tested on.
+Shared by collection, the evaluation scenarios (isolated objects, clutter) and the pile
+collector, so the clutter a network is trained on is built exactly like the clutter it is tested
+on, and one test (:func:`on_table`) says whether an object is still on the table.
 """
 
 from __future__ import annotations
@@ -16,13 +17,15 @@ from scipy.spatial.transform import Rotation
 
 from mgdata.errors import DataError
 
+from mgrobot.sim.constants import RESTS
+
 if TYPE_CHECKING:
     from mgrobot.sim.objects import ObjectModel
     from mgrobot.sim.bodies import PlacedObject
     from mgrobot.sim.scene import GraspScene, Observation
 
 __all__ = ["APART_GAP", "MIN_VISIBLE", "PILE_BOX_HALF", "Unplaceable", "base_id", "clear", "drop_pile", "instances",
-           "keep_in_view", "lost_why", "min_visible", "on_table", "place_apart", "remove_lost"]
+           "keep_in_view", "lost_why", "min_visible", "on_table", "place_apart", "place_object", "remove_lost"]
 
 PILE_BOX_HALF = 0.11  # m: pile objects are dropped into a 22 cm box, taken away before the first grasp
 APART_GAP = 0.03  # m kept free between isolated objects (room for a finger), relaxed if they do not fit
@@ -56,6 +59,72 @@ def on_table(scene: GraspScene, obj: PlacedObject) -> bool:
     x, y, z = Rotation.from_quat(np.roll(p.q, -1)).apply((lo + hi) / 2) + p.p
     h = scene.config.workspace / 2
     return abs(x) < h and abs(y) < h and z > -0.01
+
+
+def place_object(scene: GraspScene, obj: PlacedObject, rng: np.random.Generator,
+                 xy: tuple[float, float] | None = None, yaw: float | None = None, settle: bool = True, quat=None,
+                 drop_s: float = 0.75, drop_damping: tuple[float, float] = (2.0, 20.0)) -> PlacedObject:
+    """Put ``obj`` on the table at a random (or given) xy inside the workspace.
+
+    Rest "broadest", or a given ``yaw`` or ``quat`` (w, x, y, z): broadest side down (``quat``,
+    default the model's ``rest_quat``) turned by a random (or given) yaw, 1 mm above the table.
+    Rest "random" (the paper's "placed in a random pose"): dropped from a uniformly random 3-D
+    orientation, lowest point 5 mm up, and left to settle for at most ``drop_s`` under extra
+    ``drop_damping`` (linear, angular, 1/s: PhysX has no rolling resistance, and without it a ball
+    or a cylinder on its side rocks or rolls for seconds); an object still moving then, or not
+    wholly inside the workspace, is re-placed broadest side down and counted in
+    ``stats.rest_fallbacks``. Without ``settle`` the caller settles, undamped and unchecked.
+    """
+    import sapien
+
+    if scene.config.rest not in RESTS:
+        raise DataError(f"rest {scene.config.rest!r}: choose one of {', '.join(RESTS)}")
+    model = obj.model
+    drop = scene.config.rest == "random" and yaw is None and quat is None
+    if drop:
+        q = rng.normal(size=4)  # normalised: uniform on SO(3)
+        rot = Rotation.from_quat(np.roll(q / np.linalg.norm(q), -1))
+        lift = 0.005
+    else:
+        if yaw is None:
+            yaw = float(rng.uniform(-math.pi, math.pi))
+        rest = model.rest_quat if quat is None else quat
+        rot = Rotation.from_euler("z", yaw) * Rotation.from_quat(np.roll(rest, -1))
+        lift = 0.001
+    pts = rot.apply(model.vertices)
+    lo, hi = pts.min(0), pts.max(0)
+    centre = (lo + hi) / 2
+    given_xy = xy
+    if xy is None:
+        room = scene.config.workspace / 2 - scene.config.place_margin - (hi - lo)[:2] / 2
+        room = np.maximum(room, 0.0)
+        xy = rng.uniform(-room, room)
+    pos = np.array([xy[0] - centre[0], xy[1] - centre[1], lift - lo[2]])
+    obj.body.kinematic = False
+    obj.entity.set_pose(sapien.Pose(pos, np.roll(rot.as_quat(), 1)))
+    obj.body.set_linear_velocity([0, 0, 0])
+    obj.body.set_angular_velocity([0, 0, 0])
+    scene.touch()
+    if not settle:
+        return obj
+    if not drop:
+        scene.settle()
+        return obj
+    scene.stats.drops += 1
+    damping = obj.body.linear_damping, obj.body.angular_damping
+    obj.body.set_linear_damping(drop_damping[0])
+    obj.body.set_angular_damping(drop_damping[1])
+    # 8 still steps in a row: a body tipping over an edge passes the speed test for a step or two
+    rested = scene.settle(drop_s, hold=8) < int(drop_s / scene.config.physics.timestep)
+    obj.body.set_linear_damping(damping[0])
+    obj.body.set_angular_damping(damping[1])
+    if rested:
+        p = obj.entity.pose
+        world = Rotation.from_quat(np.roll(p.q, -1)).apply(model.vertices) + p.p
+        if np.abs(world[:, :2]).max() <= scene.config.workspace / 2 and world[:, 2].min() > -0.01:
+            return obj
+    scene.stats.rest_fallbacks += 1
+    return place_object(scene, obj, rng, xy=given_xy, quat=model.rest_quat)
 
 
 def _lowest(obj: PlacedObject) -> float:
@@ -104,7 +173,7 @@ def keep_in_view(scene: GraspScene, obj: PlacedObject, rng: np.random.Generator,
             raise Unplaceable(f"{obj.model.id}: not in view after {placed} placements: {why}{_too_large(scene, obj)}",
                               obj.model.id)
         placed += 1
-        scene.place_object(obj, rng, quat=obj.model.rest_quat if placed > tries else None)
+        place_object(scene, obj, rng, quat=obj.model.rest_quat if placed > tries else None)
         why = lost_why(scene, obj)
     return scene.observe(), placed
 
@@ -143,7 +212,7 @@ def base_id(instance_id: str) -> str:
 
 
 def _rotated(model: ObjectModel, rot: Rotation) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices turned by ``rot`` and their bounding-box centre (place_object centres the box on xy)."""
+    """Vertices turned by ``rot`` and their bounding-box centre (:func:`place_object` centres the box on xy)."""
     pts = rot.apply(model.vertices)
     return pts, (pts.min(0) + pts.max(0)) / 2
 
@@ -155,7 +224,7 @@ def place_apart(scene: GraspScene, models: list[ObjectModel], rng: np.random.Gen
     towards 0 while a model does not fit, and a model that never fits is placed anyway.
 
     With the scene's rest "random", each model is first dropped alone at a random orientation and
-    left to settle (:meth:`GraspScene.place_object`, its fallback included), and the orientation it
+    left to settle (:func:`place_object`, its fallback included), and the orientation it
     came to rest in replaces the broadest-side-down one: footprints are then those of poses already
     at rest, which stay at rest when moved and turned about the vertical, so the objects are still
     apart after the final settle (a footprint guessed from the drop orientation would not be).
@@ -169,7 +238,7 @@ def place_apart(scene: GraspScene, models: list[ObjectModel], rng: np.random.Gen
     if cfg.rest == "random":
         for model in order:
             obj = scene.add_object(model)
-            scene.place_object(obj, rng)
+            place_object(scene, obj, rng)
             rests[model.id] = tuple(obj.pose7[3:])
             scene.remove_object(obj)
     tries = 200
@@ -190,7 +259,7 @@ def place_apart(scene: GraspScene, models: list[ObjectModel], rng: np.random.Gen
             if not (grown & occupied).any():
                 break
         occupied |= shape
-        scene.place_object(obj, rng, xy=tuple(xy), yaw=yaw, quat=rests[model.id], settle=False)
+        place_object(scene, obj, rng, xy=tuple(xy), yaw=yaw, quat=rests[model.id], settle=False)
     scene.settle()
 
 

@@ -2,11 +2,11 @@
 
 :class:`GraspScene` composes the simulator: its physics scene, the table, the camera and the
 objects; how it looks is its :class:`~mgrobot.sim.appearance.Appearance`, the camera's geometry
-is :mod:`mgrobot.sim.camera` over :meth:`GraspScene.camera_record`, and objects are built by
-:mod:`mgrobot.sim.bodies`. Everything that moves the world goes through :meth:`GraspScene.step` or
-:meth:`GraspScene.touch`, so :meth:`GraspScene.observe` can reuse the last render while nothing
-has moved: the "after" image of one trial is the "before" image of the next, and a trial usually
-costs one render.
+is :mod:`mgrobot.sim.camera` over :meth:`GraspScene.camera_record`, objects are built by
+:mod:`mgrobot.sim.bodies` and laid on the table by :mod:`mgrobot.sim.layouts`. Everything that
+moves the world goes through :meth:`GraspScene.step` or :meth:`GraspScene.touch`, so
+:meth:`GraspScene.observe` can reuse the last render while nothing has moved: the "after" image
+of one trial is the "before" image of the next, and a trial usually costs one render.
 
 Frames: world z up, table top at z = 0, workspace centred on the origin. The image has u → world
 +x and v → world −y (:mod:`mgrobot.sim.camera`).
@@ -23,7 +23,6 @@ import numpy as np
 import sapien
 import sapien.physx as physx
 import sapien.render as render
-from scipy.spatial.transform import Rotation
 
 from mgdata.errors import DataError
 from mgdata.records import Camera, SceneObject
@@ -32,7 +31,6 @@ from mgrobot.sim.appearance import LIGHTS, Appearance, table_material, workspace
 from mgrobot.sim.bodies import PlacedObject, rigid_body
 from mgrobot.sim.camera import TOP_DOWN
 from mgrobot.sim.config import PhysicsConfig, SceneConfig
-from mgrobot.sim.constants import RESTS
 from mgrobot.sim.objects import ObjectModel
 
 __all__ = ["BODY_CACHE", "GraspScene", "Observation", "PhysicsConfig", "PlacedObject", "SceneConfig", "SimStats"]
@@ -49,7 +47,7 @@ class SimStats:
     renders: int = 0
     step_s: float = 0.0
     render_s: float = 0.0
-    drops: int = 0  # random-orientation drops of place_object (rest "random")
+    drops: int = 0  # random-orientation drops of layouts.place_object (rest "random")
     rest_fallbacks: int = 0  # drops that did not come to rest in the workspace and were re-placed broadest side down
 
 
@@ -202,69 +200,6 @@ class GraspScene:
         obj.body.set_angular_velocity([0, 0, 0])
         obj.body.kinematic = True
         self.touch()
-
-    def place_object(self, obj: PlacedObject, rng: np.random.Generator, xy: tuple[float, float] | None = None,
-                     yaw: float | None = None, settle: bool = True, quat=None, drop_s: float = 0.75,
-                     drop_damping: tuple[float, float] = (2.0, 20.0)) -> PlacedObject:
-        """Put ``obj`` on the table at a random (or given) xy inside the workspace.
-
-        Rest "broadest", or a given ``yaw`` or ``quat`` (w, x, y, z): broadest side down (``quat``,
-        default the model's ``rest_quat``) turned by a random (or given) yaw, 1 mm above the table.
-        Rest "random" (the paper's "placed in a random pose"): dropped from a uniformly random 3-D
-        orientation, lowest point 5 mm up, and left to settle for at most ``drop_s`` under extra
-        ``drop_damping`` (linear, angular, 1/s: PhysX has no rolling resistance, and without it a ball
-        or a cylinder on its side rocks or rolls for seconds); an object still moving then, or not
-        wholly inside the workspace, is re-placed broadest side down and counted in
-        ``stats.rest_fallbacks``. Without ``settle`` the caller settles, undamped and unchecked.
-        """
-        if self.config.rest not in RESTS:
-            raise DataError(f"rest {self.config.rest!r}: choose one of {', '.join(RESTS)}")
-        model = obj.model
-        drop = self.config.rest == "random" and yaw is None and quat is None
-        if drop:
-            q = rng.normal(size=4)  # normalised: uniform on SO(3)
-            rot = Rotation.from_quat(np.roll(q / np.linalg.norm(q), -1))
-            lift = 0.005
-        else:
-            if yaw is None:
-                yaw = float(rng.uniform(-math.pi, math.pi))
-            rest = model.rest_quat if quat is None else quat
-            rot = Rotation.from_euler("z", yaw) * Rotation.from_quat(np.roll(rest, -1))
-            lift = 0.001
-        pts = rot.apply(model.vertices)
-        lo, hi = pts.min(0), pts.max(0)
-        centre = (lo + hi) / 2
-        given_xy = xy
-        if xy is None:
-            room = self.config.workspace / 2 - self.config.place_margin - (hi - lo)[:2] / 2
-            room = np.maximum(room, 0.0)
-            xy = rng.uniform(-room, room)
-        pos = np.array([xy[0] - centre[0], xy[1] - centre[1], lift - lo[2]])
-        obj.body.kinematic = False
-        obj.entity.set_pose(sapien.Pose(pos, np.roll(rot.as_quat(), 1)))
-        obj.body.set_linear_velocity([0, 0, 0])
-        obj.body.set_angular_velocity([0, 0, 0])
-        self.touch()
-        if not settle:
-            return obj
-        if not drop:
-            self.settle()
-            return obj
-        self.stats.drops += 1
-        damping = obj.body.linear_damping, obj.body.angular_damping
-        obj.body.set_linear_damping(drop_damping[0])
-        obj.body.set_angular_damping(drop_damping[1])
-        # 8 still steps in a row: a body tipping over an edge passes the speed test for a step or two
-        rested = self.settle(drop_s, hold=8) < int(drop_s / self.config.physics.timestep)
-        obj.body.set_linear_damping(damping[0])
-        obj.body.set_angular_damping(damping[1])
-        if rested:
-            p = obj.entity.pose
-            world = Rotation.from_quat(np.roll(p.q, -1)).apply(model.vertices) + p.p
-            if np.abs(world[:, :2]).max() <= self.config.workspace / 2 and world[:, 2].min() > -0.01:
-                return obj
-        self.stats.rest_fallbacks += 1
-        return self.place_object(obj, rng, xy=given_xy, quat=model.rest_quat)
 
     def settle(self, max_s: float | None = None, hold: int = 1) -> int:
         """Step until every placed object has been at rest for ``hold`` steps in a row (or ``max_s``

@@ -32,7 +32,7 @@ from mgdata.errors import DataError
 from mgdata.records import N_ANGLES, Episode, Grasp, SceneObject, Trajectory, angle_of_index, index_of_angle
 
 from mgrobot.sim.constants import COLLECTORS
-from mgrobot.sim.layouts import Unplaceable, keep_in_view, min_visible
+from mgrobot.sim.layouts import Unplaceable, keep_in_view, min_visible, place_object
 
 if TYPE_CHECKING:
     from mgrobot.sim.gripper import GraspOutcome, Gripper
@@ -141,5 +141,5 @@ def run_trial(scene: GraspScene, gripper: Gripper, obj: PlacedObject | None, rng
                             shard=shard, seed=seed, collector=collector, success=success, reason=reason,
                             trajectory=trajectory, depth=obs.depth if with_depth else None, stamp_ns=stamp_ns)
     if replace and obj is not None:
-        scene.place_object(obj, rng)
+        place_object(scene, obj, rng)
     return episode

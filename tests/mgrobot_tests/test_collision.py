@@ -211,6 +211,7 @@ def test_every_kit_scan_loads_and_cooks(own_cache):
 def test_a_grasp_through_the_gap_of_a_fork_needs_the_decomposition(tmp_path):
     from mgrobot.sim.camera import world_to_pixel
     from mgrobot.sim.gripper import Gripper
+    from mgrobot.sim.layouts import place_object
     from mgrobot.sim.scene import GraspScene
 
     path = tmp_path / "fork.obj"
@@ -221,7 +222,7 @@ def test_a_grasp_through_the_gap_of_a_fork_needs_the_decomposition(tmp_path):
     for mode in ("auto", "hull"):
         model = load_mesh(path, collision=mode)
         obj = scene.set_object(model)
-        scene.place_object(obj, np.random.default_rng(0), xy=(0.0, 0.0), yaw=0.0)
+        place_object(scene, obj, np.random.default_rng(0), xy=(0.0, 0.0), yaw=0.0)
         pose = obj.entity.get_pose().to_transformation_matrix()
         # one prong's middle; the fingers close across it, one of them lands in the gap beside it
         point = pose[:3, :3] @ [T / 2, (BASE + LENGTH) / 2 - 0.015, HEIGHT / 2] + pose[:3, 3]

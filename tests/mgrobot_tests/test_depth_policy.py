@@ -15,6 +15,7 @@ from mgmodel.checkpoint import make_checkpoint, save_checkpoint
 from mgmodel.nets import build_model
 from mgrobot.evaluation.scenarios import ScenarioConfig, Workspace
 from mgrobot.policy import NetworkPolicy, PolicyObservation
+from mgrobot.sim.layouts import place_object
 from mgrobot.sim.objects import object_set
 from mgrobot.sim.sensor import Sensor, sensor_model
 
@@ -25,7 +26,7 @@ SIZE = 96
 def realistic_view():
     ws = Workspace(ScenarioConfig(grasps=1, image_size=SIZE, profile="fast", seed=3), "grey")
     cube = ws.scene.add_object(object_set("blocks")[1])
-    ws.scene.place_object(cube, np.random.default_rng(0), xy=(0.02, -0.03), yaw=0.3)
+    place_object(ws.scene, cube, np.random.default_rng(0), xy=(0.02, -0.03), yaw=0.3)
     return PolicyObservation.from_scene(ws.scene, Sensor(sensor_model("realistic"), 4))
 
 

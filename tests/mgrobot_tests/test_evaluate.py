@@ -21,7 +21,7 @@ from mgmodel.nets import build_model  # noqa: E402
 from mgrobot.evaluation.evaluate import evaluate  # noqa: E402
 from mgrobot.evaluation.report import format_table, write_results  # noqa: E402
 from mgrobot.evaluation.stats import EvalResult, Rate, wilson_closed_form, wilson_interval  # noqa: E402
-from mgrobot.sim.layouts import place_apart  # noqa: E402
+from mgrobot.sim.layouts import place_apart, place_object  # noqa: E402
 from mgrobot.sim.objects import make_box, object_set  # noqa: E402
 from mgrobot.policy import (AntipodalConfig, AntipodalPolicy, GraspPlan, NetworkPolicy, Policy,  # noqa: E402
                             PolicyObservation, RandomPolicy, make_policy)
@@ -108,8 +108,8 @@ def two_object_view(blocks):
     beam = ws.scene.add_object(make_box((0.09, 0.025, 0.03), "beam"))
     cube = ws.scene.add_object(blocks[1])
     rng = np.random.default_rng(0)
-    ws.scene.place_object(beam, rng, xy=(-0.08, 0.05), yaw=0.0, settle=False)
-    ws.scene.place_object(cube, rng, xy=(0.09, -0.07), yaw=0.3)
+    place_object(ws.scene, beam, rng, xy=(-0.08, 0.05), yaw=0.0, settle=False)
+    place_object(ws.scene, cube, rng, xy=(0.09, -0.07), yaw=0.3)
     return ws, PolicyObservation.from_scene(ws.scene)
 
 

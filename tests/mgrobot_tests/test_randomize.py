@@ -21,6 +21,7 @@ from mgrobot.collect import CollectConfig
 from mgrobot.errors import FieldError
 from mgrobot.evaluation import UNSEEN_TEXTURES, ScenarioConfig
 from mgrobot.sim.constants import TEXTURES
+from mgrobot.sim.layouts import place_object
 from mgrobot.sim.randomize import NONE, PRESETS, TABLE_FAMILIES, parse_randomize, sample, table_texture
 
 from helpers import REPO
@@ -177,7 +178,7 @@ def test_none_reproduces_the_plain_scene_and_reset_restores_it(scene):
 
     def render(scene, before=None):
         obj = scene.set_object(model)
-        scene.place_object(obj, np.random.default_rng(0), xy=(0.03, -0.02), yaw=0.3)
+        place_object(scene, obj, np.random.default_rng(0), xy=(0.03, -0.02), yaw=0.3)
         if before:
             before(scene)
         return scene.observe().rgb.copy(), scene.camera_record()
@@ -197,7 +198,7 @@ def test_tilted_camera_record_maps_pixels_to_the_world(scene):
     from mgrobot.sim.objects import make_box
 
     box = scene.set_object(make_box((0.04, 0.04, 0.02), "b"))
-    scene.place_object(box, np.random.default_rng(0), xy=(0.08, 0.05), yaw=0.0)
+    place_object(scene, box, np.random.default_rng(0), xy=(0.08, 0.05), yaw=0.0)
     nominal = np.linalg.inv(scene.camera_record().world_T_camera)
     scene.appearance.set_camera(0.01, 3.0, 40.0)
     obs = scene.observe()

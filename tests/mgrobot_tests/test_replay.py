@@ -38,6 +38,7 @@ def test_view_limit(tmp_path):
 @pytest.mark.sim
 def test_replay_of_a_real_trial(tmp_path):
     from mgrobot.sim.gripper import Gripper
+    from mgrobot.sim.layouts import place_object
     from mgrobot.sim.objects import object_set
     from mgrobot.sim.scene import GraspScene, SceneConfig
     from mgrobot.sim.trial import run_trial
@@ -47,7 +48,7 @@ def test_replay_of_a_real_trial(tmp_path):
     model = object_set("blocks")[0]
     obj = scene.set_object(model)
     rng = np.random.default_rng(4)
-    scene.place_object(obj, rng)
+    place_object(scene, obj, rng)
     from mgdata.mcap import McapWriter, read_mcap
 
     with McapWriter(tmp_path / "trials.mcap") as w:

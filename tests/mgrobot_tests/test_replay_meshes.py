@@ -51,6 +51,7 @@ def recorded(tmp_path_factory):
     """(models, MCAP file of 2 trials per object recorded by TrialRecorder, tmp dir)."""
     from mgrobot.evaluation import TrialRecorder
     from mgrobot.sim.gripper import Gripper
+    from mgrobot.sim.layouts import place_object
     from mgrobot.sim.objects import load_mesh_folder
     from mgrobot.sim.scene import GraspScene, SceneConfig
     from mgrobot.sim.trial import run_trial
@@ -68,7 +69,7 @@ def recorded(tmp_path_factory):
         recorder.add_models(models)
         for i, model in enumerate([models[0], models[1], models[0], models[1]]):
             obj = scene.set_object(model)
-            scene.place_object(obj, rng)
+            place_object(scene, obj, rng)
             recorder.write(object(), run_trial(scene, gripper, obj, rng, episode_id=i, stamp_ns=0, shard="tools"))
     return models, path, tmp
 

@@ -20,7 +20,7 @@ from mgrobot.errors import FieldError  # noqa: E402
 from mgrobot.policy import PolicyObservation, RandomPolicy  # noqa: E402
 from mgrobot.evaluation.scenarios import ScenarioConfig, ScenarioRun  # noqa: E402
 from mgrobot.sim.gripper import build_workspace  # noqa: E402
-from mgrobot.sim.layouts import MIN_VISIBLE, place_apart  # noqa: E402
+from mgrobot.sim.layouts import MIN_VISIBLE, place_apart, place_object  # noqa: E402
 from mgrobot.sim.objects import make_box, object_set  # noqa: E402
 from mgrobot.sim.scene import GraspScene, SceneConfig  # noqa: E402
 
@@ -52,7 +52,7 @@ def test_random_rest_varies_by_seed_repeats_for_a_seed_and_lies_still_in_view(sc
     faces, poses = set(), {}
     drops = scene.stats.drops
     for seed in range(8):
-        scene.place_object(obj, np.random.default_rng([seed, 1]))
+        place_object(scene, obj, np.random.default_rng([seed, 1]))
         poses[seed] = obj.pose7
         up = up_axis(obj)
         assert np.abs(up).max() > 0.99, "a box at rest lies flat on one of its faces"
@@ -64,7 +64,7 @@ def test_random_rest_varies_by_seed_repeats_for_a_seed_and_lies_still_in_view(sc
         assert scene.observe().mask(obj).sum() >= MIN_VISIBLE
     assert scene.stats.drops - drops == 8
     assert len(faces) >= 2, f"8 drops all came to rest on face {faces}: not a random resting pose"
-    scene.place_object(obj, np.random.default_rng([3, 1]))  # the scene has seen other drops since
+    place_object(scene, obj, np.random.default_rng([3, 1]))  # the scene has seen other drops since
     assert np.allclose(obj.pose7, poses[3], atol=1e-6), "the same seed gives the same resting pose"
 
 
@@ -74,12 +74,12 @@ def test_a_drop_that_does_not_settle_or_leaves_the_workspace_falls_back_to_broad
     rest = Rotation.from_quat(np.roll(BOX.rest_quat, -1))
     for kwargs in ({"drop_s": 3 / 240}, {"xy": (0.19, 0.0)}):  # too short to come to rest; over the edge
         drops, fallbacks = scene.stats.drops, scene.stats.rest_fallbacks
-        scene.place_object(obj, np.random.default_rng(4), **kwargs)
+        place_object(scene, obj, np.random.default_rng(4), **kwargs)
         assert (scene.stats.drops - drops, scene.stats.rest_fallbacks - fallbacks) == (1, 1), kwargs
         turn = rotation(obj) * rest.inv()  # a yaw alone: the broadest side is down again
         assert np.allclose(turn.apply([0.0, 0.0, 1.0]), [0.0, 0.0, 1.0], atol=1e-3), kwargs
     drops, fallbacks = scene.stats.drops, scene.stats.rest_fallbacks
-    scene.place_object(obj, np.random.default_rng(4))
+    place_object(scene, obj, np.random.default_rng(4))
     assert (scene.stats.drops - drops, scene.stats.rest_fallbacks - fallbacks) == (1, 0)
 
 
@@ -93,11 +93,11 @@ def test_broadest_reproduces_todays_poses(scenes):
     scene = scenes["broadest"]
     for k, model in enumerate(object_set("blocks")[:3]):
         obj = scene.set_object(model)
-        scene.place_object(obj, np.random.default_rng([7, k]))
+        place_object(scene, obj, np.random.default_rng([7, k]))
         assert np.allclose(obj.pose7, TODAY[k], atol=2e-6), model.id
     assert scene.stats.drops == scene.stats.rest_fallbacks == 0
     obj = scene.set_object(BOX)  # the drop itself, bit for bit: a yaw, then an xy, from the trial's rng
-    scene.place_object(obj, np.random.default_rng(9), settle=False)
+    place_object(scene, obj, np.random.default_rng(9), settle=False)
     rng = np.random.default_rng(9)
     yaw = rng.uniform(-math.pi, math.pi)
     turned = Rotation.from_euler("z", yaw) * Rotation.from_quat(np.roll(BOX.rest_quat, -1))

@@ -12,6 +12,7 @@ import pytest
 from scipy import ndimage
 
 from mgrobot.policy.perception import segment
+from mgrobot.sim.layouts import place_object
 from mgrobot.sim.sensor import SENSORS, DepthNoise, Sensor, SensorModel, noisy_depth, sensor_model
 
 SIZE = 224
@@ -192,9 +193,9 @@ def touching_scene():
     tall = ws.scene.add_object(make_box((0.04, 0.05, 0.10), "tall"))
     beam = ws.scene.add_object(make_box((0.09, 0.05, 0.03), "beam"))
     cube = ws.scene.add_object(make_box((0.04, 0.04, 0.04), "cube"))
-    ws.scene.place_object(tall, rng, xy=(-0.02, 0.02), yaw=0.0, settle=False)
-    ws.scene.place_object(beam, rng, xy=(0.045, 0.02), yaw=0.0, settle=False)
-    ws.scene.place_object(cube, rng, xy=(-0.05, -0.10), yaw=0.4)
+    place_object(ws.scene, tall, rng, xy=(-0.02, 0.02), yaw=0.0, settle=False)
+    place_object(ws.scene, beam, rng, xy=(0.045, 0.02), yaw=0.0, settle=False)
+    place_object(ws.scene, cube, rng, xy=(-0.05, -0.10), yaw=0.4)
     return ws
 
 

@@ -44,7 +44,7 @@ def yaw_of(obj):
 def test_render_sees_the_object_where_it_is(sim):
     scene, _ = sim
     obj = scene.set_object(object_set("train")[0])
-    scene.place_object(obj, np.random.default_rng(0), xy=(0.08, -0.05))
+    layouts.place_object(scene, obj, np.random.default_rng(0), xy=(0.08, -0.05))
     rgb, mask, depth = scene.render(obj)
     assert rgb.dtype == np.uint8 and rgb.shape == (224, 224, 3)
     assert mask.dtype == bool and mask.sum() > 200
@@ -64,7 +64,7 @@ def test_render_sees_the_object_where_it_is(sim):
 def test_centred_grasp_lifts_a_narrow_box(sim):
     scene, gripper = sim
     box = scene.set_object(make_box((0.04, 0.10, 0.05)))
-    scene.place_object(box, np.random.default_rng(1), xy=(0.0, 0.05), yaw=0.0)
+    layouts.place_object(scene, box, np.random.default_rng(1), xy=(0.0, 0.05), yaw=0.0)
     u, v = centre_pixel(scene.render(box)[1])
     out = gripper.execute_grasp(u, v, 0.0, track=box)  # close along image u = world x, across the 4 cm side
     assert out.success and out.reason == "ok" and out.lifted == box.model.id
@@ -82,7 +82,7 @@ def test_centred_grasp_lifts_a_narrow_box(sim):
 def test_box_wider_than_the_opening_fails(sim):
     scene, gripper = sim
     box = scene.set_object(make_box((0.10, 0.10, 0.04)))
-    scene.place_object(box, np.random.default_rng(2), xy=(-0.05, 0.0), yaw=0.3)
+    layouts.place_object(scene, box, np.random.default_rng(2), xy=(-0.05, 0.0), yaw=0.3)
     u, v = centre_pixel(scene.render(box)[1])
     out = gripper.execute_grasp(u, v, math.pi / 4)
     assert not out.success and out.reason in ("too_wide", "blocked")
@@ -92,7 +92,7 @@ def test_box_wider_than_the_opening_fails(sim):
 def test_closing_turns_a_slanted_box_toward_the_closing_direction(sim):
     scene, gripper = sim
     box = scene.set_object(make_box((0.03, 0.09, 0.04)))
-    scene.place_object(box, np.random.default_rng(3), xy=(0.0, 0.05), yaw=0.0)
+    layouts.place_object(scene, box, np.random.default_rng(3), xy=(0.0, 0.05), yaw=0.0)
     u, v = centre_pixel(scene.render(box)[1])
     angle = math.radians(30)  # the box's short axis is 30° off the closing direction
     out = gripper.execute_grasp(u, v, angle)
@@ -106,7 +106,7 @@ def test_trials_make_valid_episodes(sim, collector):
     scene, gripper = sim
     obj = scene.set_object(make_box((0.035, 0.06, 0.04)))
     rng = np.random.default_rng(4)
-    scene.place_object(obj, rng)
+    layouts.place_object(scene, obj, rng)
     episodes = [run_trial(scene, gripper, obj, rng, collector, episode_id=i, shard="t", seed=4) for i in range(4)]
     assert any(e.grasp.success for e in episodes)
     for e in episodes:
@@ -135,7 +135,7 @@ def test_same_seed_same_episodes():
         gripper = Gripper(scene)
         rng = np.random.default_rng(7)
         obj = scene.set_object(object_set("train")[3])
-        scene.place_object(obj, rng)
+        layouts.place_object(scene, obj, rng)
         return [run_trial(scene, gripper, obj, rng, episode_id=i, seed=7, stamp_ns=0) for i in range(3)]
 
     first, second = collect(), collect()
@@ -159,7 +159,7 @@ def test_mesh_folder_loads_kit_scans_and_rejects_a_broken_file(sim, tmp_path):
     for m in models:
         assert 0.03 < m.extents.max() < 0.25
         obj = scene.set_object(m)
-        scene.place_object(obj, rng)
+        layouts.place_object(scene, obj, rng)
         assert layouts.on_table(scene, obj) and scene.render(obj)[1].sum() > 100
         episode = run_trial(scene, gripper, obj, rng)
         assert episode.objects[0].mesh_hash == m.mesh_hash
@@ -186,7 +186,7 @@ def test_an_inside_out_mesh_file_renders_its_top(sim, tmp_path):
     model = load_mesh_folder(tmp_path)[0]
     assert trimesh.Trimesh(model.vertices, model.faces).volume > 0
     obj = scene.set_object(model)
-    scene.place_object(obj, np.random.default_rng(0), xy=(0.0, 0.0))
+    layouts.place_object(scene, obj, np.random.default_rng(0), xy=(0.0, 0.0))
     _, mask, depth = scene.render(obj)
     u, v = centre_pixel(mask)
     assert view.height_map(scene.camera_record(), depth)[v, u] == pytest.approx(0.03, abs=0.004)

@@ -45,7 +45,7 @@ def test_a_flat_object_whose_frame_lies_off_it_is_in_view_upside_down():
                                 mesh_hash="")
     scene = GraspScene(SceneConfig(64, rest="random"))
     obj = scene.set_object(plate)
-    scene.place_object(obj, np.random.default_rng(0), quat=(0.0, 1.0, 0.0, 0.0))  # turned over about x
+    layouts.place_object(scene, obj, np.random.default_rng(0), quat=(0.0, 1.0, 0.0, 0.0))  # turned over about x
     assert obj.pose7[2] < -0.02, "the frame is under the table"
     assert layouts.on_table(scene, obj) and layouts.lost_why(scene, obj) is None
     obs, placed = layouts.keep_in_view(scene, obj, np.random.default_rng(1))
