@@ -18,10 +18,10 @@ import time
 from pathlib import Path
 
 
-#: What trains from scratch at 224² in minutes. The paper's plain SGD at lr 1e-3 with the official
-#: probability clip stalls here: the clip gives the few confident-background segment pixels zero
-#: gradient, so the loss locks at their clipped value (measured on the 6,370 collection).
-TRAIN_RECIPE = ("--momentum", "0.9", "--lr", "0.01", "--no-clip")
+#: What the demo trains with beyond ``train``'s defaults (the recipe's optimizer, which trains from
+#: scratch at 224² in minutes where the paper's plain SGD at lr 1e-3 with the probability clip stalls):
+#: whole images, as its measured run did.
+TRAIN_RECIPE = ("--crop", "0")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -78,8 +78,8 @@ def run_demo(args) -> int:
           ["inspect", *shards, "--grid", str(out / "contact_sheet.png"), "--seed", str(args.seed), "--force"])
     resume = ["--resume"] if (run / "last.pt").exists() else []
     _step("3/6 train the affordance interpreter network (small preset, 22× augmentation on the fly)",
-          ["train", "--data", *shards, "--out", str(run), "--preset", "small", "--arch", "metagrasp",
-           "--steps", str(args.steps), "--augment", "random", "--seed", str(args.seed), *TRAIN_RECIPE, *resume])
+          ["train", "--data", *shards, "--out", str(run), "--steps", str(args.steps), "--seed", str(args.seed),
+           *TRAIN_RECIPE, *resume])
     checkpoint = run / "best.pt" if (run / "best.pt").exists() else run / "last.pt"
     image = _held_out_image(data, checkpoint, out / "held_out.png")
     if image is not None:

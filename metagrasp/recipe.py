@@ -29,10 +29,10 @@ import time
 from pathlib import Path
 from typing import NamedTuple
 
-from metagrasp.demo import TRAIN_RECIPE, run_step
+from mgmodel.options import CROP
 
-#: The window side the recipe trains on (``train --crop``): 2.7x the samples/s of whole 224² images.
-CROP = 128
+from metagrasp.demo import run_step
+
 #: The fine-tuning learning rate of an on-policy round: half the training's.
 TUNE_LR = "0.005"
 #: Objects in each scene of the pile collection (``collect --pile``).
@@ -43,13 +43,10 @@ PILE_SEED = 2
 
 
 def train_settings(crop: int = CROP, lr: str | None = None) -> tuple[str, ...]:
-    """The demo's measured training settings (metagrasp.demo.TRAIN_RECIPE) on the small network, on
-    ``crop``-px windows: what the recipe trains with, and the data-efficiency curve at each size;
-    ``lr`` replaces the learning rate (an on-policy round's fine-tuning)."""
-    recipe = list(TRAIN_RECIPE)
-    if lr is not None:
-        recipe[recipe.index("--lr") + 1] = lr
-    return ("--preset", "small", "--arch", "metagrasp", "--augment", "random", "--crop", str(crop), *recipe)
+    """What the recipe trains with beyond ``train``'s defaults, which are its own measured settings
+    (the small network, 22x augmentation on the fly, 128² windows, momentum 0.9 at lr 0.01, no
+    clip): the window side where it is another, and ``lr`` for an on-policy round's fine-tuning."""
+    return (*(("--crop", str(crop)) if crop != CROP else ()), *(("--lr", lr) if lr is not None else ()))
 
 
 TRAIN_SETTINGS = train_settings()

@@ -112,13 +112,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     one_line_errors(p)
 
 
-def _flag(settings: tuple[str, ...], flag: str, value: str) -> list[str]:
-    """``settings`` with ``flag``'s value replaced."""
-    out = list(settings)
-    out[out.index(flag) + 1] = value
-    return out
-
-
 class _Run:
     """The steps of one reproduction: each a verb run in this process, skipped once its output is complete."""
 
@@ -149,7 +142,7 @@ class _Run:
 
     def train(self, name: str, data: Path, arch: str = "metagrasp", augment: str = "random") -> Path:
         run = self.out / f"train-{name}"
-        settings = _flag(_flag(train_settings(self.scale.crop), "--arch", arch), "--augment", augment)
+        settings = [*train_settings(self.scale.crop), "--arch", arch, "--augment", augment]
         resume = ["--resume"] if (run / "last.pt").exists() else []
         self.step(f"train-{name}", f"train {arch} on {data.name} (augment {augment}, {self.scale.steps} steps)",
                   ["train", "--data", str(data), "--out", str(run), "--steps", str(self.scale.steps),

@@ -23,12 +23,14 @@ from pathlib import Path
 from mgdata.atomic import write_json
 from mgdata.errors import DataError
 
-__all__ = ["IMAGE_SIZE", "IMAGE_SIZES", "add_config_flag", "add_options", "declared", "fallbacks", "flag_of",
-           "given", "option", "problems", "read_config", "write_config"]
+__all__ = ["CONFIG_FILE", "IMAGE_SIZE", "IMAGE_SIZES", "add_config_flag", "add_options", "declared", "fallbacks",
+           "flag_of", "given", "option", "problems", "read_config", "write_config"]
 
 #: The square image side every verb collects, evaluates and trains at unless told, and the sides it accepts.
 IMAGE_SIZE = 224
 IMAGE_SIZES = (16, 2048)
+#: The file a training run or an evaluation writes its resolved options to, in its output folder.
+CONFIG_FILE = "config.json"
 
 _KEY = "metagrasp.option"
 
@@ -212,11 +214,19 @@ def problems(config) -> list[tuple[str, str]]:
 
 
 def _outside(value, low, high, off) -> str:
+    n = _number_text
     if low is not None and high is not None:
-        text = f"{value:g} is outside {low:g}..{high:g}"
+        text = f"{n(value)} is outside {n(low)}..{n(high)}"
     else:
-        text = f"must be {f'≥ {low:g}' if low is not None else f'≤ {high:g}'}, got {value:g}"
-    return text + (f" (or {off:g}: off)" if off is not None else "")
+        text = f"must be {f'≥ {n(low)}' if low is not None else f'≤ {n(high)}'}, got {n(value)}"
+    return text + (f" (or {n(off)}: off)" if off is not None else "")
+
+
+def _number_text(value) -> str:
+    """A bound or value as the user would write it: 1000000000, 0.5 (not 1e+09, 0.500000)."""
+    if isinstance(value, float) and value.is_integer() and abs(value) < 1e15:
+        return str(int(value))
+    return f"{value:g}" if isinstance(value, float) else str(value)
 
 
 def add_config_flag(parser: argparse.ArgumentParser, what: str) -> None:

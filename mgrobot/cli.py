@@ -13,8 +13,8 @@ from pathlib import Path
 
 from mgdata.cliargs import at_least, one_line_errors
 from mgdata.errors import DataError
-from mgdata.options import (IMAGE_SIZE, add_config_flag, add_options, declared, flag_of, given, read_config,
-                            write_config)
+from mgdata.options import (CONFIG_FILE, IMAGE_SIZE, add_config_flag, add_options, declared, flag_of, given,
+                            read_config, write_config)
 from mgdata.outputs import claim_output, removed_if_failed
 
 from mgrobot.errors import FieldError
@@ -27,9 +27,6 @@ from mgrobot.replay.server import DEFAULT_URL, require_listener
 from mgrobot.sim.constants import COLLISIONS, PROCEDURAL, SET_NAMES, UNITS
 
 __all__ = ["register", "register_evaluate"]
-
-#: The resolved options an evaluation with --out writes beside its results (``--config`` reads it back).
-CONFIG_NAME = "config.json"
 
 
 def _as_flag(error: FieldError) -> DataError:
@@ -170,9 +167,9 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
     add_options(p, ScenarioConfig, only=("grasps", "rounds", "textures", "image_size", "profile", "seed"))
     add_options(p, EvaluationRun, only=("units", "collision"))
     add_options(p, ScenarioConfig, only=("rest", "randomize", "tta", "rule", "sensor"))
-    add_config_flag(p, f"an evaluation's DIR/{CONFIG_NAME}")
+    add_config_flag(p, f"an evaluation's DIR/{CONFIG_FILE}")
     p.add_argument("--out", metavar="DIR",
-                   help=f"write {RESULTS_NAME}, the plot and {CONFIG_NAME} (every resolved option, for --config) "
+                   help=f"write {RESULTS_NAME}, the plot and {CONFIG_FILE} (every resolved option, for --config) "
                         "here (made if missing; results already there are replaced only with --force)")
     p.add_argument("--record", metavar="FILE.mcap",
                    help="also log every attempt as an episode (collector 'eval') to this MCAP file, and the "
@@ -217,14 +214,14 @@ def _collect_into(args, out: str, stage) -> int:
     def warn(text: str) -> None:
         print(f"metagrasp collect: warning: {text}", file=sys.stderr)
 
-    flags = given(args, CollectConfig)
-    if "checkpoint" in flags:
-        flags["checkpoint"] = _collect_checkpoint(flags["checkpoint"], flags.get("policy"))
-    base = stored_config(out) if args.resume else None  # --resume keeps the stored settings
     loaded = read_config(args.config, CollectConfig, nested="config", ignore=("out",),
                          recorded_before=RECORDED_BEFORE) if args.config else {}
+    flags = {**loaded, **given(args, CollectConfig)}  # the flags given win over the file
+    if flags.get("checkpoint"):
+        flags["checkpoint"] = _collect_checkpoint(flags["checkpoint"], flags.get("policy"))
+    base = stored_config(out) if args.resume else None  # --resume keeps the stored settings
     try:
-        config = CollectConfig(**{**(base.to_dict() if base else {}), **loaded, **flags, "out": out})
+        config = CollectConfig(**{**(base.to_dict() if base else {}), **flags, "out": out})
         if args.address and args.engine != "ray":
             raise DataError("--address: only with --engine ray")
         if args.engine == "ray":
@@ -302,7 +299,7 @@ def _claim_evaluation_outputs(args, inputs: list[str]) -> None:
 
     if args.out:
         claim_output(args.out, inputs, force=True, folder=True)  # an existing folder takes new results
-        for name in (RESULTS_NAME, PLOT_NAME, CONFIG_NAME):
+        for name in (RESULTS_NAME, PLOT_NAME, CONFIG_FILE):
             claim_output(Path(args.out) / name, inputs, force=args.force)
     if args.record:
         if args.out and same_path(args.record, args.out):
@@ -371,7 +368,7 @@ def _run_evaluation(args, run: EvaluationRun, scenario: dict, paths: dict) -> in
     if args.out:
         json_path, plot_path = write_results(results, args.out, {k: v for k, v in vars(args).items() if k != "func"})
         resolved = {**asdict(run), "checkpoint": tuple(f"{n}={p}" for n, p in paths.items()), **asdict(config)}
-        config_path = write_config(Path(args.out) / CONFIG_NAME, resolved)
+        config_path = write_config(Path(args.out) / CONFIG_FILE, resolved)
         print(f"wrote {json_path}, {plot_path} and {config_path}")
     for r in results:
         print(f"{r.policy} {r.scenario} {r.set}: {r.attempts_per_s:.1f} attempts/s "

@@ -12,7 +12,6 @@ from dataclasses import asdict, dataclass, fields
 
 from mgdata.errors import DataError
 from mgdata.options import IMAGE_SIZE, IMAGE_SIZES, option, problems
-from mgdata.zarr import DEFAULT_BLOCK
 
 from mgmodel.choices import TTA
 
@@ -23,10 +22,13 @@ from mgrobot.sim.constants import (AUTO_METRES_MAX, AUTO_MM_MIN, COLLECTORS, COL
 from mgrobot.sim.randomize import parse_randomize
 from mgrobot.sim.sensor import SENSORS
 
-__all__ = ["ADDRESS_HELP", "COLLISION_HELP", "MAX_PILE", "OBJECTS_HELP", "PROCEDURAL_HELP", "RANDOMIZE_HELP",
+__all__ = ["ADDRESS_HELP", "BLOCK", "COLLISION_HELP", "MAX_PILE", "OBJECTS_HELP", "PROCEDURAL_HELP", "RANDOMIZE_HELP",
            "RECORDED_BEFORE", "REST_HELP", "UNITS_HELP", "CollectConfig"]
 
 MAX_PILE = 20
+#: mgdata.zarr.DEFAULT_BLOCK, not imported: zarr would add 0.3-0.7 s to every ``--help`` (a test
+#: checks that the two agree).
+BLOCK = 64
 #: What a collect.json written before a field existed was collected with: before --collision and --rest,
 #: meshes collided as hulls and objects lay broadest side down; before --randomize, rendered
 #: unrandomized; before --sensor, the rendered images were recorded.
@@ -86,7 +88,7 @@ class CollectConfig:
                           help="physics and motion profile; fast ≈ 30 % less physics per trial (docs/DESIGN.md §5)")
     continuous_angle: bool = option(False, action="store_true",
                                     help="draw the grasp angle uniformly instead of from the 16 bins")
-    block: int = option(DEFAULT_BLOCK, metavar="N", low=1, help="samples per Zarr shard file and commit")
+    block: int = option(BLOCK, metavar="N", low=1, help="samples per Zarr shard file and commit")
     pile: int = option(0, metavar="N", low=2, high=MAX_PILE, off=0,
                        help="drop a fresh pile of 2..N objects for every trial and grasp a random pixel of any of "
                             "them (clutter data; 0: one object per trial, as in the paper)")

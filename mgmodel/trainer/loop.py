@@ -51,8 +51,10 @@ import torch
 from torch.utils.data import DataLoader
 
 from mgdata.atomic import write_text
+from mgdata.augment import AUGMENTED_KIND, shard_kind
 from mgdata.errors import DataError
 from mgdata.lock import LOCK_FILE, FolderLock
+from mgdata.options import CONFIG_FILE, write_config
 from mgdata.outputs import claim_output
 from mgdata.progress import Progress
 
@@ -357,6 +359,8 @@ def train(cfg: TrainConfig, data: TrainingData | None = None) -> dict:
         if Path(cfg.init).parent == out.resolve():  # best.pt / last.pt there are rewritten by this run
             raise DataError(f"--init {cfg.init}: lies in --out {out}, whose checkpoints this run rewrites; "
                             "copy it elsewhere or choose another --out")
+    if not cfg.resume and cfg.augment is None and cfg.data and all(shard_kind(p) == AUGMENTED_KIND for p in cfg.data):
+        cfg = replace(cfg, augment="none")  # augmented already: the default augmentation is theirs
     if not cfg.resume:  # a resumed run's options are checked once the checkpoint has filled them in
         cfg = cfg.resolved()
     claim_output(out, _stores(cfg.data), force=True, folder=True)
@@ -408,6 +412,8 @@ def _train(cfg: TrainConfig, data: TrainingData | None, env: DistEnv, out: Path)
     else:
         if (out / "last.pt").exists():
             raise DataError(f"{out}: already holds a run (last.pt); pass --resume to continue it or choose a new --out")
+    if env.main:  # every resolved option, as --config reads it back
+        write_config(out / CONFIG_FILE, cfg.to_dict())
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     with process_group(env, cfg.device):

@@ -61,7 +61,7 @@ def test_a_window_keeps_the_whole_segment_and_its_background_stands_for_the_imag
 
 def test_a_cropped_run_trains_on_windows_resumes_exactly_and_keeps_its_crop(shards, tmp_path, capsys):
     whole, straight, split = tmp_path / "whole", tmp_path / "straight", tmp_path / "split"
-    assert train_run(shards, whole, "--steps", "6") == 0
+    assert train_run(shards, whole, "--steps", "6", "--crop", "0") == 0
     assert train_run(shards, straight, "--steps", "6", "--crop", "32") == 0
     assert train_run(shards, split, "--steps", "3", "--crop", "32") == 0
     assert main(["train", "--out", str(split), "--steps", "6", "--resume", "--no-progress"]) == 0
@@ -72,4 +72,4 @@ def test_a_cropped_run_trains_on_windows_resumes_exactly_and_keeps_its_crop(shar
     assert main(["train", "--out", str(split), "--steps", "8", "--resume", "--crop", "48", "--no-progress"]) == 2
     assert "--crop 48 differs from the checkpoint's 32" in one_line(capsys)
     assert train_run(shards, tmp_path / "bad", "--steps", "1", "--crop", "8") == 2
-    assert "crop: 8 must be 0" in one_line(capsys)
+    assert "--crop: 8 is outside 32..2048 (or 0: off)" in one_line(capsys)

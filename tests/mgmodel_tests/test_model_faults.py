@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from helpers import digest, wait_for, write_log, write_shard
+from helpers import digest, main_code, wait_for, write_log, write_shard
 from metagrasp.cli import main
 from mgdata.errors import DataError
 from mgdata.synthetic import synthetic_episode
@@ -266,7 +266,7 @@ def test_a_run_killed_before_its_first_step_checkpoint_keeps_its_timed_one(colle
 
 @pytest.mark.parametrize("value", ["x", "-1", "inf"])
 def test_checkpoint_minutes_is_a_number_of_minutes(value, collection, tmp_path, capsys):
-    with pytest.raises(SystemExit) as e:
-        main(["train", "--data", str(collection), "--out", str(tmp_path / "run"), "--checkpoint-minutes", value])
-    assert e.value.code == 2 and "--checkpoint-minutes" in capsys.readouterr().err
+    code = main_code(["train", "--data", str(collection), "--out", str(tmp_path / "run"), "--checkpoint-minutes",
+                      value])
+    assert code == 2 and "--checkpoint-minutes" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()

@@ -31,7 +31,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 def test_train_writes_checkpoints_a_metrics_file_and_a_curve_plot(run, shards):
     assert [r["step"] for r in _records(run)] == [1, 2, 3, 4]
-    assert all(math.isfinite(r["loss"]) and r["lr"] < 1e-3 for r in _records(run))
+    assert all(math.isfinite(r["loss"]) and r["lr"] < 0.01 for r in _records(run))  # the default lr, decaying
     val = _records(run, "val")
     assert [r["step"] for r in val] == [2, 4]
     for key in ("val_loss", "acc_graspable", "acc_ungraspable", "acc_background", "grasp_point_precision",
@@ -50,13 +50,13 @@ def test_checkpoint_carries_config_states_rng_data_and_code_versions(run, shards
     assert raw["model_config"]["arch"] == "metagrasp" and raw["model_config"]["input_size"] == SIZE
     assert ModelConfig.from_dict(raw["model_config"]).preset == "small"
     assert raw["step"] == 4 and raw["scheduler_state"]["last_epoch"] == 4
-    assert raw["optimizer_state"]["param_groups"][0]["lr"] == pytest.approx(1e-3 * 0.77 ** (4 / 200_000))
+    assert raw["optimizer_state"]["param_groups"][0]["lr"] == pytest.approx(0.01 * 0.77 ** (4 / 200_000))
     assert {"torch", "numpy", "python"} <= raw["rng"].keys() and len(raw["rng_ranks"]) == 1
     attrs = ZarrShard(shards[0]).attrs
     assert raw["data"]["schema"] == attrs["schema"] and raw["data"]["schema_version"] == attrs["schema_version"]
     assert raw["data"]["shards"] == shards
     assert raw["code"]["mgdata"] == mgdata.__version__ and "git" in raw["code"]
-    assert raw["train_config"]["batch"] == 4 and raw["train_config"]["lr"] == 1e-3
+    assert raw["train_config"]["batch"] == 4 and raw["train_config"]["lr"] == 0.01
     best = torch.load(run / "best.pt", weights_only=True)
     assert raw["best"]["step"] == best["step"] in (2, 4) and raw["best"]["metric"] == "grasp_point_precision_r3"
     val = {r["step"]: r for r in _records(run, "val")}
@@ -194,8 +194,8 @@ def test_resume_refuses_another_arch_a_newer_format_or_changed_options(run, tmp_
     capsys.readouterr()
     assert main(["train", "--out", str(run), "--resume", "--arch", "mag"]) == 2
     assert "checkpoint is arch 'metagrasp', asked for 'mag'" in one_line(capsys)
-    assert main(["train", "--out", str(run), "--resume", "--lr", "0.01"]) == 2
-    assert "--lr 0.01 differs from the checkpoint's 0.001" in one_line(capsys)
+    assert main(["train", "--out", str(run), "--resume", "--lr", "0.02"]) == 2
+    assert "--lr 0.02 differs from the checkpoint's 0.01" in one_line(capsys)
     newer = tmp_path / "newer"
     ckpt = torch.load(run / "last.pt", weights_only=True)
     ckpt["format_version"] = "2.0"
@@ -300,7 +300,7 @@ def test_ddp_on_two_processes_takes_the_single_process_gradient_step(shards, tmp
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m",
            "metagrasp.cli", "train", "--data", *shards, "--out", str(out), "--steps", "1", "--device", "cpu",
-           "--lr", "0.5", "--threads", "1", *FAST]
+           "--lr", "0.5", "--threads", "1", "--augment", "none", "--clip", *FAST]  # as the reference below
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert [r["step"] for r in _records(out)] == [1]  # rank 0 alone writes
