@@ -227,3 +227,17 @@ def test_rgb_checkpoint_refuses_depth(run, tmp_path, capsys):
     assert main(["predict", str(image), "--checkpoint", str(run / "last.pt"), "--out", str(tmp_path / "m.png"),
                  "--depth", str(npy)]) == 2
     assert "colour only" in one_line(capsys)
+
+
+def test_padding_to_the_image_size_pads_heights_with_the_table(with_depth):
+    data = open_training_data(with_depth, input="rgbd", image_size=SIZE + 16, batch=4)
+    items = next(iter(data.train))
+    x, cls, _ = data.batch_to(items, torch.device("cpu"))
+    assert x.shape == (4, 4, SIZE + 16, SIZE + 16) and cls.shape == (4, SIZE + 16, SIZE + 16)
+    top, left = data.pad
+    assert (x[:, 3, :top] == 0).all() and (x[:, 3, :, :left] == 0).all()  # the table's height
+    torch.testing.assert_close(x[:, :3, :top], torch.tensor(fill_values("rgb")).view(1, 3, 1, 1).expand(4, 3, top,
+                                                                                                        SIZE + 16))
+    torch.testing.assert_close(x[:, 3, top:top + SIZE, left:left + SIZE], items["depth"])
+    inputs = data.predict_inputs(2)
+    assert all(d.shape == (SIZE + 16, SIZE + 16) and s.rgb.shape[:2] == d.shape for s, d in inputs)
