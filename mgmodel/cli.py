@@ -10,8 +10,7 @@ import sys
 from mgdata.cliargs import one_line_errors
 from mgdata.options import add_config_flag, add_options, given, read_config
 
-from mgmodel.choices import DEVICES, SIZE_MISMATCH, TTA
-from mgmodel.options import TrainConfig
+from mgmodel.options import PredictOptions, TrainConfig
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -50,23 +49,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "unless --size-mismatch says to resize it (the grasp is mapped back to the original pixels) or "
                     "to run at its own size (the network is fully convolutional; right only at the same mm/px).")
     p.add_argument("image", metavar="IMAGE", help="RGB image file (PNG or JPEG)")
-    p.add_argument("--checkpoint", required=True, metavar="CKPT",
-                   help="RUN/best.pt or RUN/last.pt, or 'pretrained' (the shipped network)")
+    add_options(p, PredictOptions, only=("checkpoint",), required=("checkpoint",))
     p.add_argument("--out", required=True, metavar="MAPS.png",
                    help="output picture (.png or .jpg, in an existing folder; never the input image; an existing "
                         "file only with --force; written to a temporary name and renamed)")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
-    p.add_argument("--grid", action="store_true", help="write the 16 orientations as a grid")
-    p.add_argument("--depth", metavar="FILE",
-                   help="the depth image of IMAGE, for a checkpoint trained with --input rgbd or depth: .npy of float "
-                        "metres or a 16-bit PNG of millimetres, 0 where the sensor gave no reading (refused for an "
-                        "rgb checkpoint, which would ignore it)")
-    p.add_argument("--size-mismatch", choices=SIZE_MISMATCH, default="refuse",
-                   help="image not at the trained size: refuse (default), resize to it, or run at native size")
-    p.add_argument("--device", choices=DEVICES, default="auto")
-    p.add_argument("--tta", choices=TTA, default="none",
-                   help="test-time augmentation: none (default, the paper's) or flip (each rotated image also "
-                        "upside down, the two maps averaged)")
+    add_options(p, PredictOptions, skip=("checkpoint",))
     p.add_argument("--json", action="store_true", help="print the grasp as JSON")
     p.set_defaults(func=_predict)
     one_line_errors(p)
@@ -110,9 +98,10 @@ def _predict(args) -> int:
     from mgmodel.predict import predict_file
     from mgmodel.pretrained import resolve_checkpoint
 
-    result = predict_file(args.image, resolve_checkpoint(args.checkpoint), args.out, grid=args.grid,
-                          size_mismatch=args.size_mismatch,
-                          device=args.device, force=args.force, tta=args.tta, depth=args.depth)
+    opts = PredictOptions(**given(args, PredictOptions))
+    result = predict_file(args.image, resolve_checkpoint(opts.checkpoint), args.out, grid=opts.grid,
+                          size_mismatch=opts.size_mismatch, device=opts.device, force=args.force, tta=opts.tta,
+                          depth=opts.depth or None)
     if args.json:
         import json
 

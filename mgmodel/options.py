@@ -24,10 +24,10 @@ from mgdata.machine import cpu_count
 from mgdata.options import IMAGE_SIZES, fallbacks, flag_of, option, problems
 from mgdata.splits import SPLITS
 
-from mgmodel.choices import AMP_MODES, ARCHS, AUGMENT_CHOICES, DEVICES, INPUTS, PRESETS, REDUCTIONS
+from mgmodel.choices import AMP_MODES, ARCHS, AUGMENT_CHOICES, DEVICES, INPUTS, PRESETS, REDUCTIONS, SIZE_MISMATCH, TTA
 
 __all__ = ["ARCH_DEFAULTS", "CROP", "DEFAULTS", "MAX_EPOCHS", "MAX_STEPS", "PER_CPU", "RUN_FIELDS", "SESSION_FIELDS",
-           "UNRECORDED", "TrainConfig"]
+           "UNRECORDED", "PredictOptions", "TrainConfig"]
 
 #: What decides a run's results; on ``resume`` these come from the checkpoint, and a different
 #: explicit value is refused.
@@ -211,6 +211,31 @@ class TrainConfig:
         d = asdict(self)
         d["data"] = list(d["data"]) if d["data"] is not None else None
         return d
+
+
+@dataclass(frozen=True)
+class PredictOptions:
+    """How ``metagrasp predict`` runs the network on its image (the image and the output are its
+    arguments); each field declares its flag."""
+
+    checkpoint: str = option("", metavar="CKPT", help="RUN/best.pt or RUN/last.pt, or 'pretrained' (the shipped "
+                                                      "network)")
+    grid: bool = option(False, action="store_true", help="write the 16 orientations as a grid")
+    depth: str = option(
+        "", metavar="FILE",
+        help="the depth image of IMAGE, for a checkpoint trained with --input rgbd or depth: .npy of float metres "
+             "or a 16-bit PNG of millimetres, 0 where the sensor gave no reading (refused for an rgb checkpoint, "
+             "which would ignore it)")
+    size_mismatch: str = option("refuse", choices=SIZE_MISMATCH,
+                                help="image not at the trained size: refuse, resize to it, or run at native size")
+    device: str = option("auto", choices=DEVICES, help="auto: CUDA if present")
+    tta: str = option("none", choices=TTA,
+                      help="test-time augmentation: none (the paper's) or flip (each rotated image also upside "
+                           "down, the two maps averaged)")
+
+    def __post_init__(self):
+        for name, problem in problems(self):
+            raise DataError(f"{flag_of(name)}: {problem}")
 
 
 #: Each field's value when neither the command line nor a checkpoint gives one (MAG's: ``ARCH_DEFAULTS``).

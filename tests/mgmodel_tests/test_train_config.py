@@ -8,6 +8,7 @@ import json
 import pytest
 import torch
 
+from helpers import main_code
 from runs import train_run
 from metagrasp.recipe import train_settings
 from mgmodel.trainer import TrainConfig
@@ -60,3 +61,11 @@ def test_config_json_records_the_run_and_loads_back(shards, tmp_path, capsys):
     assert train_run(shards, tmp_path / "x", "--config", str(tmp_path / "bad.json")) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "unknown keys colour" in err
+
+
+@pytest.mark.slow
+def test_augmented_shards_train_unaugmented_by_default(shards, tmp_path):
+    augmented = tmp_path / "augmented.zarr"
+    assert main_code(["augment", shards[0], str(augmented)]) == 0
+    assert train_run([str(augmented)], tmp_path / "run", "--steps", "1") == 0
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["augment"] == "none"
