@@ -207,8 +207,7 @@ def _convert(args) -> int:
     from mgdata.progress import track
 
     from mgdata.errors import DataError
-    from mgdata.formats import MCAP_LOG, Merge, format_of, formats, get_format, output_format, write_episodes
-    from mgdata.migrate import mcap_version
+    from mgdata.formats import Merge, format_of, formats, get_format, output_format, write_episodes
     from mgdata.remote import on_local
     from mgdata.schema import CURRENT, parse_version
 
@@ -223,16 +222,21 @@ def _convert(args) -> int:
         writers = ", ".join(f.name for f in formats() if f.write)
         raise DataError(f"--to {args.to}: the {out.name} format is read only; write one of {writers}")
     found = {s: format_of(s) for s in sources}
-    logs = [s for s in sources if found[s] is MCAP_LOG]
     _claim(dest, [*given, *sources], args.force, folder=out.folder)
-    for s in logs:  # an old log is refused before any is converted, naming the one command that recovers it
+    for s in sources:  # an old file is refused before any is converted, naming the one command that upgrades it
+        fmt = found[s]
+        if fmt.migrate is None:
+            continue
         try:
-            version, current = on_local(s, mcap_version), CURRENT["metagrasp.grasp_episode"]
+            versions = on_local(s, fmt.migrate.versions) if fmt.seeks else fmt.migrate.versions(s)
         except DataError:
-            continue  # no episode to tell the version by: reading it says what is wrong
-        if parse_version(version) < parse_version(current):
-            raise DataError(f"{s}: episodes are v{version}, older than v{current}; run `metagrasp migrate {s} "
-                            f"--out NEW.mcap` first (it also recovers a truncated file), then convert NEW.mcap")
+            continue  # no record to tell the version by: reading it says what is wrong
+        for schema, version in versions:
+            if parse_version(version) < parse_version(CURRENT[schema]):
+                new = f"NEW{fmt.suffix or ''}"
+                also = " (it also recovers a truncated file)" if fmt.migrate.cut else ""
+                raise DataError(f"{s}: {schema} records are v{version}, older than v{CURRENT[schema]}; run "
+                                f"`metagrasp migrate {s} --out {new}` first{also}, then convert {new}")
     meshes = _carried_meshes(sources, found) if out.meshes else None
     merge = Merge(sources, renumber=args.renumber)
     episodes = track(merge, "converting", "episode")
