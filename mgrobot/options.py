@@ -73,7 +73,8 @@ class CollectConfig:
     objects: str = option("train", metavar="SET|DIR", help=OBJECTS_HELP)
     samples: int = option(6370, metavar="N", low=1, default_text="6370, the paper's",
                           help="episodes to collect; refused when the estimated size "
-                               "(≈ 560 kB per randomized episode at 224², 40 kB grey) exceeds the free disk space")
+                               "(≈ 710 kB per episode at 224² behind the realistic sensor; with --sensor ideal "
+                               "560 kB randomized, 40 kB grey) exceeds the free disk space")
     workers: int = option(1, metavar="N", low=1,
                           help=f"worker processes; at most {WORKERS_PER_CPU} per CPU and as many as the available "
                                "memory holds at ≈ 375 MB each (224²): more is refused, naming the bound")
@@ -113,8 +114,8 @@ class CollectConfig:
     sensor: str = option("realistic", choices=SENSORS,
                          help="the camera the recorded images come from: realistic (a structured-light RGB-D "
                               "camera's noisy colour, and its noisy, holed depth recorded beside it; "
-                              "mgrobot.sim.sensor) or ideal (the rendered images). Labels and the stored masks stay "
-                              "the simulator's; every episode records the sensor's parameters")
+                              "mgrobot.sim.sensor) or ideal (the rendered images, no depth). Labels and the stored "
+                              "masks stay the simulator's; every episode records the sensor's parameters")
     out: str = ""
 
     def __post_init__(self):

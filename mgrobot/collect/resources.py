@@ -13,7 +13,11 @@ carry pixel noise and textures, so their images barely compress — 103 kB per e
 shrinks them) — while the paper's grey scenes took 25 kB at 224² (28 kB with piles of up to 5;
 earlier, 66.6 kB of files at 1024²). The estimate takes ≈ 1.25× the randomized fit and ≈ 1.5×
 the grey one: 559 kB and 40 kB per episode at 224². Piles stayed inside both margins, so they get
-no term of their own.
+no term of their own. Those were images as rendered (``--sensor ideal``). Behind the realistic
+sensor (the default) the colour noise leaves no scene compressible and the sensor's float32 depth
+is recorded too: 133 kB per episode at 96² and 564 kB at 224² randomized, 117 and 507 kB grey
+(32 episodes at 224², 16 at 96²), ≈ 36 kB + 10.5 bytes per pixel; the estimate takes 1.25× that
+whatever the scene, 707 kB at 224².
 
 Bounds: at most :data:`WORKERS_PER_CPU` workers per CPU this process may use (more only queue for
 the same cores) and no more than the available memory holds at the estimate above: more is an
@@ -50,10 +54,12 @@ def worker_bytes(image_size: int, policy: str = "random") -> int:
     return 340 * _MiB + 384 * image_size * image_size + (NETWORK_BYTES if policy == "network" else 0)
 
 
-def episode_bytes(image_size: int, randomized: bool = True) -> int:
+def episode_bytes(image_size: int, randomized: bool = True, sensor: str = "realistic") -> int:
     """Estimated disk bytes of one episode (shard + log) at ``image_size``² images, above the measured
-    sizes (see above); ``randomized``: any scene randomization but ``none``."""
+    sizes (see above); ``randomized``: any scene randomization but ``none``; ``sensor``: the collection's."""
     pixels = image_size * image_size
+    if sensor != "ideal":
+        return int(45_000 + 13.2 * pixels)
     return int(32_000 + 10.5 * pixels) if randomized else int(36_000 + 0.08 * pixels)
 
 
@@ -107,7 +113,7 @@ def check_resources(config: CollectConfig, resume: bool = False) -> list[str]:
                                         + ("; resume on a machine with more memory" if resume else ""))
     out = Path(config.out)
     randomized = parse_randomize(config.randomize) is not None
-    each = episode_bytes(config.image_size, randomized)
+    each = episode_bytes(config.image_size, randomized, config.sensor)
     need = config.samples * each
     if resume and out.is_dir():
         need = max(0, need - _used_bytes(out))
@@ -116,7 +122,8 @@ def check_resources(config: CollectConfig, resume: bool = False) -> list[str]:
         if need > free:
             raise FieldError("samples", f"{config.samples} episodes at {config.image_size}² need ≈ {_size(need)} "
                                         f"more on disk, {_size(free)} is free where {out} is (≈ {_size(each)} "
-                                        f"per episode, {'randomized' if randomized else 'grey'} scenes); "
+                                        f"per episode, {'randomized' if randomized else 'grey'} scenes, "
+                                        f"{config.sensor} sensor); "
                                         "collect fewer, or into a folder on a larger disk")
         if need > free / 2:
             notes.append(f"--samples: the collection will take ≈ {_size(need)} of the {_size(free)} free "
