@@ -147,7 +147,9 @@ class _Run:
         self.step(f"train-{name}", f"train {arch} on {data.name} (augment {augment}, {self.scale.steps} steps)",
                   ["train", "--data", str(data), "--out", str(run), "--steps", str(self.scale.steps),
                    "--seed", str(self.args.seed), *settings, *TRAIN_FLAGS[arch], *resume])
-        return run / "best.pt" if (run / "best.pt").exists() else run / "last.pt"
+        # the budget's end: best.pt is picked by grasp-point precision on a few dozen held-out positives,
+        # noise that picked MAG's step 420 of 1,500 (docs/results.md)
+        return run / "last.pt"
 
     def evaluate(self, name: str, policy: str, checkpoint: Path, scenarios: list[str], sets: tuple[str, ...]) -> dict:
         ev = self.out / "eval" / name
