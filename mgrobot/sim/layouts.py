@@ -119,17 +119,21 @@ def place_object(scene: GraspScene, obj: PlacedObject, rng: np.random.Generator,
     obj.body.set_linear_damping(damping[0])
     obj.body.set_angular_damping(damping[1])
     if rested:
-        p = obj.entity.pose
-        world = Rotation.from_quat(np.roll(p.q, -1)).apply(model.vertices) + p.p
+        world = _world_vertices(obj)
         if np.abs(world[:, :2]).max() <= scene.config.workspace / 2 and world[:, 2].min() > -0.01:
             return obj
     scene.stats.rest_fallbacks += 1
     return place_object(scene, obj, rng, xy=given_xy, quat=model.rest_quat)
 
 
-def _lowest(obj: PlacedObject) -> float:
+def _world_vertices(obj: PlacedObject) -> np.ndarray:
+    """The object's mesh vertices where its body now is (world frame)."""
     p = obj.entity.pose
-    return float((Rotation.from_quat(np.roll(p.q, -1)).apply(obj.model.vertices)[:, 2] + p.p[2]).min())
+    return Rotation.from_quat(np.roll(p.q, -1)).apply(obj.model.vertices) + p.p
+
+
+def _lowest(obj: PlacedObject) -> float:
+    return float(_world_vertices(obj)[:, 2].min())
 
 
 def lost_why(scene: GraspScene, obj: PlacedObject, visible: int | None = None) -> str | None:
@@ -263,11 +267,6 @@ def place_apart(scene: GraspScene, models: list[ObjectModel], rng: np.random.Gen
     scene.settle()
 
 
-def _world_top(obj) -> float:
-    p = obj.entity.pose
-    return float((Rotation.from_quat(np.roll(p.q, -1)).apply(obj.model.vertices)[:, 2] + p.p[2]).max())
-
-
 def drop_pile(scene: GraspScene, models: list[ObjectModel], rng: np.random.Generator):
     """Drop the models one by one, in random 3-D orientations, into a box around the centre, then
     take the box away: the paper's "shaken in a box and emptied in a pile" (and VGN's pile scenes).
@@ -285,7 +284,7 @@ def drop_pile(scene: GraspScene, models: list[ObjectModel], rng: np.random.Gener
         pts, centre = _rotated(model, Rotation.from_quat(np.roll(q, -1)))
         room = np.maximum(PILE_BOX_HALF - 0.002 - (pts.max(0) - pts.min(0))[:2] / 2, 0.0)  # inside the walls
         xy = rng.uniform(-room, room)
-        top = max([_world_top(o) for o in scene.in_play()] + [0.0])
+        top = max([float(_world_vertices(o)[:, 2].max()) for o in scene.in_play()] + [0.0])
         pos = [xy[0] - centre[0], xy[1] - centre[1], top + 0.01 - pts[:, 2].min()]
         obj.body.kinematic = False
         obj.entity.set_pose(sapien.Pose(pos, q))
