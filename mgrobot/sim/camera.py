@@ -10,6 +10,8 @@ Frames: world z up, table top at z = 0. ``world_T_camera`` is camera→world in 
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from mgdata.records import Camera
@@ -46,6 +48,16 @@ def height_map(camera: Camera, depth: np.ndarray) -> np.ndarray:
     """Height over the table (m, float32) of what each pixel sees, from its depth along the optical
     axis; exact for a top-down or a tilted camera, since a ray's world z is linear in (u, v)."""
     a, b, c = camera.world_T_camera[2, :3] @ np.linalg.inv(camera.K)
-    rows, cols = depth.shape
+    height = float(camera.world_T_camera[2, 3])
+    if a == 0 and b == 0 and c == -1:  # exactly top-down, as configured: one float32 subtraction, the same bits
+        return (height - depth).astype(np.float32)
+    return (height + depth * _ray_z(float(a), float(b), float(c), *depth.shape)).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=8)
+def _ray_z(a: float, b: float, c: float, rows: int, cols: int) -> np.ndarray:
+    """World z of each pixel's ray at unit optical-axis depth (read only: kept for the next image of the
+    same camera pose, ≈ 0.3 ms at 224² to remake)."""
     ray_z = a * np.arange(cols)[None, :] + b * np.arange(rows)[:, None] + c
-    return (camera.world_T_camera[2, 3] + depth * ray_z).astype(np.float32)
+    ray_z.flags.writeable = False
+    return ray_z
