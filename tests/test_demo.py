@@ -11,6 +11,7 @@ from helpers import cli
 pytestmark = pytest.mark.sim
 
 
+@pytest.mark.slow  # ≈ 45 s of CPU: collect, train, three evaluations and a replay; each verb has its own fast tests
 @pytest.mark.timeout(900)
 def test_tiny_demo_writes_the_whole_report(tmp_path):
     """The one end-to-end run of the default selection: collect, train, evaluate, replay through the real verbs."""

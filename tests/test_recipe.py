@@ -12,6 +12,7 @@ from mgmodel.checkpoint import load_model
 from mgmodel.pretrained import REQUIRED_PROVENANCE, provenance, resolve_checkpoint
 
 
+@pytest.mark.slow  # ≈ 35 s of CPU: a collection, a training, a fine-tune and an export through the real verbs
 @pytest.mark.sim
 def test_tiny_recipe_collects_trains_and_exports_a_network_with_its_provenance(tmp_path, monkeypatch):
     out = tmp_path / "r"

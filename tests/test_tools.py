@@ -143,6 +143,7 @@ def test_the_data_efficiency_curve_refuses_bad_arguments_before_it_writes(tmp_pa
     assert message in proc.stderr.splitlines()[-1] and not (tmp_path / "curve").exists()
 
 
+@pytest.mark.slow  # whole trainings and evaluations: minutes; the refusals above stay in the default tier
 @pytest.mark.sim
 @pytest.mark.timeout(900)
 def test_bench_crop_and_the_data_efficiency_curve_run_real_trainings_and_evaluations(tmp_path):

@@ -29,6 +29,7 @@ def _losses(run) -> tuple[list[float], list[float]]:
     return [r["loss"] for r in lines if r["kind"] == "train"], [r["val_loss"] for r in lines if r["kind"] == "val"]
 
 
+@pytest.mark.slow  # ≈ 60 s of CPU: four torchrun trainings; test_trainer checks one DDP step in the default tier
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="torchrun's gloo group on a POSIX machine")
 def test_two_process_training_agrees_with_one_process_and_resumes_exactly(shards, tmp_path):
     """Same global batch (8 = 2 × 4): the runs differ only by batch norm's per-rank statistics (SyncBatchNorm

@@ -27,6 +27,7 @@ def collection(tmp_path_factory) -> Path:
     return out
 
 
+@pytest.mark.slow  # ≈ 30 s of CPU: seven verbs, each a fresh process; the test below keeps the folder's refusal
 def test_every_verb_takes_the_collection_folder(collection, tmp_path):
     d = str(collection)
     proc = cli("validate", d, check=0)
