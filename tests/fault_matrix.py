@@ -2,13 +2,11 @@
 
 Each entry names a fault and the ``FILE::TEST`` nodes that reproduce it through the real code.
 ``tests/test_fault_matrix.py`` checks that every node still exists, so a renamed or deleted test
-cannot leave a guarantee unbacked; ``python tests/fault_matrix.py --slow`` prints the slow-tier
-files among them, which ``.ci/run`` runs after the default tier.
+cannot leave a guarantee unbacked; those in the slow tier run in ``.ci/run``'s whole ``-m slow``
+pass after the default tier. ``python tests/fault_matrix.py`` prints the matrix.
 """
 
 from __future__ import annotations
-
-import sys
 
 F = "tests/mgdata_tests/test_validate_faults.py"
 F2 = "tests/mgdata_tests/test_faults_round2.py"
@@ -89,17 +87,10 @@ MATRIX: dict[str, list[str]] = {
     ],
 }
 
-#: Files of the matrix whose tests are in the slow tier, which ``.ci/run`` runs with ``-m slow``.
-SLOW_FILES = (D, RS, U, "tests/mgrobot_tests/test_disk_estimate.py")
-
-
 def nodes() -> list[str]:
     return [node for tests in MATRIX.values() for node in tests]
 
 
 if __name__ == "__main__":
-    if sys.argv[1:] == ["--slow"]:
-        print(" ".join(SLOW_FILES))
-    else:
-        for fault, tests in MATRIX.items():
-            print(f"{fault}:\n  " + "\n  ".join(tests))
+    for fault, tests in MATRIX.items():
+        print(f"{fault}:\n  " + "\n  ".join(tests))

@@ -1,9 +1,10 @@
-"""The fault matrix names only tests that exist, and the slow tier CI runs holds its slow ones."""
+"""The fault matrix names only tests that exist, and CI runs its slow ones: it runs the whole slow tier."""
 
 import ast
+import shlex
 from pathlib import Path
 
-from fault_matrix import MATRIX, SLOW_FILES, nodes
+from fault_matrix import MATRIX, nodes
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -27,8 +28,12 @@ def test_every_node_of_the_matrix_is_a_test_that_exists():
     assert all(tests for tests in MATRIX.values())
 
 
-def test_every_slow_test_of_the_matrix_is_in_a_file_ci_runs_slow():
-    slow = [n for n in nodes() if _tests(n.split("::")[0])[n.split("::")[1]]]
-    outside = [n for n in slow if n.split("::")[0] not in SLOW_FILES]
-    assert slow and not outside, f"slow tests CI would not run: {outside}"
-    assert "python tests/fault_matrix.py --slow" in (ROOT / ".ci" / "run").read_text()
+def test_every_slow_test_of_the_matrix_runs_in_ci():
+    """``.ci/run`` runs ``-m slow`` over the whole of testpaths: no file list that a new slow test could miss."""
+    assert any(_tests(n.split("::")[0])[n.split("::")[1]] for n in nodes())
+    runs = [shlex.split(line) for line in (ROOT / ".ci" / "run").read_text().splitlines()
+            if line.strip().startswith(("bash tools/run.sh test", "exec bash tools/run.sh test"))]
+    slow = [argv[argv.index("test") + 1:] for argv in runs if "slow" in argv]
+    assert slow, "CI runs no slow tier"
+    assert all(not a.startswith("tests") and not a.endswith(".py") for a in slow[0]), slow[0]
+    assert runs[0][runs[0].index("test") + 1:] == [], "CI first runs the README's test command as it is"
