@@ -42,8 +42,8 @@ def option(default=None, *, help: str, flag: str | None = None, metavar: str | N
     """A config field that is also a command-line option.
 
     ``choices``: the allowed values, or a function returning them (a registry that grows after the
-    class is defined); ``low``/``high`` bound a number (inclusive; ``off``, e.g. 0, is allowed outside them and means
-    "none"); ``fallback`` is the value a field whose default is None resolves to (a field that
+    class is defined); ``low``/``high`` bound a number (inclusive; ``off``, e.g. 0, is allowed
+    outside them and means "none"); ``fallback`` is the value a field whose default is None resolves to (a field that
     defers to a stored run first, as train's do); ``default_text`` says the default where it is no
     plain value ("the shards' size"); ``action`` ``store_true``/``store_false`` makes a switch
     (``flag`` then names it, e.g. ``--no-confirm``), ``both`` a pair (``--clip``/``--no-clip``);
@@ -122,10 +122,10 @@ def _scalar(f: dataclasses.Field):
             break
     if kind is bool:
         raise TypeError(f"option {f.name}: a bool option is a switch; give action='store_true' or 'store_false'")
-    return _number(kind, flag_of(f)) if kind in (int, float) else kind
+    return _number(kind) if kind in (int, float) else kind
 
 
-def _number(kind, flag: str):
+def _number(kind):
     word = "a whole number" if kind is int else "a number"
 
     def parse(text: str):
