@@ -69,7 +69,8 @@ def _worker(conn, config: dict, worker: int, out: str, precook: bool = False) ->
             collector.scene.remove_object(collector.scene.add_object(model))
     conn.send({"warm_up_s": collector.warm_up()})
     ids = range(worker * 10**6, (worker + 1) * 10**6)
-    with ShardSink(out, worker, ids, image_size=cfg.image_size, block=cfg.block) as sink:
+    with ShardSink(out, worker, ids, image_size=cfg.image_size, block=cfg.block,
+                   has_depth=not collector.sensor.ideal) as sink:
         while (command := conn.recv()) is not None:
             mode, count = command
             stats, before = WorkerStats(), collector.sim_totals()

@@ -2,9 +2,9 @@
 """Write the frozen schema-1.0 fixtures in tests/fixtures/v1_0/ (an MCAP file and a Zarr shard).
 
 Version 1.0 episodes had no scene.texture_id / scene.lighting_id (nor 1.2's trajectory.object_pose, nor 1.3's
-scene.randomization and objects[].source), and 1.0 shards had no next_episode_id / episode_schema_version. The
-files are committed; this script documents how they were made, and a smoke test checks that it still makes the same
-content.
+scene.randomization and objects[].source, nor 1.4's sensor), and 1.0 shards had no next_episode_id /
+episode_schema_version. The files are committed; this script documents how they were made, and a smoke test checks
+that it still makes the same content.
 """
 
 from __future__ import annotations
@@ -28,7 +28,8 @@ def downgrade_episode(doc: dict) -> dict:
     scene = {k: v for k, v in doc["scene"].items() if k not in ("texture_id", "lighting_id", "randomization")}
     scene["objects"] = [{k: v for k, v in o.items() if k != "source"} for o in scene["objects"]]
     trajectory = {k: v for k, v in doc["trajectory"].items() if k != "object_pose"}
-    return {**doc, "scene": scene, "trajectory": trajectory, "schema_version": "1.0"}
+    old = {k: v for k, v in doc.items() if k != "sensor"}
+    return {**old, "scene": scene, "trajectory": trajectory, "schema_version": "1.0"}
 
 
 def main(out: str = "tests/fixtures/v1_0") -> None:

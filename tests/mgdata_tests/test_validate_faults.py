@@ -17,7 +17,8 @@ import pytest
 import zarr
 
 from mgdata.formats import iter_episodes, write_episodes
-from mgdata.records import episodes_equal
+from mgdata.records import EPISODE_SCHEMA, episodes_equal
+from mgdata.schema import CURRENT
 from mgdata.synthetic import synthetic_episode
 from mgdata.zarr import ZarrShard
 
@@ -276,7 +277,8 @@ def test_a_truncated_v1_0_mcap_is_recovered_by_one_command(tmp_path):
     one_line(cli("migrate", cut), 2, r"truncated MCAP .*`metagrasp migrate .*cut.mcap --out NEW.mcap`")
     fixed = tmp_path / "fixed.mcap"
     out = cli("migrate", cut, "--out", fixed, check=0).stdout
-    assert re.search(r"recovered 2 complete episodes of .*cut.mcap into .*fixed.mcap \(v1\.3\)", out), out
+    now = re.escape(CURRENT[EPISODE_SCHEMA])  # migrated to the current version, whatever it is
+    assert re.search(rf"recovered 2 complete episodes of .*cut.mcap into .*fixed.mcap \(v{now}\)", out), out
     assert digest(cut) == before and not (tmp_path / "x.zarr").exists()
     one_line(cli("validate", fixed), 0, r"^ok .*: mcap, 2 episodes", "stdout")
     fresh = [synthetic_episode(i, seed=7, size=32, shard="fixture-v1_0") for i in range(2)]

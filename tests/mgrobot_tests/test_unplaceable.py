@@ -65,7 +65,8 @@ def test_an_unplaceable_object_costs_its_attempts_and_the_evaluation_goes_on():
     why = doc["unplaceable"]["why"]["speck"]
     assert "not in view after 5 placements" in why and "too small to see" in why
     assert "larger than the workspace" not in why
-    assert "2 not made (unplaceable: speck 2)" in format_table([r]).splitlines()[-1]
+    *_, counts, _, sensor = format_table([r]).splitlines()
+    assert "2 not made (unplaceable: speck 2)" in counts and sensor.startswith("Sensor:")
 
 
 def _meshes(folder):
