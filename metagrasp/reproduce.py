@@ -58,9 +58,9 @@ class Scale(NamedTuple):
 #: test (as small as the tools allow: 64² images, whole-image training, one grasp per object, one round).
 SCALES = {
     "tiny": Scale(16, 4, 1, 1, 64, 0, "≈ 5-7 min (measured at load 10-12)"),
-    "small": Scale(1000, 1500, 5, 3, 224, CROP, "≈ 25 min idle, ≈ 1 h at load 5-10 (estimated: one collection "
-                                                "took 6.1 min, one training 9.7 min, 120 attempts 34 s at that load)"),
-    "paper": Scale(6370, 10000, 20, 10, 224, CROP, "≈ 2 h idle, ≈ 7 h at load 5-10 (estimated from the same steps)"),
+    "small": Scale(1000, 1500, 5, 3, 224, CROP, "≈ 1 h at load 4-27 (measured: 57 min from two collections made "
+                                                "before, which took 6 min)"),
+    "paper": Scale(6370, 10000, 20, 10, 224, CROP, "≈ 4 h idle (estimated from the small run's steps)"),
 }
 
 #: The paper's numbers (metagrasp-paper.tex, Table I and §V): (rate %, ± %) or (successes, attempts).
