@@ -11,7 +11,10 @@ import pytest
 
 from helpers import REPO, python_env
 
-ARGS = ["--batch", "8", "--predict-episodes", "1", "--threads", "1", "--no-progress", "--lr", "0.01"]
+# whole images, no augmentation, the clipped loss (the settings the tolerances were set on): both runs see
+# the same pixels, so their losses can be compared
+ARGS = ["--batch", "8", "--predict-episodes", "1", "--threads", "1", "--no-progress", "--lr", "0.01",
+        "--augment", "none", "--crop", "0", "--clip"]
 
 
 def _train(nproc: int, out, *extra) -> subprocess.CompletedProcess:
