@@ -114,6 +114,18 @@ def sigkill(proc: subprocess.Popen, group: bool = False, timeout: float = 30) ->
     return proc.returncode
 
 
+def exit_after(proc: subprocess.Popen, stop: int, timeout: float = 60) -> int:
+    """Send ``stop`` to ``proc`` and return its exit status; past ``timeout`` (a loaded machine gets
+    that much) kill it and fail with the end of what it wrote to stderr."""
+    proc.send_signal(stop)
+    try:
+        return proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, err = proc.communicate()
+        raise AssertionError(f"still running {timeout:.0f} s after signal {stop}; stderr ends: {(err or '')[-1500:]}")
+
+
 def digest(*paths) -> dict:
     """Every file under ``paths`` (files or folders) with its SHA-256: equal digests, identical bytes."""
     out = {}

@@ -21,7 +21,7 @@ from mgdata.synthetic import synthetic_episode
 from mgrobot.replay.select import LABELS, Selection, matches, parse_ids, select
 from mgrobot.replay.server import DEFAULT_URL, grpc_url
 
-from helpers import REPO, cli, free_port, python_env, write_log, write_shard
+from helpers import cli, exit_after, free_port, start_python, write_log, write_shard
 
 RERUN = [sys.executable, "-m", "rerun_cli"]
 
@@ -166,8 +166,8 @@ def test_connect_without_a_url_is_rerun_default(verb):
 
 @pytest.mark.parametrize("stop, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_serve_until_stopped(shard, stop, code):
-    proc = subprocess.Popen([sys.executable, "-m", "metagrasp.cli", "view", shard, "--serve"], cwd=REPO,
-                            env=python_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = start_python("-m", "metagrasp.cli", "view", shard, "--serve", stdout=subprocess.PIPE,
+                        stderr=subprocess.PIPE, text=True)
     try:
         lines = [proc.stdout.readline() for _ in range(2)]
         assert lines[0].startswith("logged 12 episodes to rerun+http://127.0.0.1:"), lines
@@ -176,8 +176,7 @@ def test_serve_until_stopped(shard, stop, code):
         opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
         with opener.open(url, timeout=10) as page:
             assert page.status == 200 and b"<html" in page.read().lower()
-        proc.send_signal(stop)
-        assert proc.wait(20) == code
+        assert exit_after(proc, stop) == code
         with pytest.raises(OSError):
             opener.open(url, timeout=2)
     finally:

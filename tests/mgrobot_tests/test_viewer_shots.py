@@ -10,7 +10,6 @@ catch it half-loaded. The pictures are kept under the test's tmp folder.
 import os
 import signal
 import subprocess
-import sys
 import time
 
 import cv2
@@ -21,7 +20,7 @@ import rerun as rr
 from mgdata.mcap import read_mcap
 from mgdata.inspect import GREEN
 
-from helpers import REPO, cli, free_port, python_env
+from helpers import REPO, cli, exit_after, free_port, start_python
 
 pytestmark = [pytest.mark.slow, pytest.mark.sim]
 
@@ -157,8 +156,8 @@ def test_view_shows_pre_and_post_side_by_side(trials, tmp_path):
 def test_a_viewer_connecting_to_serve_later_gets_every_episode(trials):
     """``--serve`` logs before anyone watches: its proxy keeps the recording for the viewers that come."""
     n = len(list(read_mcap(trials)))
-    proc = subprocess.Popen([sys.executable, "-m", "metagrasp.cli", "view", trials, "--serve"], cwd=REPO,
-                            env=python_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = start_python("-m", "metagrasp.cli", "view", trials, "--serve", stdout=subprocess.PIPE,
+                        stderr=subprocess.PIPE, text=True)
     shots = None
     try:
         logged = proc.stdout.readline()
@@ -172,5 +171,4 @@ def test_a_viewer_connecting_to_serve_later_gets_every_episode(trials):
     finally:
         if shots is not None:
             shots.close()
-        proc.send_signal(signal.SIGINT)
-        assert proc.wait(20) == 130
+        assert exit_after(proc, signal.SIGINT) == 130
