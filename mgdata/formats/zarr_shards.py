@@ -26,7 +26,6 @@ from mgdata.records import EPISODE_SCHEMA, Episode
 from mgdata.schema import CURRENT
 from mgdata.zarr import (AUG_COLUMNS, AUGMENTED_KIND, COLUMNS, DATASET_SCHEMA, AugmentedShard, ZarrShard, ZarrWriter,
                          open_dataset)
-from mgdata.zarr.augmented import AUG_IMAGES
 from mgdata.zarr.episodes import parse_meta
 from mgdata.zarr.store import (META, error_line, has_checksums, missing_ranges, open_group, stored_keys,
                                unindexed_ranges)
@@ -152,6 +151,11 @@ class _Arrays:
                 f"image cannot be found; `metagrasp convert` into a new shard adds them")
 
 
+def _image_arrays(shard) -> list[str]:
+    """The per-sample image arrays a shard holds (rgb, masks, and depth where it has it), in field order."""
+    return [name for name in shard.fields if name in shard.arrays and shard.arrays[name].ndim > 1]
+
+
 def _validate_episodes(path: str, report: Report) -> None:
     shard = ZarrShard(path)
     attrs, n = shard.attrs, len(shard)
@@ -160,7 +164,7 @@ def _validate_episodes(path: str, report: Report) -> None:
     arrays = _Arrays(shard.arrays, n, report, shard.sparse)
     columns = {name: arrays.column(name, dtype) for name, dtype in COLUMNS.items() if name in shard.arrays}
     metas = arrays.column(META, object) if n else []
-    images = [name for name in shard.fields if name in shard.arrays and shard.arrays[name].ndim > 1]
+    images = _image_arrays(shard)
     ids: set[int] = set()
     for start, stop, block in arrays.images(images, shard.block_size):
         for i in range(start, stop):
@@ -237,7 +241,7 @@ def _validate_augmented(path: str, report: Report) -> None:
     report.kind, report.unit, report.episodes = "augmented zarr", "samples", n
     arrays = _Arrays(shard.arrays, n, report, shard.sparse)
     col = {name: arrays.column(name, dtype) for name, dtype in AUG_COLUMNS.items()}
-    for _ in arrays.images(AUG_IMAGES, shard.block_size):
+    for _ in arrays.images(_image_arrays(shard), shard.block_size):
         pass  # decoding is the check: absent, cut or flipped chunks are recorded as damage
     sources, variants, objects = attrs.get("sources", []), attrs.get("variants", []), attrs.get("objects", [])
     sizes = np.array([s.get("count", 0) for s in sources] or [0], np.int64)

@@ -21,6 +21,7 @@ from mgdata.augment import VARIANTS, AugmentedShard, AugmentedView, augment, aug
 from mgdata.errors import DataError
 from mgdata.labels import LabelConfig, label_map
 from mgdata.synthetic import synthetic_episode
+from mgdata.validate import validate_path
 from mgmodel.checkpoint import load_checkpoint, load_model
 from mgmodel.depth import fill_values, height_image, pad_depth
 from mgmodel.infer import predict
@@ -174,6 +175,13 @@ def test_materialized_shard_carries_depth_as_the_lazy_view(with_depth, tmp_path)
         np.testing.assert_array_equal(shard.depth(j), view.depth(j))
     batch = next(iter(GraspDataset([str(dst)], depth=True, batch_size=4)))
     assert batch["depth"].shape == (4, SIZE, SIZE)
+    assert validate_path(str(dst)).ok
+    chunk = next(p for p in sorted((dst / "depth" / "c").rglob("*")) if p.is_file())
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0x80
+    chunk.write_bytes(bytes(data))
+    report = validate_path(str(dst))
+    assert not report.ok and any(line.startswith("depth samples") for line in report.damaged), report.line()
 
 
 # ---- train, checkpoint, predict
