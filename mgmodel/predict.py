@@ -90,7 +90,7 @@ def predict_file(image_path: str, checkpoint: str, out: str, grid: bool = False,
                         f"image {image.shape[1]}x{image.shape[0]}; they must be the same size")
     if device == "cuda" and not torch.cuda.is_available():
         raise DataError("device: cuda asked for, but torch sees no CUDA device; use --device cpu or auto")
-    check_output(out, (image_path, checkpoint), force)
+    check_output(out, (image_path, checkpoint, *([depth] if depth is not None else [])), force)
     dev = "cuda" if device in ("auto", "cuda") and torch.cuda.is_available() else "cpu"
     model, ckpt = load_model(checkpoint, dev)
     seen = ckpt["model_config"].input

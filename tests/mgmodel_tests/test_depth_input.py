@@ -220,6 +220,10 @@ def test_each_input_trains_checkpoints_and_predicts(seen, with_depth, tmp_path, 
                      "--force", "--depth", str(f), "--json"]) == 0
     a, b = capsys.readouterr().out.strip().splitlines()
     assert a == b
+    kept = png.read_bytes()
+    assert main(["predict", str(image), "--checkpoint", str(out / "last.pt"), "--out", str(png), "--force",
+                 "--depth", str(png)]) == 2  # the output picture never replaces the depth it read
+    assert png.read_bytes() == kept and str(png) in one_line(capsys)
     assert main(["predict", str(image), "--checkpoint", str(out / "last.pt"), "--out",
                  str(tmp_path / "m.png"), "--force"]) == 2
     assert "pass --depth FILE" in one_line(capsys)
