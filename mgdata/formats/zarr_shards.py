@@ -280,11 +280,10 @@ def _validate_augmented(path: str, report: Report) -> None:
 
 def _versions(path: str) -> list[tuple[str, str]]:
     """The root's dataset version, then its episodes' (from the first record; current when empty)."""
-    try:
-        group = zarr.open_group(path, mode="r", zarr_format=3)
-        attrs = dict(group.attrs)
-    except Exception as e:  # zarr raises many types for a broken store
-        raise DataError(f"{path}: not a readable Zarr v3 group ({type(e).__name__})") from None
+    group = open_group(path, read_only=True)  # local or a URL, broken metadata a one-line DataError
+    if group is None:
+        raise DataError(f"{path}: not a readable Zarr v3 group (no Zarr node there)")
+    attrs = dict(group.attrs)
     if attrs.get("schema") != DATASET_SCHEMA:
         raise DataError(f"{path}: schema is {attrs.get('schema')!r}, expected {DATASET_SCHEMA!r}")
     episodes = CURRENT[EPISODE_SCHEMA]
