@@ -49,9 +49,6 @@ def train_settings(crop: int = CROP, lr: str | None = None) -> tuple[str, ...]:
     return (*(("--crop", str(crop)) if crop != CROP else ()), *(("--lr", lr) if lr is not None else ()))
 
 
-TRAIN_SETTINGS = train_settings()
-
-
 class Scale(NamedTuple):
     samples: int  # CGS episodes of the first collection
     pile_samples: int  # CGS episodes of the pile collection beside it (0: none)
@@ -159,7 +156,7 @@ def run_recipe(args) -> int:
                                                        else "")
         _step(f"{next(n)}/{total} train {what}",
               ["train", "--data", *map(str, collected), "--out", str(member), "--steps", str(steps),
-               "--seed", str(args.seed + k), *split, *TRAIN_SETTINGS, *_resume(member / "last.pt")])
+               "--seed", str(args.seed + k), *split, *_resume(member / "last.pt")])
     for r in range(1, rounds + 1):
         policy_data, tuned = out / f"on-policy-{r}", out / f"tuned-{r}"
         _step(f"{next(n)}/{total} on-policy round {r}: the network picks every grasp of a new collection",
@@ -170,7 +167,7 @@ def run_recipe(args) -> int:
         _step(f"{next(n)}/{total} on-policy round {r}: fine-tune it on all the data so far",
               ["train", "--data", *map(str, collected), "--out", str(tuned), "--init", str(_best(run)),
                "--steps", str(scale.round_steps), "--seed", str(args.seed), "--eval-every",
-               str(max(1, scale.round_steps // 3)), *split, *train_settings(CROP, TUNE_LR),
+               str(max(1, scale.round_steps // 3)), *split, *train_settings(lr=TUNE_LR),
                *_resume(tuned / "last.pt")])
         run = tuned
     best = _best(run)
