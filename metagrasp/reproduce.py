@@ -37,11 +37,11 @@ TEXTURES = {"T1": "checker", "T2": "wood", "T3": "cloth"}
 OBJECTS = "procedural"
 SENSING = ("RGB-only network; collected and evaluated with `--sensor ideal` (rendered RGB image, the simulator's "
            "object masks)")
-#: Each arch's training flags beyond the recipe's, passed explicitly. The recipe's "official" loss
-#: (sum / B·H·W·3) and unbalanced batches were tuned for 10,000 steps and leave a 1,500-step AIN with no
-#: graspable pixel right; the AIN gets the per-labeled-pixel mean and the official release's balanced
-#: batches, MAG keeps Zeng et al.'s weighted mean, which made it learn (docs/results.md).
-TRAIN_FLAGS = {"metagrasp": ("--reduction", "labeled", "--balanced"), "mag-bg": ("--reduction", "weight")}
+#: Each arch's training flags beyond the recipe's, passed explicitly. The AIN trains with the recipe's
+#: own settings, which learn by 10,000 steps on the small scale's 1,000 CGS episodes (held-out graspable
+#: accuracy 0.19; at 1,500 steps every loss normalisation tried stayed near 0); MAG keeps Zeng et al.'s
+#: weighted mean, which made it learn (docs/results.md).
+TRAIN_FLAGS = {"metagrasp": (), "mag-bg": ("--reduction", "weight")}
 
 
 class Scale(NamedTuple):
@@ -58,8 +58,8 @@ class Scale(NamedTuple):
 #: test (as small as the tools allow: 64² images, whole-image training, one grasp per object, one round).
 SCALES = {
     "tiny": Scale(16, 4, 1, 1, 64, 0, "≈ 5-7 min (measured at load 10-12)"),
-    "small": Scale(1000, 1500, 5, 3, 224, CROP, "≈ 1 h at load 4-27 (measured: 57 min from two collections made "
-                                                "before, which took 6 min)"),
+    "small": Scale(1000, 10000, 5, 3, 224, CROP, "≈ 2 h idle (estimated: 13-15 min per network, 5 networks, "
+                                                 "and 6 min of collection)"),
     "paper": Scale(6370, 10000, 20, 10, 224, CROP, "≈ 4 h idle (estimated from the small run's steps)"),
 }
 
@@ -269,7 +269,8 @@ def run_reproduce(args) -> int:
             net = run.train(f"augment-{mode}", cgs, augment=mode)
             cells |= cells_of(mode, run.evaluate(f"augment-{mode}-singular", "network", net, ["singular"], SETS))
     command = f"metagrasp reproduce --table {' '.join(args.table)} --scale {args.scale} --seed {args.seed}"
-    losses = ", ".join(f"{arch} `{' '.join(flags)}`" for arch, flags in TRAIN_FLAGS.items())
+    losses = ", ".join(f"{arch} `{' '.join(flags)}`" if flags else f"{arch} the recipe's settings"
+                       for arch, flags in TRAIN_FLAGS.items())
     header = (f"`{command}`: {scale.samples} episodes per collection, {scale.steps} steps per network "
               f"({losses}), {scale.grasps} grasp(s) per object, {scale.rounds} round(s); {SENSING}.")
     pages = report(cells, header)

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from helpers import cli
-from metagrasp.reproduce import CLAIMS, PAPER, TRAIN_FLAGS, cells_of, report, verdict
+from metagrasp.reproduce import CLAIMS, PAPER, cells_of, report, verdict
 from mgrobot.evaluation.stats import Rate
 
 
@@ -79,7 +79,7 @@ def test_tiny_reproduction_writes_the_tables_and_resumes(tmp_path):
     results = json.loads((out / "results.json").read_text())
     for name in ("table1.md", "table2.md", "ablation.md"):
         text = (out / name).read_text()
-        assert "--sensor ideal" in text and f"metagrasp `{' '.join(TRAIN_FLAGS['metagrasp'])}`" in text
+        assert "--sensor ideal" in text and "metagrasp the recipe's settings" in text
     for data in ("data-cgs", "data-random"):  # the paper's sensing in the training data too
         assert json.loads((out / data / "collect.json").read_text())["config"]["sensor"] == "ideal"
     cells = results["cells"]
@@ -93,7 +93,7 @@ def test_tiny_reproduction_writes_the_tables_and_resumes(tmp_path):
         "train-mag": ("mag-bg", "random", 4), "train-augment-flip": ("metagrasp", "flip", 4),
         "train-augment-none": ("metagrasp", "none", 4)}  # one budget
     assert {v["train_config"]["arch"]: (v["train_config"]["reduction"], v["train_config"]["balanced"])
-            for v in trained.values()} == {"metagrasp": ("labeled", True), "mag-bg": ("weight", False)}
+            for v in trained.values()} == {"metagrasp": ("official", False), "mag-bg": ("weight", False)}
     configs = {d.name: json.loads((d / "results.json").read_text())["options"]
                for d in (out / "eval").iterdir()}
     assert {c["sensor"] for c in configs.values()} == {"ideal"} and len({c["seed"] for c in configs.values()}) == 1
