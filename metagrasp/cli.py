@@ -21,7 +21,7 @@ import warnings
 from mgdata.errors import first_line
 
 VERBS = {  # module -> the verbs its register() adds (tests/test_base_install.py checks the two agree)
-    "mgdata.cli": ("validate", "inspect", "convert", "migrate", "augment"),
+    "mgdata.verbs.cli": ("validate", "inspect", "convert", "migrate", "augment"),
     "mgdata.export.cli": ("export",),
     "mgrobot.cli": ("collect", "evaluate", "view", "replay", "objects"),
     "mgmodel.cli": ("train", "predict"),

@@ -63,7 +63,7 @@ def _step(title: str, argv: list[str]) -> None:
 
 
 def run_demo(args) -> int:
-    from mgdata.atomic import write_text
+    from mgdata.files.atomic import write_text
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -124,7 +124,7 @@ def run_demo(args) -> int:
 
 def _held_out_image(data: Path, checkpoint: Path, dest: Path) -> Path | None:
     """The pre-grasp image of an episode whose object the training run held out."""
-    from mgdata.inspect import write_png
+    from mgdata.files.atomic import write_png
     from mgdata.zarr import open_dataset
     from mgmodel.checkpoint import load_checkpoint
 

@@ -125,7 +125,7 @@ class _Run:
             print(f"\n== {title}: done already ({done})", file=sys.stderr)
             return
         started = time.perf_counter()
-        from mgdata.atomic import write_text
+        from mgdata.files.atomic import write_text
 
         run_step("reproduce", title, argv)
         self.timings[name] = round(self.timings.get(name, 0) + time.perf_counter() - started, 1)
@@ -243,7 +243,7 @@ def report(cells: dict, header: str) -> dict[str, str]:
 
 
 def run_reproduce(args) -> int:
-    from mgdata.atomic import write_text
+    from mgdata.files.atomic import write_text
 
     scale = SCALES[args.scale]
     tables = set(args.table)

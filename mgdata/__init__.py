@@ -14,11 +14,12 @@ import importlib
 __version__ = "0.1.0"
 
 _EXPORTS = {
-    "open_dataset": "mgdata.dataset", "iter_episodes": "mgdata.dataset", "read_collection": "mgdata.dataset",
-    "expand_inputs": "mgdata.dataset", "write_episodes": "mgdata.formats", "validate_path": "mgdata.validate",
+    "open_dataset": "mgdata.datasets.dataset", "iter_episodes": "mgdata.datasets.dataset",
+    "read_collection": "mgdata.datasets.dataset", "expand_inputs": "mgdata.datasets.dataset",
+    "write_episodes": "mgdata.formats", "validate_path": "mgdata.verbs.validate",
     "migrate_path": "mgdata.migrate", "export_lerobot": "mgdata.export", "read_mcap": "mgdata.mcap",
-    "McapWriter": "mgdata.mcap", "ZarrWriter": "mgdata.zarr", "Episode": "mgdata.records",
-    "TrainingSample": "mgdata.records", "DataError": "mgdata.errors",
+    "McapWriter": "mgdata.mcap", "ZarrWriter": "mgdata.zarr", "Episode": "mgdata.episode.records",
+    "TrainingSample": "mgdata.episode.records", "DataError": "mgdata.errors",
 }
 
 __all__ = ["__version__", *sorted(_EXPORTS)]

@@ -20,7 +20,7 @@ import os
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
-from mgdata.atomic import write_json
+from mgdata.files.atomic import write_json
 from mgdata.errors import DataError
 
 __all__ = ["CONFIG_FILE", "IMAGE_SIZE", "IMAGE_SIZES", "add_config_flag", "add_options", "declared", "fallbacks",

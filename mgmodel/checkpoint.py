@@ -13,9 +13,9 @@ its further members, trained with other seeds; ``model_state`` stays the first m
 Only plain containers, numbers, strings and tensors go in, so :func:`load_checkpoint` can use
 ``torch.load(weights_only=True)``: opening a checkpoint never runs code from the file. A newer
 major format is refused (its layout is unknown); a newer minor one loads, as minors only add keys.
-Before that, every member of the archive is read against its CRC-32 (:mod:`mgdata.archive`): torch
+Before that, every member of the archive is read against its CRC-32 (:mod:`mgdata.files.archive`): torch
 itself never compares them, so a flipped byte in the weights would load as a wrong number.
-Writes go to a temporary file that is renamed into place (:mod:`mgdata.atomic`), so a killed run
+Writes go to a temporary file that is renamed into place (:mod:`mgdata.files.atomic`), so a killed run
 keeps its previous checkpoint intact.
 """
 
@@ -34,8 +34,8 @@ import numpy as np
 import torch
 
 from mgdata import __version__ as MGDATA_VERSION
-from mgdata.archive import check_archive
-from mgdata.atomic import atomic_path
+from mgdata.files.archive import check_archive
+from mgdata.files.atomic import atomic_path
 from mgdata.errors import DataError
 
 from mgmodel.nets import Ensemble, ModelConfig
@@ -96,7 +96,7 @@ def make_checkpoint(*, model_config: ModelConfig, model_state: dict, optimizer_s
 
 
 def save_checkpoint(path: str | os.PathLike, checkpoint: dict) -> Path:
-    """Write atomically (:func:`mgdata.atomic.atomic_path`): a killed run keeps its previous checkpoint."""
+    """Write atomically (:func:`mgdata.files.atomic.atomic_path`): a killed run keeps its previous checkpoint."""
     path = Path(path)
     with atomic_path(path) as tmp:
         torch.save(checkpoint, tmp)

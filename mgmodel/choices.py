@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from mgdata.sampler import AUGMENT_MODES
+from mgdata.datasets.sampler import AUGMENT_MODES
 
 __all__ = ["AMP_MODES", "ARCHS", "AUGMENT_CHOICES", "DEVICES", "INPUTS", "PRESETS", "REDUCTIONS", "SIZE_MISMATCH",
            "TTA"]

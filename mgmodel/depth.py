@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from mgdata.errors import DataError
-from mgdata.labels import TABLE_GREY
+from mgdata.episode.labels import TABLE_GREY
 
 __all__ = ["HEIGHT_SCALE_M", "compose", "fill_values", "height_image", "pad_depth", "table_distance"]
 

@@ -1,6 +1,6 @@
 """16-rotation inference (paper eq. 1–2, §III-D) and affordance pictures.
 
-Sign convention, shared with :mod:`mgdata.labels`: image coordinates x right, y down; a grasp of
+Sign convention, shared with :mod:`mgdata.episode.labels`: image coordinates x right, y down; a grasp of
 angle θ closes along (cos θ, sin θ), θ measured from +x towards +y (clockwise on screen). The
 network only sees horizontal grasps, so for orientation k (θ_k = k·π/8) the input is rotated by
 −θ_k, which turns direction θ_k onto +x; that is ``cv2.getRotationMatrix2D(c, +degrees(θ_k))``,
@@ -41,9 +41,9 @@ import torch
 import torch.nn.functional as F
 
 from mgdata.errors import DataError
-from mgdata.inspect import write_png
-from mgdata.labels import TABLE_GREY
-from mgdata.records import N_ANGLES
+from mgdata.files.atomic import write_png
+from mgdata.episode.labels import TABLE_GREY
+from mgdata.episode.records import N_ANGLES
 
 from mgmodel.choices import TTA
 from mgmodel.depth import compose, height_image
@@ -278,7 +278,7 @@ def prediction_grid(image: np.ndarray, pred: Prediction, cols: int = 4, length_p
 
 
 def write_image(path: str | Path, rgb: np.ndarray) -> Path:
-    """Write an RGB picture atomically (:func:`mgdata.inspect.write_png`: the format from the extension)."""
+    """Write an RGB picture atomically (:func:`mgdata.verbs.inspect.write_png`: the format from the extension)."""
     path = Path(path)
     if not cv2.haveImageWriter(str(path)):
         raise DataError(f"{path}: no image format for this name; use a .png or .jpg file name")

@@ -2,7 +2,7 @@
 
 Per pixel: ``w · −log clip(softmax(logits)[target], 0.001, 0.999)``, where ``w`` is the data
 pipeline's weight (120 graspable / 120 ungraspable / 0.1 background / 0 unlabeled, see
-:mod:`mgdata.labels`) times the model's ``class_scale`` of the target class (MAG without
+:mod:`mgdata.episode.labels`) times the model's ``class_scale`` of the target class (MAG without
 background loss: 0 for background).
 
 The clip is the official release's: it bounds the loss of a confidently wrong pixel at
@@ -29,7 +29,7 @@ import math
 import torch
 import torch.nn.functional as F
 
-from mgdata.labels import UNLABELED
+from mgdata.episode.labels import UNLABELED
 
 from mgmodel.choices import REDUCTIONS
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from mgdata.labels import UNLABELED
+from mgdata.episode.labels import UNLABELED
 
 CLASS_NAMES = ("graspable", "ungraspable", "background")
 

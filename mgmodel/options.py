@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass, replace
 from mgdata.errors import DataError
 from mgdata.machine import cpu_count
 from mgdata.options import IMAGE_SIZES, fallbacks, flag_of, option, problems
-from mgdata.splits import SPLITS
+from mgdata.datasets.splits import SPLITS
 
 from mgmodel.choices import AMP_MODES, ARCHS, AUGMENT_CHOICES, DEVICES, INPUTS, PRESETS, REDUCTIONS, SIZE_MISMATCH, TTA
 

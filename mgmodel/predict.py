@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from mgdata.errors import DataError
-from mgdata.outputs import claim_output
+from mgdata.files.outputs import claim_output
 
 from mgmodel.checkpoint import load_model
 from mgmodel.depth import pad_depth
@@ -59,7 +59,7 @@ def load_depth(path: str) -> np.ndarray:
 
 def check_output(out: str, inputs=(), force: bool = False) -> None:
     """Refuse, before any work, a picture ``out`` that is one of ``inputs``, exists (unless ``force``), is a
-    folder, lies in a missing folder or has no image format (:func:`mgdata.outputs.claim_output`)."""
+    folder, lies in a missing folder or has no image format (:func:`mgdata.files.outputs.claim_output`)."""
     folder = os.path.dirname(os.path.abspath(out))
     if not os.path.isdir(folder):
         raise DataError(f"{out}: the folder {folder} does not exist")

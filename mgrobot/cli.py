@@ -15,7 +15,7 @@ from mgdata.cliargs import at_least, one_line_errors
 from mgdata.errors import DataError
 from mgdata.options import (CONFIG_FILE, IMAGE_SIZE, add_config_flag, add_options, declared, flag_of, given,
                             read_config, write_config)
-from mgdata.outputs import claim_output, removed_if_failed
+from mgdata.files.outputs import claim_output, removed_if_failed
 
 from mgrobot.errors import FieldError
 from mgrobot.evaluation.report import PLOT_NAME, RESULTS_NAME
@@ -189,7 +189,7 @@ def register_evaluate(sub: argparse._SubParsersAction) -> None:
 
 
 def _collect(args) -> int:
-    from mgdata.remote import is_remote
+    from mgdata.files.remote import is_remote
     from mgrobot.collect.stage import open_stage
 
     if args.stage and not is_remote(args.out):
@@ -293,7 +293,7 @@ def _pretrained_arch(policy: str) -> str:
 
 def _claim_evaluation_outputs(args, inputs: list[str]) -> None:
     """--out and --record checked from the arguments alone, so a bad one fails before the first scene."""
-    from mgdata.outputs import same_path
+    from mgdata.files.outputs import same_path
 
     from mgrobot.replay.maps import maps_path
 
@@ -378,7 +378,7 @@ def _run_evaluation(args, run: EvaluationRun, scenario: dict, paths: dict) -> in
 
 def _claim_rrd(save: str | None, inputs: list[str], force: bool) -> None:
     """``--save``: a new ``.rrd`` file (an existing one only with ``--force``), never an input."""
-    from mgdata.outputs import same_path
+    from mgdata.files.outputs import same_path
 
     if save is None:
         return
@@ -393,9 +393,9 @@ def _claim_rrd(save: str | None, inputs: list[str], force: bool) -> None:
 def _view(args) -> int:
     import contextlib
 
-    from mgdata.dataset import expand_inputs
+    from mgdata.datasets.dataset import expand_inputs
     from mgdata.formats import format_of, iter_episodes
-    from mgdata.remote import is_remote, local_copy
+    from mgdata.files.remote import is_remote, local_copy
 
     from mgrobot.replay.view import view
 
@@ -418,7 +418,7 @@ def _view(args) -> int:
 
 
 def _replay(args) -> int:
-    from mgdata.dataset import expand_inputs
+    from mgdata.datasets.dataset import expand_inputs
 
     from mgrobot.replay.trials import load_meshes, load_trials, replay
 

@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from mgdata.records import TrainingSample
+from mgdata.episode.records import TrainingSample
 
 GREY, HALF, BLOB, SIGMA = 128, 16.0, 11.0, 1.3
 

@@ -34,7 +34,7 @@ def s3(s3_server, monkeypatch):
     monkeypatch.setenv("AWS_DEFAULT_REGION", "us-east-1")
     for name in ("AWS_ENDPOINT_URL_S3", "AWS_PROFILE", "FSSPEC_S3_ENDPOINT_URL"):
         monkeypatch.delenv(name, raising=False)
-    from mgdata.remote import filesystem
+    from mgdata.files.remote import filesystem
 
     fs, _ = filesystem(f"s3://{BUCKET}")
     if fs.exists(BUCKET):

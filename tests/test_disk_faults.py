@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from helpers import cli, digest, mounted_tmpfs, write_log, write_shard
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.synthetic import synthetic_episode
 
 
 def _mount(*argv) -> subprocess.CompletedProcess:
@@ -126,7 +126,7 @@ def test_a_trial_recording_onto_a_full_disk_leaves_no_temporary(full_disk):
 
     import numpy as np
 
-    from mgdata.meshes import Mesh
+    from mgdata.episode.meshes import Mesh
     from mgrobot.evaluation import TrialRecorder
 
     episodes = [synthetic_episode(i, size=96, seed=i, realistic=True) for i in range(100)]  # ~500 kB

@@ -12,7 +12,7 @@ import cv2
 import pytest
 
 from helpers import CLI_TIMEOUT, REPO, python_env, run_python, write_log, write_shard
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.synthetic import synthetic_episode
 
 DOCS = REPO / "docs"
 SNIPPET = re.compile(r"^```python\n(.*?)^```", re.S | re.M)

@@ -46,7 +46,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mgdata.recording import ShardSink, shard_name  # noqa: E402
+from mgdata.datasets.recording import ShardSink, shard_name  # noqa: E402
 from mgmodel.choices import TTA  # noqa: E402
 from mgrobot.collect import CollectConfig, Collector, WorkerStats, fill  # noqa: E402
 from mgrobot.policy import RULES  # noqa: E402

@@ -19,10 +19,10 @@ import statistics
 import tempfile
 import time
 
-from mgdata.dataset import expand_inputs
+from mgdata.datasets.dataset import expand_inputs
 from mgdata.export import export_lerobot, read_lerobot
 from mgdata.formats import iter_episodes, write_episodes
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.synthetic import synthetic_episode
 from mgdata.zarr import ZarrWriter
 
 

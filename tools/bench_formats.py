@@ -18,8 +18,8 @@ import time
 import numpy as np
 
 from mgdata.mcap import McapWriter, read_mcap
-from mgdata.records import IMAGE_FIELDS
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.records import IMAGE_FIELDS
+from mgdata.episode.synthetic import synthetic_episode
 from mgdata.zarr import ZarrShard, ZarrWriter
 
 

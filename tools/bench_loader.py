@@ -42,8 +42,8 @@ from torch.utils.data import DataLoader, IterableDataset  # noqa: E402
 
 from mgdata.augment import augment  # noqa: E402
 from mgdata.augment import AugmentedShard, AugmentedView, materialize, read_training  # noqa: E402
-from mgdata.labels import LabelConfig, label_map  # noqa: E402
-from mgdata.synthetic import synthetic_episode  # noqa: E402
+from mgdata.episode.labels import LabelConfig, label_map  # noqa: E402
+from mgdata.episode.synthetic import synthetic_episode  # noqa: E402
 from mgmodel.choices import INPUTS  # noqa: E402
 from mgmodel.depth import height_image  # noqa: E402
 from mgmodel.loader import GraspDataset, labeled_batch  # noqa: E402

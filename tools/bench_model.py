@@ -29,8 +29,8 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from mgdata.labels import TABLE_GREY  # noqa: E402
-from mgdata.synthetic import synthetic_episode  # noqa: E402
+from mgdata.episode.labels import TABLE_GREY  # noqa: E402
+from mgdata.episode.synthetic import synthetic_episode  # noqa: E402
 from mgmodel.infer import predict, rotated_batch  # noqa: E402
 from mgmodel.loss import model_loss  # noqa: E402
 from mgmodel.nets import ModelConfig, count_parameters  # noqa: E402

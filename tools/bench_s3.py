@@ -4,7 +4,7 @@
 Starts moto's S3 server on 127.0.0.1 (the one the tests use) and, over interleaved repetitions of
 N synthetic episodes, measures in the same run: writing a shard locally (the baseline), writing it
 straight to ``s3://`` through zarr's FsspecStore, writing it locally and uploading it
-(:func:`mgdata.remote.upload`, what ``collect --out s3://`` does), and reading every block back
+(:func:`mgdata.files.remote.upload`, what ``collect --out s3://`` does), and reading every block back
 from each. Medians and their ratios to the local baseline are printed; a loopback server has no
 network latency, so real object stores favour staging more, not less (every block of a direct
 write is a request round trip).
@@ -24,7 +24,7 @@ import sys
 import tempfile
 import time
 
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.synthetic import synthetic_episode
 from mgdata.zarr import ZarrShard, ZarrWriter
 
 
@@ -67,7 +67,7 @@ def main(argv=None) -> int:
     except ImportError:
         print("bench_s3 needs moto's server: pip install 'moto[s3]' flask flask-cors", file=sys.stderr)
         return 2
-    from mgdata import remote
+    from mgdata.files import remote
 
     fs, _ = remote.filesystem("s3://bench")
     fs.mkdir("bench")

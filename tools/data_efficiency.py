@@ -30,9 +30,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from metagrasp.recipe import CROP, train_settings  # noqa: E402
-from mgdata.atomic import write_json, write_text  # noqa: E402
+from mgdata.files.atomic import write_json, write_text  # noqa: E402
 from mgdata.cliargs import at_least  # noqa: E402
-from mgdata.inspect import write_png  # noqa: E402
+from mgdata.files.atomic import write_png  # noqa: E402
 from mgmodel.choices import TTA  # noqa: E402
 from mgrobot.policy import RULES  # noqa: E402
 from mgrobot.evaluation.stats import Rate  # noqa: E402

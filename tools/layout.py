@@ -23,7 +23,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("mgdata", "mgmodel", "mgrobot", "metagrasp")
 #: Used by nearly every room; the picture names them instead of drawing their arrows.
-FOUNDATION = ("mgdata.errors", "mgdata.records", "mgdata.schema", "mgdata.atomic", "mgdata.cliargs")
+FOUNDATION = ("mgdata.errors", "mgdata.episode", "mgdata.files", "mgdata.cliargs", "mgdata.progress")
 FORBIDDEN = {
     "mgdata": ("torch", "sapien", "mgmodel", "mgrobot", "metagrasp"),
     "mgmodel": ("sapien", "mgrobot", "metagrasp"),
@@ -248,7 +248,7 @@ def draw(modules: dict[str, Module], png: Path) -> None:
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)
     sys.path.insert(0, str(ROOT))
-    from mgdata.atomic import atomic_path
+    from mgdata.files.atomic import atomic_path
 
     with atomic_path(png) as tmp:
         fig.savefig(tmp, dpi=110)

@@ -27,7 +27,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mgdata.dataset import expand_inputs  # noqa: E402
+from mgdata.datasets.dataset import expand_inputs  # noqa: E402
 from mgdata.errors import DataError  # noqa: E402
 from mgdata.zarr import open_shard  # noqa: E402
 from mgmodel.checkpoint import load_model  # noqa: E402

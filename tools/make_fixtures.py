@@ -20,7 +20,7 @@ import zarr
 
 from mgdata.mcap import McapWriter
 from mgdata.migrate import rewrite_mcap
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.synthetic import synthetic_episode
 from mgdata.zarr import ZarrWriter
 
 

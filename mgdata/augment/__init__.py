@@ -9,7 +9,7 @@ from mgdata.augment.sheet import overlay, variants_sheet
 from mgdata.augment.transform import DEGREES, FLIP_VARIANTS, VARIANTS, augment, augment_depth, item, matrix
 from mgdata.augment.view import AugmentedView, EpisodeTable, check_variants, landing, read_training
 from mgdata.augment.write import materialize
-from mgdata.records import AUGMENTED_SCHEMA, provenance
+from mgdata.episode.records import AUGMENTED_SCHEMA, provenance
 from mgdata.zarr.augmented import AUG_COLUMNS, AUGMENTED_KIND, AugmentedShard, open_shard, shard_kind
 
 __all__ = ["AUG_COLUMNS", "AUGMENTED_KIND", "AUGMENTED_SCHEMA", "DEGREES", "FLIP_VARIANTS", "VARIANTS",

@@ -10,9 +10,9 @@ import numpy as np
 
 from mgdata.augment.transform import VARIANTS, augment
 from mgdata.errors import DataError
-from mgdata.inspect import write_png
-from mgdata.labels import BACKGROUND, GRASPABLE, UNGRASPABLE, LabelConfig, LabeledSample, label_map
-from mgdata.records import TrainingSample
+from mgdata.files.atomic import write_png
+from mgdata.episode.labels import BACKGROUND, GRASPABLE, UNGRASPABLE, LabelConfig, LabeledSample, label_map
+from mgdata.episode.records import TrainingSample
 
 __all__ = ["overlay", "variants_sheet"]
 

@@ -6,10 +6,10 @@ centre and angle all go through the same 2×3 affine matrix, so they stay consis
 
 - flip: v → H−1−v, θ → −θ (mod 2π);
 - rotation: +degrees turns the picture counter-clockwise on screen (``cv2.getRotationMatrix2D``),
-  which maps θ → θ − degrees (angle conventions: :mod:`mgdata.labels`).
+  which maps θ → θ − degrees (angle conventions: :mod:`mgdata.episode.labels`).
 
 The augmented centre is kept as a float and the angle continuous (±5° is off the 16-bin grid);
-:func:`mgdata.labels.label_map` takes both as they are.
+:func:`mgdata.episode.labels.label_map` takes both as they are.
 
 Depth (:func:`augment_depth`) goes through the same matrix by nearest neighbour: a pixel without a
 reading (0) stays one and never blends into its neighbours, and the area rotated in from outside
@@ -24,8 +24,8 @@ import cv2
 import numpy as np
 
 from mgdata.errors import DataError
-from mgdata.labels import TABLE_GREY, wrap
-from mgdata.records import TrainingSample
+from mgdata.episode.labels import TABLE_GREY, wrap
+from mgdata.episode.records import TrainingSample
 
 __all__ = ["DEGREES", "FLIP_VARIANTS", "VARIANTS", "augment", "augment_depth", "item", "matrix"]
 

@@ -24,7 +24,7 @@ import numpy as np
 
 from mgdata.augment.transform import VARIANTS, augment, augment_depth, matrix
 from mgdata.errors import DataError
-from mgdata.records import TrainingSample, provenance
+from mgdata.episode.records import TrainingSample, provenance
 from mgdata.zarr.episodes import Dataset, ZarrShard, open_dataset
 
 __all__ = ["AugmentedView", "EpisodeTable", "check_variants", "landing", "read_training"]

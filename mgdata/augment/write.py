@@ -33,8 +33,8 @@ from mgdata import __version__
 from mgdata.augment.transform import VARIANTS, augment, augment_depth
 from mgdata.augment.view import AugmentedView, EpisodeTable, read_training
 from mgdata.errors import DataError
-from mgdata.records import AUGMENTED_SCHEMA
-from mgdata.schema import CURRENT
+from mgdata.episode.records import AUGMENTED_SCHEMA
+from mgdata.episode.schema import CURRENT
 from mgdata.zarr.augmented import AUG_COLUMNS, AUG_IMAGES, AUGMENTED_KIND, AugmentedShard
 from mgdata.zarr.episodes import open_dataset
 from mgdata.zarr.store import (CODECS, DATASET_SCHEMA, DEFAULT_BLOCK, check_attrs, default_name, image_codecs,

@@ -1,6 +1,6 @@
 """``metagrasp export FORMAT SRC... DST``: grasp datasets in other ecosystems' formats (LeRobot v3.0).
 
-The output policy is the other verbs' (:func:`mgdata.outputs.claim_output`), checked before any
+The output policy is the other verbs' (:func:`mgdata.files.outputs.claim_output`), checked before any
 work: an output that is an input or lies inside one is always refused, an existing non-empty
 folder only replaced with ``--force``; the folder is written under a temporary name and renamed
 when complete.
@@ -45,11 +45,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _lerobot(args) -> int:
     from mgdata.progress import track
 
-    from mgdata.dataset import expand_inputs
+    from mgdata.datasets.dataset import expand_inputs
     from mgdata.errors import DataError
     from mgdata.export import CODEBASE_VERSION, export_lerobot
     from mgdata.formats import Merge, format_of
-    from mgdata.outputs import claim_output, is_url
+    from mgdata.files.outputs import claim_output, is_url
 
     if len(args.paths) < 2:
         raise DataError("export lerobot needs at least one SRC and one DST")

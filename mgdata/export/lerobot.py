@@ -47,9 +47,9 @@ from pathlib import Path
 import numpy as np
 
 from mgdata import __version__
-from mgdata.atomic import atomic_path
+from mgdata.files.atomic import atomic_path
 from mgdata.errors import DataError
-from mgdata.records import Episode
+from mgdata.episode.records import Episode
 
 __all__ = ["ACTION_NAMES", "CODEBASE_VERSION", "IMAGE_FEATURES", "LeRobotExport", "RECORD_FEATURE", "TASKS",
            "export_lerobot", "features", "read_lerobot"]
@@ -372,7 +372,7 @@ def export_lerobot(episodes: Iterable[Episode], dst: str | os.PathLike, *, sourc
 
     The folder is written under a temporary name beside ``dst`` and renamed when complete, so a
     killed export leaves no ``dst`` that looks like a dataset (the next run removes the temporary).
-    Whether an existing ``dst`` may be replaced is the caller's decision (:func:`mgdata.outputs.claim_output`).
+    Whether an existing ``dst`` may be replaced is the caller's decision (:func:`mgdata.files.outputs.claim_output`).
     ``png_level``: zlib level 0–9 of the PNGs (1 is LeRobot's own choice: fast, lossless like any level).
     """
     try:

@@ -17,7 +17,7 @@ from mcap.records import Attachment, Message, Metadata
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
-from mgdata import remote
+from mgdata.files import remote
 from mgdata.errors import DataError
 from mgdata.formats.registry import Format, Migration, WriteOptions, register_format, remote_head
 from mgdata.formats.report import Report, check_angle, count_episode, listed
@@ -25,8 +25,8 @@ from mgdata.mcap import (EPISODE_TOPIC, McapReader, McapWriter, Scan, TruncatedM
                          read_meshes)
 from mgdata.mcap.topics import MAGIC
 from mgdata.mcap.writer import CHUNK_SIZE, EPISODE_GAP_NS
-from mgdata.records import EPISODE_SCHEMA, Episode
-from mgdata.schema import CURRENT, load, parse_version
+from mgdata.episode.records import EPISODE_SCHEMA, Episode
+from mgdata.episode.schema import CURRENT, load, parse_version
 
 __all__ = ["MCAP_LOG", "MCAP_MAGIC", "mcap_is_cut", "mcap_version", "rewrite_mcap"]
 

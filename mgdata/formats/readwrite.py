@@ -6,11 +6,11 @@ import dataclasses
 import os
 from typing import Callable, Iterable, Iterator
 
-from mgdata import remote
-from mgdata.atomic import atomic_path
+from mgdata.files import remote
+from mgdata.files.atomic import atomic_path
 from mgdata.errors import DataError
 from mgdata.formats.registry import WriteOptions, format_of, get_format, local_path, output_format
-from mgdata.records import Episode
+from mgdata.episode.records import Episode
 
 __all__ = ["Merge", "iter_episodes", "write_episodes"]
 
@@ -70,12 +70,12 @@ def write_episodes(path: str, episodes: Iterable[Episode], out_kind: str | None 
     """Write ``episodes`` to a new file or store of the format named ``out_kind`` (else chosen by the
     suffix, :func:`~mgdata.formats.output_format`).
 
-    A local output is written through :func:`mgdata.atomic.atomic_path`: a failed or killed
+    A local output is written through :func:`mgdata.files.atomic.atomic_path`: a failed or killed
     write leaves no ``path`` (an existing one, replaced with ``overwrite``, stays as it was), and
     a killed run's temporary is removed by the next write of ``path``. A URL is written in place
     (object stores have no rename). ``late_attrs``: attributes known only once every episode has
     been read (a :class:`Merge`'s), stored in the Zarr root or as MCAP metadata ``metagrasp.convert``.
-    ``meshes`` (content hash → :class:`~mgdata.meshes.Mesh`): an MCAP output attaches them (a Zarr
+    ``meshes`` (content hash → :class:`~mgdata.episode.meshes.Mesh`): an MCAP output attaches them (a Zarr
     shard holds none).
     """
     fmt = get_format(out_kind) if out_kind else output_format(path)

@@ -12,10 +12,10 @@ import os
 from dataclasses import dataclass
 from typing import Callable, Iterable, Iterator
 
-from mgdata import remote
+from mgdata.files import remote
 from mgdata.errors import DataError
 from mgdata.formats.report import Report
-from mgdata.records import Episode
+from mgdata.episode.records import Episode
 
 __all__ = ["DEFAULT_OUTPUT", "Format", "Migration", "WriteOptions", "format_of", "formats", "get_format", "kind",
            "local_path", "output_format", "register_format", "remote_head"]
@@ -28,7 +28,7 @@ DEFAULT_OUTPUT = "zarr"
 class WriteOptions:
     """What a writer may use besides the episodes: ``name`` (the output's final file name), the
     Zarr-style root ``attrs``, ``late`` attributes known once every episode was read, and the
-    ``meshes`` (content hash → :class:`~mgdata.meshes.Mesh`) an output that carries meshes attaches."""
+    ``meshes`` (content hash → :class:`~mgdata.episode.meshes.Mesh`) an output that carries meshes attaches."""
 
     name: str
     first: Episode

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from mgdata.records import Episode, index_of_angle
+from mgdata.episode.records import Episode, index_of_angle
 
 __all__ = ["MAX_LISTED", "Report", "check_angle", "count_episode", "listed"]
 

@@ -18,12 +18,12 @@ from typing import Callable, Iterator
 import numpy as np
 import zarr
 
-from mgdata import remote
+from mgdata.files import remote
 from mgdata.errors import DataError
 from mgdata.formats.registry import Format, Migration, WriteOptions, register_format
 from mgdata.formats.report import Report, check_angle, count_episode
-from mgdata.records import EPISODE_SCHEMA, Episode
-from mgdata.schema import CURRENT
+from mgdata.episode.records import EPISODE_SCHEMA, Episode
+from mgdata.episode.schema import CURRENT
 from mgdata.zarr import (AUG_COLUMNS, AUGMENTED_KIND, COLUMNS, DATASET_SCHEMA, AugmentedShard, ZarrShard, ZarrWriter,
                          open_dataset)
 from mgdata.zarr.episodes import parse_meta

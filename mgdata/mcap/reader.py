@@ -30,8 +30,8 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 
 from mgdata.errors import DataError
 from mgdata.mcap.topics import EPISODE_TOPIC, IMAGE_TOPICS, MAGIC, MESHES_ATTACHED
-from mgdata.meshes import ATTACHMENT_PREFIX, MEDIA_TYPE, Mesh, decode_mesh
-from mgdata.records import Episode
+from mgdata.episode.meshes import ATTACHMENT_PREFIX, MEDIA_TYPE, Mesh, decode_mesh
+from mgdata.episode.records import Episode
 
 __all__ = ["McapReader", "MeshAttachments", "Scan", "TimeOrder", "TruncatedMcapWarning", "has_footer", "mcap_summary",
            "read_mcap", "read_meshes"]
@@ -333,7 +333,7 @@ def mcap_summary(path: str | os.PathLike) -> dict:
 
 @dataclass
 class MeshAttachments:
-    """The meshes an MCAP file carries (content hash → :class:`~mgdata.meshes.Mesh`), and whether the
+    """The meshes an MCAP file carries (content hash → :class:`~mgdata.episode.meshes.Mesh`), and whether the
     file says it carries every mesh its episodes name (``declared``; files written before, or without
     meshes, carry none)."""
 
@@ -344,7 +344,7 @@ class MeshAttachments:
 
 
 def read_meshes(path: str | os.PathLike) -> MeshAttachments:
-    """Every mesh attachment of ``path``, decoded and checked (:func:`mgdata.meshes.decode_mesh`).
+    """Every mesh attachment of ``path``, decoded and checked (:func:`mgdata.episode.meshes.decode_mesh`).
 
     A closed file is read by its summary's attachment index (only the attachments are read); a file
     without an intact footer is scanned. A corrupt payload is one :class:`DataError` naming the mesh.

@@ -17,7 +17,7 @@ Layout of one episode, contiguous in the file and finished as one chunk of its o
   takes the images of an episode in any order.
 
 Before an episode's chunk, outside any chunk, come the mesh attachments (``mesh/<mesh_hash>``,
-:mod:`mgdata.meshes`) of the objects it is the first to name, in a file whose ``metagrasp``
+:mod:`mgdata.episode.meshes`) of the objects it is the first to name, in a file whose ``metagrasp``
 metadata says ``meshes: attached``.
 """
 
@@ -35,5 +35,5 @@ WORLD_FRAME, CAMERA_FRAME, GRIPPER_FRAME = "world", "camera", "gripper"
 #: The first (and last) bytes of every MCAP file.
 MAGIC = b"\x89MCAP0\r\n"
 #: The ``meshes`` value of a file's ``metagrasp`` metadata when it carries its objects' meshes
-#: (attachments ``mesh/<hash>``, :mod:`mgdata.meshes`); files without it carry none.
+#: (attachments ``mesh/<hash>``, :mod:`mgdata.episode.meshes`); files without it carry none.
 MESHES_ATTACHED = "attached"

@@ -36,9 +36,9 @@ from mgdata import __version__
 from mgdata.errors import DataError
 from mgdata.mcap.topics import (ANNOTATION_TOPIC, CALIBRATION_TOPIC, CAMERA_FRAME, EPISODE_TOPIC, GRIPPER_FRAME,
                                 IMAGE_TOPICS, MESHES_ATTACHED, TF_TOPIC, WORLD_FRAME)
-from mgdata.meshes import MEDIA_TYPE, Mesh, attachment_name, encode_mesh
-from mgdata.records import EPISODE_SCHEMA, Episode
-from mgdata.schema import CURRENT, load, parse_version
+from mgdata.episode.meshes import MEDIA_TYPE, Mesh, attachment_name, encode_mesh
+from mgdata.episode.records import EPISODE_SCHEMA, Episode
+from mgdata.episode.schema import CURRENT, load, parse_version
 
 __all__ = ["CHUNK_SIZE", "COMPRESSION", "EPISODE_GAP_NS", "McapWriter"]
 
@@ -119,7 +119,7 @@ class McapWriter:
     where simulated trajectories outlast the wall time between trials. The same episodes in the same
     order get the same times in any file, so a repaired or converted log keeps its timeline.
 
-    Meshes: given ``meshes`` (content hash → :class:`~mgdata.meshes.Mesh`), the file carries the
+    Meshes: given ``meshes`` (content hash → :class:`~mgdata.episode.meshes.Mesh`), the file carries the
     meshes of its episodes' objects: each distinct one once, as an attachment written just before the
     chunk of the first episode that names it, logged at that episode's start (so a file cut after an
     episode holds its meshes too). The file says so in its ``metagrasp`` metadata (``meshes:

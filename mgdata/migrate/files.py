@@ -3,7 +3,7 @@
 Each format says how its files are upgraded (:class:`mgdata.formats.Migration`: the versions a
 file carries, how it is rewritten, whether it can be cut); this module only chains the hops and
 keeps the file safe. The upgraded copy is written beside the original through
-:func:`mgdata.atomic.atomic_path` and renamed over it only when complete, so an interrupted
+:func:`mgdata.files.atomic.atomic_path` and renamed over it only when complete, so an interrupted
 migration leaves the old file as it was.
 
 A truncated file (an MCAP log whose collector was killed mid-write) is recovered by the same
@@ -18,11 +18,11 @@ import os
 import shutil
 from typing import Iterator
 
-from mgdata.atomic import atomic_path
+from mgdata.files.atomic import atomic_path
 from mgdata.errors import DataError, VersionError
 from mgdata.formats import format_of, formats
 from mgdata.migrate.hops import chain, upgrade
-from mgdata.schema import CURRENT
+from mgdata.episode.schema import CURRENT
 
 __all__ = ["VersionError", "migrate_path"]
 

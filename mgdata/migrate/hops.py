@@ -2,7 +2,7 @@
 
 Each hop upgrades one record type by one version step as a pure function on its JSON dict, named
 ``RECORD_vA_B_to_vC_D`` after the versions it joins. Files are migrated by chaining hops up to
-:data:`mgdata.schema.CURRENT`; LeRobot dropped old hops and stranded users with old data, so a hop
+:data:`mgdata.episode.schema.CURRENT`; LeRobot dropped old hops and stranded users with old data, so a hop
 is never removed here, only added.
 """
 
@@ -12,8 +12,8 @@ from dataclasses import dataclass
 from typing import Callable
 
 from mgdata.errors import VersionError
-from mgdata.records import IDEAL_SENSOR
-from mgdata.schema import CURRENT, parse_version
+from mgdata.episode.records import IDEAL_SENSOR
+from mgdata.episode.schema import CURRENT, parse_version
 
 __all__ = ["HOPS", "Hop", "chain", "dataset_v1_0_to_v1_1", "episode_v1_0_to_v1_1", "episode_v1_1_to_v1_2",
            "episode_v1_2_to_v1_3", "episode_v1_3_to_v1_4", "hop", "upgrade"]

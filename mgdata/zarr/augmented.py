@@ -16,7 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from mgdata.errors import DataError
-from mgdata.records import TrainingSample, provenance
+from mgdata.episode.records import TrainingSample, provenance
 from mgdata.zarr.episodes import ShardReader, ZarrShard
 from mgdata.zarr.store import KIND, StoredChunks, get_array, has_checksums, open_group
 

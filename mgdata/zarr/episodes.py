@@ -44,8 +44,8 @@ from zarr.codecs import ZstdCodec
 
 from mgdata import __version__
 from mgdata.errors import DataError
-from mgdata.records import EPISODE_SCHEMA, Episode
-from mgdata.schema import CURRENT
+from mgdata.episode.records import EPISODE_SCHEMA, Episode
+from mgdata.episode.schema import CURRENT
 from mgdata.zarr.store import (CODECS, COLUMNS, DATASET_SCHEMA, DEFAULT_BLOCK, KIND, META, StoredChunks, array_names,
                                check_attrs, default_name, image_arrays, image_codecs, local_root, open_arrays,
                                open_group, open_store, read_samples, remove_partials)

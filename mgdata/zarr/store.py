@@ -28,8 +28,8 @@ from zarr.registry import get_pipeline_class
 from zarr.storage import FsspecStore, LocalStore
 
 from mgdata.errors import DataError, first_line
-from mgdata.records import IMAGE_FIELDS
-from mgdata.schema import validate
+from mgdata.episode.records import IMAGE_FIELDS
+from mgdata.episode.schema import validate
 
 __all__ = ["CODECS", "COLUMNS", "DATASET_SCHEMA", "DEFAULT_BLOCK", "DEPTH_CODEC", "KIND", "META", "StoredChunks",
            "array_names", "check_attrs", "default_name", "error_line", "get_array", "has_checksums", "image_arrays",
@@ -144,7 +144,7 @@ def open_store(location: str | os.PathLike, read_only: bool):
     local = local_root(text)
     if local is not None:
         return LocalStore(local, read_only=read_only)
-    from mgdata.remote import check_location, storage_options
+    from mgdata.files.remote import check_location, storage_options
 
     check_location(text)  # a bad URL, a missing bucket or a silent endpoint: one line now, not a zarr error later
     try:

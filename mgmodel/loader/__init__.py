@@ -1,7 +1,7 @@
 """The torch side of training data: :class:`GraspDataset` over Zarr shards, batches, and the trainer's split.
 
 One concern a module: :mod:`~mgmodel.loader.index` the per-sample columns read once (which items
-an epoch holds is :mod:`mgdata.sampler`'s index math over them), :mod:`~mgmodel.loader.decode`
+an epoch holds is :mod:`mgdata.datasets.sampler`'s index math over them), :mod:`~mgmodel.loader.decode`
 a block's images to label maps, :mod:`~mgmodel.loader.batches` the tensor layout and how it
 crosses processes, :mod:`~mgmodel.loader.dataset` the torch ``IterableDataset`` (order, workers,
 batches), :mod:`~mgmodel.loader.frame` padding and crop windows, :mod:`~mgmodel.loader.training`
@@ -12,7 +12,7 @@ what the trainer opens.
 it shuffles the order of the blocks (a block = one shard file), deals them out to the DataLoader
 workers round-robin, so every sample comes exactly once per epoch and no two workers read the
 same block, reads ``buffer_blocks`` blocks at a time and shuffles the items of that window (the
-index math is :mod:`mgdata.sampler`). Each worker opens its own stores on first use: the dataset
+index math is :mod:`mgdata.datasets.sampler`). Each worker opens its own stores on first use: the dataset
 pickles with no open handle.
 
 On episode shards, ``augment`` picks the items: ``False`` (default) one per trainable episode;
@@ -30,7 +30,7 @@ Each item (or batch, stacked along a first dimension) is a dict of tensors:
 - ``image`` float32 (3, H, W) in [0, 1], rotated so the closing direction is horizontal; with
   ``image_dtype="uint8"`` the same pixels as uint8 (3, H, W), for a model that normalises on its
   device (4× fewer bytes through the worker queues);
-- ``cls`` int64 (H, W) class codes and ``weight`` float32 (H, W) loss weights (:mod:`mgdata.labels`);
+- ``cls`` int64 (H, W) class codes and ``weight`` float32 (H, W) loss weights (:mod:`mgdata.episode.labels`);
   with ``targets="compact"`` cls is uint8 and weight absent, for :func:`expand` on the device;
 - ``label`` int64; ``centre`` int64 (2,) = (u', v') and ``residual`` float64 (closing direction,
   radians) after the alignment; ``clipped`` int64 segment pixels lost at the border;
@@ -62,7 +62,7 @@ first cv2 call (as ``tools/bench_loader.py`` does).
 
 What the trainer takes from the shards is :func:`open_training_data`: ``train`` batches of the
 training objects (uint8 images, optionally augmented and balanced), ``val`` the held-out
-objects' label maps, unaugmented, in order (split by :func:`mgdata.splits.split_by_object`: no
+objects' label maps, unaugmented, in order (split by :func:`mgdata.datasets.splits.split_by_object`: no
 validation sample shares an object with a training sample), ``predict_samples`` held-out
 positives as unrotated training samples for the 16-rotation check, and ``info`` for the
 checkpoint. Validation reads episode shards: the given ones, or for augmented shards the source
@@ -72,7 +72,7 @@ and weight) to that square, centred, as the official release pads its 200² crop
 smaller is refused (cropping would cut grasps away).
 """
 
-from mgdata.sampler import AUGMENT_MODES
+from mgdata.datasets.sampler import AUGMENT_MODES
 
 from mgmodel.loader.batches import Packed, expand, labeled_batch, labeled_item
 from mgmodel.loader.dataset import BUFFER_BLOCKS, GraspDataset

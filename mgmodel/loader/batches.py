@@ -15,7 +15,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from mgdata.labels import LabelConfig, LabeledSample
+from mgdata.episode.labels import LabelConfig, LabeledSample
 
 __all__ = ["BIG_FIELDS", "META_FIELDS", "Packed", "expand", "labeled_batch", "labeled_item"]
 

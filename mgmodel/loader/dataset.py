@@ -11,11 +11,11 @@ import numpy as np
 import torch
 import torch.utils.data
 
-from mgdata import sampler
+from mgdata.datasets import sampler
 from mgdata.augment import AUGMENTED_KIND, FLIP_VARIANTS, VARIANTS, AugmentedShard, shard_kind
 from mgdata.errors import DataError
-from mgdata.labels import LabelConfig
-from mgdata.sampler import AUGMENT_MODES
+from mgdata.episode.labels import LabelConfig
+from mgdata.datasets.sampler import AUGMENT_MODES
 from mgdata.zarr import ZarrShard
 
 from mgmodel.loader.batches import labeled_batch, labeled_item
@@ -36,7 +36,7 @@ class GraspDataset(torch.utils.data.IterableDataset):
     block order and window shuffle. ``buffer_blocks``: blocks per window (memory vs. mixing).
     ``batch_size``/``drop_last``/``balanced``: yield whole batches. ``image_dtype``/``targets``:
     the output layout. ``objects``: keep only samples whose objects are all in this set (one side
-    of :func:`mgdata.splits.split_by_object`; ``split`` says which objects of a scene count).
+    of :func:`mgdata.datasets.splits.split_by_object`; ``split`` says which objects of a scene count).
     ``depth``: each item also carries ``depth``, its heights above the table (m) aligned with its image
     (:mod:`mgmodel.loader.decode`); shards without depth are refused, named.
     """

@@ -1,5 +1,5 @@
 """From a block of a shard to label maps: read the block's images whole, then per item the
-training sample (augmented on the fly for episode shards) and its label map (:mod:`mgdata.labels`).
+training sample (augmented on the fly for episode shards) and its label map (:mod:`mgdata.episode.labels`).
 
 With ``depth`` the block's depth images come too: an item's raw depth goes through its variant
 (:func:`mgdata.augment.augment_depth`: nearest, holes stay holes), then :func:`mgmodel.depth.height_image`
@@ -14,8 +14,8 @@ import cv2
 import numpy as np
 
 from mgdata.augment import augment, augment_depth, read_training
-from mgdata.labels import LabelConfig, LabeledSample, label_map, snap
-from mgdata.records import ANGLE_STEP, TrainingSample
+from mgdata.episode.labels import LabelConfig, LabeledSample, label_map, snap
+from mgdata.episode.records import ANGLE_STEP, TrainingSample
 
 from mgmodel.depth import height_image
 from mgmodel.loader.index import ShardIndex
@@ -40,7 +40,7 @@ def read_block(index: ShardIndex, shard, unit, depth: bool = False) -> dict[str,
 
 
 def align(heights: np.ndarray, u: float, v: float, angle: float, cfg: LabelConfig) -> np.ndarray:
-    """``heights`` turned as :func:`mgdata.labels.label_map` turns the sample's image (closing direction
+    """``heights`` turned as :func:`mgdata.episode.labels.label_map` turns the sample's image (closing direction
     horizontal, centre on a whole pixel); the area rotated in is table, height 0."""
     turn = angle if cfg.align == "exact" else round(angle / ANGLE_STEP) * ANGLE_STEP
     M = cv2.getRotationMatrix2D((float(u), float(v)), math.degrees(turn), 1.0)

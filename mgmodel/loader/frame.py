@@ -9,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from mgdata.labels import TABLE_GREY
-from mgdata.records import TrainingSample
+from mgdata.episode.labels import TABLE_GREY
+from mgdata.episode.records import TrainingSample
 
 __all__ = ["crop_batch", "pad_image", "pad_sample"]
 

@@ -2,7 +2,7 @@
 
 :class:`ShardIndex` holds the per-sample columns (label, episode id, objects, which samples are
 kept), where each shard's samples start and its block size, read once in the constructing process;
-which items an epoch holds, and in what order, is numpy index math over them (:mod:`mgdata.sampler`).
+which items an epoch holds, and in what order, is numpy index math over them (:mod:`mgdata.datasets.sampler`).
 """
 
 from __future__ import annotations
@@ -12,10 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mgdata import sampler
+from mgdata.datasets import sampler
 from mgdata.augment import AUGMENTED_KIND, AugmentedShard, AugmentedView, open_shard
 from mgdata.errors import DataError
-from mgdata.splits import object_mask
+from mgdata.datasets.splits import object_mask
 
 __all__ = ["ShardIndex", "require_depth"]
 
@@ -72,7 +72,7 @@ class ShardIndex:
                    cat["degrees"])
 
     def restrict(self, objects: Iterable[str], split: str) -> None:
-        """Keep only the samples whose objects are all in ``objects`` (:func:`mgdata.splits.object_mask`)."""
+        """Keep only the samples whose objects are all in ``objects`` (:func:`mgdata.datasets.splits.object_mask`)."""
         self.keep &= object_mask(self.objects, objects, split)
 
     def items(self, unit, augment, choice) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

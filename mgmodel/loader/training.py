@@ -2,7 +2,7 @@
 
 ``train`` batches of the training objects (uint8 images, optionally augmented and balanced),
 ``val`` the held-out objects' label maps, unaugmented, in order (split by
-:func:`mgdata.splits.split_by_object`), ``predict_samples`` held-out positives as unrotated
+:func:`mgdata.datasets.splits.split_by_object`), ``predict_samples`` held-out positives as unrotated
 training samples for the 16-rotation check, and ``info`` for the checkpoint. :func:`resolve_shards`
 turns ``--data`` into shard paths, refusing what is not a shard with its fix.
 """
@@ -18,13 +18,13 @@ import torch
 import torch.nn.functional as F
 
 from mgdata.augment import AUGMENTED_KIND, AugmentedView, open_shard, shard_kind
-from mgdata.dataset import MANIFEST, iter_inputs
+from mgdata.datasets.dataset import MANIFEST, iter_inputs
 from mgdata.errors import DataError
 from mgdata.formats import ZARR_SHARDS, formats
-from mgdata.labels import BACKGROUND, LabelConfig
-from mgdata.outputs import is_url
-from mgdata.sampler import AUGMENT_MODES
-from mgdata.splits import object_mask, split_by_object
+from mgdata.episode.labels import BACKGROUND, LabelConfig
+from mgdata.files.outputs import is_url
+from mgdata.datasets.sampler import AUGMENT_MODES
+from mgdata.datasets.splits import object_mask, split_by_object
 from mgdata.zarr import ZarrShard
 
 from mgmodel.choices import INPUTS
@@ -109,7 +109,7 @@ class TrainingData:
         return x, cls, torch.where(cls == BACKGROUND, weight * ratio, weight)
 
 
-#: The run record ``metagrasp collect`` writes beside its ``shard-*.zarr`` (read by :mod:`mgdata.dataset`).
+#: The run record ``metagrasp collect`` writes beside its ``shard-*.zarr`` (read by :mod:`mgdata.datasets.dataset`).
 COLLECTION_FILE = MANIFEST
 
 
@@ -125,7 +125,7 @@ def _recording(path: Path):
 
 def resolve_shards(paths) -> list[str]:
     """``--data`` as shard paths: a collection folder stands for its shards, in order, once
-    :mod:`mgdata.dataset` checked its manifest; an unexpanded glob for its matches; whatever else
+    :mod:`mgdata.datasets.dataset` checked its manifest; an unexpanded glob for its matches; whatever else
     is not a shard is refused with its fix (an MCAP log, a missing path, a folder of shards).
     Other paths and URLs pass unchanged, for the shard reader to judge."""
     out = []

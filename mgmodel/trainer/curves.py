@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mgdata.atomic import atomic_path
+from mgdata.files.atomic import atomic_path
 
 __all__ = ["write_curves"]
 

@@ -19,7 +19,7 @@ count, S steps straight and S/2 + S/2 resumed give the same losses bit for bit
 from ``metrics.jsonl`` when it resumes. Resuming with another ``--workers`` is allowed but changes
 the order of the remaining batches (a warning says so). Ctrl-C is held back while a step trains
 and logs, so the ``last.pt`` it writes (:class:`TrainingInterrupted`) is a step boundary and
-resumes exactly too. One process trains in ``RUN`` at a time (:class:`mgdata.lock.FolderLock`).
+resumes exactly too. One process trains in ``RUN`` at a time (:class:`mgdata.files.lock.FolderLock`).
 
 DDP: under ``torchrun`` (WORLD_SIZE > 1) every rank iterates the same global batch stream and
 keeps the slice ``batch[rank::world]`` of each global batch, so ``batch`` is the global batch,
@@ -50,12 +50,12 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader
 
-from mgdata.atomic import write_text
+from mgdata.files.atomic import write_text
 from mgdata.augment import AUGMENTED_KIND, shard_kind
 from mgdata.errors import DataError
-from mgdata.lock import LOCK_FILE, FolderLock
+from mgdata.files.lock import LOCK_FILE, FolderLock
 from mgdata.options import CONFIG_FILE, write_config
-from mgdata.outputs import claim_output
+from mgdata.files.outputs import claim_output
 from mgdata.progress import Progress
 
 from mgmodel.checkpoint import load_checkpoint, make_checkpoint, rng_state, save_checkpoint, set_rng_state

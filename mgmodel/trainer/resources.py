@@ -26,7 +26,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 
 from mgdata.errors import DataError
 from mgdata.machine import available_memory
-from mgdata.records import N_ANGLES
+from mgdata.episode.records import N_ANGLES
 
 from mgmodel.nets import ModelConfig
 

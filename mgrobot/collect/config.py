@@ -2,7 +2,7 @@
 record ``collect.json`` in its folder.
 
 A run lives in one folder ``DIR``: ``collect.json`` (the configuration and one line per session)
-beside the shards and MCAP parts of :mod:`mgdata.recording`. Every engine that runs workers
+beside the shards and MCAP parts of :mod:`mgdata.datasets.recording`. Every engine that runs workers
 (the local pool, Ray tasks) prepares the folder with :func:`prepare_run` and records each
 finished session with :func:`write_record`.
 """
@@ -16,12 +16,12 @@ from dataclasses import replace
 from pathlib import Path
 
 from mgdata import __version__
-from mgdata.atomic import write_json
-from mgdata.dataset import COLLECTION_SCHEMA, MANIFEST, check_manifest
+from mgdata.files.atomic import write_json
+from mgdata.datasets.dataset import COLLECTION_SCHEMA, MANIFEST, check_manifest
 from mgdata.errors import DataError
-from mgdata.lock import LOCK_FILE, refuse_if_held
-from mgdata.recording import shard_name
-from mgdata.schema import CURRENT
+from mgdata.files.lock import LOCK_FILE, refuse_if_held
+from mgdata.datasets.recording import shard_name
+from mgdata.episode.schema import CURRENT
 
 from mgrobot.collect.repair import logged_episodes
 from mgrobot.errors import FieldError
@@ -126,7 +126,7 @@ def pin_checkpoint(config: CollectConfig, resume: bool) -> CollectConfig:
 def prepare_run(config: CollectConfig, resume: bool) -> list[dict]:
     """:func:`check_run`, then record the config in ``config.out``; returns the earlier sessions.
 
-    The caller holds the folder's lock (:class:`mgdata.lock.FolderLock`), so what was checked
+    The caller holds the folder's lock (:class:`mgdata.files.lock.FolderLock`), so what was checked
     still holds when the workers start.
     """
     sessions = check_run(config, resume)

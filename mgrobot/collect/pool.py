@@ -1,10 +1,10 @@
 """The local engine: one process per worker, progress on one bar, and the run's record.
 
-A killed worker loses only the episode in flight (see :mod:`mgdata.recording`); ``resume``
+A killed worker loses only the episode in flight (see :mod:`mgdata.datasets.recording`); ``resume``
 continues a collection from what its folder holds, first closing the logs a kill left cut
 (:mod:`mgrobot.collect.repair`). Worker processes ask Linux to die with their parent, so a killed
 collect leaves no writers behind. One writer per folder: the run holds the folder's
-:class:`~mgdata.lock.FolderLock` from its check of the folder to its last record, and every worker
+:class:`~mgdata.files.lock.FolderLock` from its check of the folder to its last record, and every worker
 holds the same open lock file, so the kernel frees the folder only when the last of them is gone.
 """
 
@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 from mgdata.errors import DataError
-from mgdata.lock import FolderLock
+from mgdata.files.lock import FolderLock
 
 from mgrobot.collect.config import CollectConfig, check_run, pin_checkpoint, prepare_run, write_record
 from mgrobot.collect.repair import logged_episodes, repair_cut_logs

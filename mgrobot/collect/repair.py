@@ -16,13 +16,13 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from mgdata.atomic import atomic_path
+from mgdata.files.atomic import atomic_path
 from mgdata.mcap import mcap_summary
 from mgdata.migrate import rewrite_mcap, upgrade
 
 __all__ = ["PART_GLOB", "logged_episodes", "repair_cut_logs"]
 
-#: The MCAP parts of a collection folder (``mgdata.recording.part_name``).
+#: The MCAP parts of a collection folder (``mgdata.datasets.recording.part_name``).
 PART_GLOB = "shard-[0-9][0-9][0-9].part-[0-9][0-9][0-9].mcap"
 
 

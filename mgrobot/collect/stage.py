@@ -6,7 +6,7 @@ committed per block, collect.json replaced atomically, the folder lock, ``--resu
 what a kill cut) rests on a local file system. So an object-store ``--out`` changes only where
 the folder ends up: the run collects into a stage (a temporary folder, or ``--stage DIR``) exactly
 as into a local ``--out``, and :func:`publish` uploads it when the run has finished — data first,
-Zarr metadata next, ``collect.json`` last (:func:`mgdata.remote.upload`), so a reader of the URL
+Zarr metadata next, ``collect.json`` last (:func:`mgdata.files.remote.upload`), so a reader of the URL
 never finds a manifest naming files that are not there yet. ``--resume`` first downloads what the
 URL holds into an empty stage; a stage that holds a run already (a failed run's, kept with the
 command to continue it) is used as it is. A resumed run uploads only the files it changed.
@@ -24,9 +24,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mgdata import remote
+from mgdata.files import remote
 from mgdata.errors import DataError
-from mgdata.lock import LOCK_FILE
+from mgdata.files.lock import LOCK_FILE
 
 from mgrobot.collect.config import COLLECT_FILE
 

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field, replace
 from typing import Callable
 
 from mgdata.errors import DataError
-from mgdata.recording import ShardSink, shard_name
+from mgdata.datasets.recording import ShardSink, shard_name
 
 from mgrobot.collect.config import CollectConfig
 from mgrobot.policy import Policy, PolicyObservation, make_policy

@@ -12,9 +12,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from mgdata.atomic import remove_stale, temporary_name
+from mgdata.files.atomic import remove_stale, temporary_name
 from mgdata.errors import DataError
-from mgdata.records import Episode
+from mgdata.episode.records import Episode
 
 from mgrobot.evaluation.scenarios import ScenarioConfig, ScenarioRun
 from mgrobot.evaluation.stats import EvalResult

@@ -11,8 +11,8 @@ import dataclasses
 from collections import defaultdict
 from pathlib import Path
 
-from mgdata.atomic import atomic_path, write_json
-from mgdata.outputs import removed_if_failed
+from mgdata.files.atomic import atomic_path, write_json
+from mgdata.files.outputs import removed_if_failed
 
 from mgrobot.evaluation.scenarios import ScenarioConfig
 from mgrobot.evaluation.stats import EvalResult, Rate

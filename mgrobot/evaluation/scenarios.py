@@ -33,7 +33,7 @@ broadest side down; clutter piles are dropped in random orientations either way.
 
 Sets smaller than a round's object count are drawn with repeats; a repeated model gets the
 instance id ``<id>#2`` in the scene, and its attempts count under the model's id. Every attempt
-yields an :class:`Attempt` record and, when asked for, an :class:`mgdata.records.Episode`
+yields an :class:`Attempt` record and, when asked for, an :class:`mgdata.episode.records.Episode`
 (collector "eval") for MCAP logging. Seeds derive from (seed, set, object or round) — not from
 the policy or the texture — so every policy and texture meets the same first scene of each
 object and round.
@@ -55,7 +55,7 @@ import numpy as np
 
 from mgdata.errors import DataError
 from mgdata.options import IMAGE_SIZE, IMAGE_SIZES, option, problems
-from mgdata.records import Episode
+from mgdata.episode.records import Episode
 
 from mgmodel.choices import TTA
 

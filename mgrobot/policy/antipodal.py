@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mgdata.records import N_ANGLES, angle_of_index
+from mgdata.episode.records import N_ANGLES, angle_of_index
 
 from mgrobot.policy.base import GraspPlan, Policy, PolicyObservation
 from mgrobot.policy.geometry import MaskView, fingers_hit, object_views, within_reach

@@ -25,7 +25,7 @@ from typing import Callable
 
 import numpy as np
 
-from mgdata.records import N_ANGLES, Camera, angle_of_index
+from mgdata.episode.records import N_ANGLES, Camera, angle_of_index
 
 from mgrobot.policy.perception import segment
 from mgrobot.sim.camera import height_map, metres_per_pixel, pixel_to_world

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from mgdata.errors import DataError
-from mgdata.records import N_ANGLES, angle_of_index
+from mgdata.episode.records import N_ANGLES, angle_of_index
 
 from mgrobot.policy.antipodal import AntipodalConfig, AntipodalPolicy
 from mgrobot.policy.base import GraspPlan, Policy, PolicyObservation

@@ -22,10 +22,11 @@ from urllib.parse import quote
 import cv2
 import numpy as np
 
-from mgdata.atomic import atomic_path, temporary_name
+from mgdata.files.atomic import atomic_path, temporary_name
 from mgdata.errors import DataError
-from mgdata.inspect import draw_grasp, pixels_per_metre, write_png
-from mgdata.records import Episode
+from mgdata.verbs.inspect import draw_grasp, pixels_per_metre
+from mgdata.files.atomic import write_png
+from mgdata.episode.records import Episode
 
 from mgrobot.replay.maps import trial_key
 from mgrobot.sim.constants import MAX_OPENING

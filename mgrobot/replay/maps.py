@@ -13,9 +13,9 @@ from typing import Iterable
 
 import numpy as np
 
-from mgdata.atomic import atomic_path
+from mgdata.files.atomic import atomic_path
 from mgdata.errors import DataError, first_line
-from mgdata.records import Episode
+from mgdata.episode.records import Episode
 
 __all__ = ["check_maps", "load_maps", "maps_path", "save_maps", "trial_key"]
 

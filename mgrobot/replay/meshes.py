@@ -1,7 +1,7 @@
 """The object meshes a replay or a view draws: the recording's own attachments first, else the embedded sets.
 
 Recorders hand the simulated models to the MCAP writer (:func:`model_meshes`), which attaches each
-distinct mesh once per file (:mod:`mgdata.meshes`). Reading back, :func:`recorded_meshes` gathers
+distinct mesh once per file (:mod:`mgdata.episode.meshes`). Reading back, :func:`recorded_meshes` gathers
 the attachments of the files shown and :func:`scene_meshes` gives every object of the episodes its
 mesh: the attached one, or for a file without attachments (older, converted from Zarr, synthetic) the
 embedded set's model of that content hash. An object with neither is drawn as its pose axes — with
@@ -18,14 +18,15 @@ from pathlib import Path
 
 from mgdata.errors import DataError
 from mgdata.formats import format_of
-from mgdata.meshes import Mesh
-from mgdata.records import Episode
+from mgdata.episode.meshes import Mesh
+from mgdata.episode.records import Episode
 
 __all__ = ["RecordedMeshes", "model_meshes", "recorded_meshes", "scene_meshes"]
 
 
 def model_meshes(models: Iterable) -> dict[str, Mesh]:
-    """Content hash → :class:`~mgdata.meshes.Mesh` of :class:`mgrobot.sim.objects.ObjectModel` s, for the writer."""
+    """Content hash → :class:`~mgdata.episode.meshes.Mesh` of :class:`mgrobot.sim.objects.ObjectModel` s,
+    for the writer."""
     return {m.mesh_hash: Mesh(m.mesh_hash, m.vertices, m.faces, m.scale, m.color, m.source, m.smooth) for m in models}
 
 

@@ -29,10 +29,10 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from mgdata.atomic import atomic_path
+from mgdata.files.atomic import atomic_path
 from mgdata.errors import DataError
-from mgdata.inspect import GREEN, RED, pixels_per_metre
-from mgdata.records import Episode
+from mgdata.verbs.inspect import GREEN, RED, pixels_per_metre
+from mgdata.episode.records import Episode
 
 from mgrobot.sim.constants import MAX_OPENING
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mgdata.errors import DataError
-from mgdata.records import Episode
+from mgdata.episode.records import Episode
 
 __all__ = ["LABELS", "Selection", "matches", "parse_ids", "select"]
 

@@ -20,8 +20,8 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from mgdata.errors import DataError
-from mgdata.inspect import GREEN, RED, pixels_per_metre
-from mgdata.records import Episode
+from mgdata.verbs.inspect import GREEN, RED, pixels_per_metre
+from mgdata.episode.records import Episode
 
 from mgrobot.replay.maps import check_maps, load_maps, maps_path, trial_key
 from mgrobot.replay.meshes import RecordedMeshes, recorded_meshes, scene_meshes

@@ -15,7 +15,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from mgdata.records import Episode
+from mgdata.episode.records import Episode
 
 from mgrobot.replay.meshes import RecordedMeshes, scene_meshes
 from mgrobot.replay.rerun_log import episode_views, log_episodes, recording

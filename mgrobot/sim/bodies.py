@@ -13,7 +13,7 @@ import sapien.render as render
 from scipy.spatial import ConvexHull
 
 from mgdata.errors import DataError
-from mgdata.records import SceneObject
+from mgdata.episode.records import SceneObject
 
 from mgrobot.sim.config import PhysicsConfig
 from mgrobot.sim.objects import ObjectModel

@@ -1,4 +1,4 @@
-"""The top-down camera's geometry over its recorded model alone (:class:`mgdata.records.Camera`).
+"""The top-down camera's geometry over its recorded model alone (:class:`mgdata.episode.records.Camera`).
 
 One set of functions for the scene, which records its camera with every picture, and for a policy,
 which gets only that record (the calibration a robot has): pixel ↔ world, the size of a pixel on the
@@ -14,7 +14,7 @@ import functools
 
 import numpy as np
 
-from mgdata.records import Camera
+from mgdata.episode.records import Camera
 
 __all__ = ["TOP_DOWN", "height_map", "metres_per_pixel", "pixel_to_world", "world_to_pixel"]
 

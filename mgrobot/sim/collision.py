@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from mgdata.atomic import write_bytes
+from mgdata.files.atomic import write_bytes
 from mgdata.errors import DataError
 from mgdata.machine import cpu_count
 

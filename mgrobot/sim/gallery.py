@@ -17,7 +17,7 @@ import sapien
 import sapien.render as render
 from scipy.spatial.transform import Rotation
 
-from mgdata.inspect import write_png
+from mgdata.files.atomic import write_png
 
 from mgrobot.sim.bodies import render_body
 from mgrobot.sim.objects import ObjectModel

@@ -16,7 +16,7 @@ import numpy as np
 import sapien
 import sapien.physx as physx
 
-from mgdata.records import Trajectory
+from mgdata.episode.records import Trajectory
 
 from mgrobot.sim.antipodal import chord, fingertip_height
 from mgrobot.sim.camera import height_map, metres_per_pixel, pixel_to_world

@@ -25,7 +25,7 @@ import sapien.physx as physx
 import sapien.render as render
 
 from mgdata.errors import DataError
-from mgdata.records import Camera, SceneObject
+from mgdata.episode.records import Camera, SceneObject
 
 from mgrobot.sim.appearance import LIGHTS, Appearance, table_material, workspace_texture
 from mgrobot.sim.bodies import PlacedObject, rigid_body

@@ -1,4 +1,4 @@
-"""One collection trial → one :class:`mgdata.records.Episode` (paper §III-B).
+"""One collection trial → one :class:`mgdata.episode.records.Episode` (paper §III-B).
 
 Corrective grasp strategy ("cgs"): pick a random object pixel p and angle φ, image I and mask C,
 grasp. On success the fingers have turned the object toward an antipodal pose, so re-image
@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 
 from mgdata.errors import DataError
-from mgdata.records import N_ANGLES, Episode, Grasp, SceneObject, Trajectory, angle_of_index, index_of_angle
+from mgdata.episode.records import N_ANGLES, Episode, Grasp, SceneObject, Trajectory, angle_of_index, index_of_angle
 
 from mgrobot.sim.constants import COLLECTORS
 from mgrobot.sim.layouts import Unplaceable, keep_in_view, min_visible, place_object

@@ -10,7 +10,7 @@ import json
 import numpy as np
 
 from mgdata.formats import Format, Migration, register_format
-from mgdata.records import EPISODE_SCHEMA, IMAGE_FIELDS, Episode
+from mgdata.episode.records import EPISODE_SCHEMA, IMAGE_FIELDS, Episode
 
 HEADER = '{"jsonl_episodes": 1}'
 

@@ -8,10 +8,10 @@ from hypothesis import given, settings, strategies as st
 from markers import angle_error, marker_sample, measure
 from mgdata.augment import VARIANTS, augment, item, provenance, variants_sheet
 from mgdata.errors import DataError
-from mgdata.labels import GRASPABLE, UNGRASPABLE, LabelConfig, label_map
-from mgdata.records import TrainingSample
-from mgdata.schema import CURRENT, validate
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.labels import GRASPABLE, UNGRASPABLE, LabelConfig, label_map
+from mgdata.episode.records import TrainingSample
+from mgdata.episode.schema import CURRENT, validate
+from mgdata.episode.synthetic import synthetic_episode
 
 H = W = 224
 FAST = settings(max_examples=40, deadline=None)

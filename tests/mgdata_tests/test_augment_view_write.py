@@ -17,10 +17,10 @@ from mgdata.augment import VARIANTS, augment
 from mgdata.augment import (AUG_COLUMNS, AugmentedShard, AugmentedView, EpisodeTable, landing, materialize,
                               open_shard, shard_kind)
 from mgdata.errors import DataError
-from mgdata.labels import LabelConfig, label_map
-from mgdata.records import TrainingSample
-from mgdata.schema import CURRENT, validate
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.labels import LabelConfig, label_map
+from mgdata.episode.records import TrainingSample
+from mgdata.episode.schema import CURRENT, validate
+from mgdata.episode.synthetic import synthetic_episode
 from mgdata.zarr import ZarrShard, open_dataset
 
 from helpers import sigkill, wait_for, write_shard

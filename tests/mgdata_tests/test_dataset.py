@@ -1,4 +1,4 @@
-"""mgdata.dataset: a collection folder (collect.json beside its shards and parts) as one input."""
+"""mgdata.datasets.dataset: a collection folder (collect.json beside its shards and parts) as one input."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ import pytest
 
 from helpers import write_log, write_shard
 from metagrasp.cli import main
-from mgdata.dataset import Collection, expand_inputs, iter_inputs, read_collection
+from mgdata.datasets.dataset import Collection, expand_inputs, iter_inputs, read_collection
 from mgdata.errors import DataError, VersionError
-from mgdata.lock import LOCK_FILE
-from mgdata.synthetic import synthetic_episode
+from mgdata.files.lock import LOCK_FILE
+from mgdata.episode.synthetic import synthetic_episode
 
 SIZE = 32
 

@@ -19,8 +19,8 @@ import pytest
 from helpers import REPO, cli, wait_for, write_log, write_shard
 from metagrasp.cli import main
 from mgdata.export import ACTION_NAMES, IMAGE_FEATURES, RECORD_FEATURE, read_lerobot
-from mgdata.records import episodes_equal
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.records import episodes_equal
+from mgdata.episode.synthetic import synthetic_episode
 
 LEROBOT_PY = REPO / ".venv-lerobot" / "bin" / "python"
 SIZE = 64
@@ -242,7 +242,7 @@ def test_a_killed_export_leaves_no_dataset_and_the_next_run_clears_its_temporary
 @pytest.mark.slow
 @pytest.mark.sim
 def test_a_collected_50_episode_folder_exports_and_loads_in_lerobot(tmp_path):
-    from mgdata.dataset import expand_inputs
+    from mgdata.datasets.dataset import expand_inputs
     from mgdata.formats import iter_episodes
 
     data = tmp_path / "data"

@@ -17,7 +17,7 @@ import pytest
 from helpers import REPO, cli, digest, mounted_tmpfs, write_log, write_shard
 from mgdata.augment import read_training
 from mgdata.errors import DataError
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.synthetic import synthetic_episode
 from mgdata.zarr import ZarrShard
 
 N, BLOCK, SIZE = 20, 8, 64  # pre_rgb/c/1/0/0/0 holds samples [8, 16)

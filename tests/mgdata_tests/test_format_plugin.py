@@ -13,9 +13,9 @@ from jsonl_format import JSONL
 from mgdata.errors import DataError, VersionError
 from mgdata.formats import Merge, format_of, formats, iter_episodes, register_format, write_episodes
 from mgdata.migrate import migrate_path
-from mgdata.records import episodes_equal
-from mgdata.synthetic import synthetic_episode
-from mgdata.validate import validate_path
+from mgdata.episode.records import episodes_equal
+from mgdata.episode.synthetic import synthetic_episode
+from mgdata.verbs.validate import validate_path
 
 from helpers import REPO
 

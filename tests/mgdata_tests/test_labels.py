@@ -7,10 +7,10 @@ from hypothesis import given, settings, strategies as st
 
 from markers import angle_error, marker_sample, measure
 from mgdata.errors import DataError
-from mgdata.labels import (BACKGROUND, GRASPABLE, TABLE_GREY, UNGRASPABLE, UNLABELED, LabelConfig, label_map,
+from mgdata.episode.labels import (BACKGROUND, GRASPABLE, TABLE_GREY, UNGRASPABLE, UNLABELED, LabelConfig, label_map,
                            snap)
-from mgdata.records import ANGLE_STEP
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.records import ANGLE_STEP
+from mgdata.episode.synthetic import synthetic_episode
 
 H = W = 224
 FAST = settings(max_examples=40, deadline=None)

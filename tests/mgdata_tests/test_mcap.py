@@ -19,8 +19,8 @@ from mcap_protobuf.decoder import DecoderFactory
 from mgdata.errors import DataError, VersionError
 from mgdata.mcap import IMAGE_TOPICS, McapReader, McapWriter, TruncatedMcapWarning, mcap_summary, read_mcap
 from mgdata.mcap.writer import _quat_xyzw
-from mgdata.records import Episode, episodes_equal
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.records import Episode, episodes_equal
+from mgdata.episode.synthetic import synthetic_episode
 
 from helpers import sigkill, write_log
 
@@ -188,7 +188,7 @@ def test_bad_writer_options_are_refused(tmp_path):
 _CHILD = """
 import sys
 from mgdata.mcap import McapWriter
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.synthetic import synthetic_episode
 with McapWriter(sys.argv[1]) as w:
     i = 0
     while True:

@@ -1,5 +1,5 @@
 """Recordings carry their meshes: each distinct mesh once per MCAP file, as an attachment keyed by its
-content hash, read back with the ``mcap`` library and checked (mgdata.meshes, McapWriter, read_meshes)."""
+content hash, read back with the ``mcap`` library and checked (mgdata.episode.meshes, McapWriter, read_meshes)."""
 
 from __future__ import annotations
 
@@ -15,11 +15,11 @@ from mcap.reader import make_reader
 
 from mgdata.errors import DataError
 from mgdata.mcap import McapReader, McapWriter, TruncatedMcapWarning, read_meshes
-from mgdata.meshes import MAGIC, MEDIA_TYPE, Mesh, attachment_name, decode_mesh, encode_mesh, mesh_digest
-from mgdata.recording import ShardSink
-from mgdata.records import SceneObject
-from mgdata.synthetic import synthetic_episode
-from mgdata.validate import validate_path
+from mgdata.episode.meshes import MAGIC, MEDIA_TYPE, Mesh, attachment_name, decode_mesh, encode_mesh, mesh_digest
+from mgdata.datasets.recording import ShardSink
+from mgdata.episode.records import SceneObject
+from mgdata.episode.synthetic import synthetic_episode
+from mgdata.verbs.validate import validate_path
 
 from helpers import cli
 from test_mcap_time import assert_clean

@@ -20,8 +20,8 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from mgdata.mcap import EPISODE_TOPIC, McapReader, McapWriter
 from mgdata.mcap.writer import EPISODE_GAP_NS
-from mgdata.records import episodes_equal
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.records import episodes_equal
+from mgdata.episode.synthetic import synthetic_episode
 
 from helpers import REPO, cli, write_log, write_shard
 

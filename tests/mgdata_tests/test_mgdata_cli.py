@@ -15,8 +15,8 @@ import zarr
 from mgdata.formats import write_episodes
 from mgdata.mcap import McapReader, TruncatedMcapWarning, read_mcap
 from mgdata.migrate import rewrite_mcap
-from mgdata.records import episodes_equal
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.records import episodes_equal
+from mgdata.episode.synthetic import synthetic_episode
 from mgdata.zarr import ZarrShard
 
 from helpers import REPO, cli, sigkill
@@ -262,7 +262,7 @@ def test_migrate_shard_whose_episodes_alone_are_old(tmp_path):
 WRITER = textwrap.dedent("""
     import sys
     from mgdata.mcap import McapWriter
-    from mgdata.synthetic import synthetic_episode
+    from mgdata.episode.synthetic import synthetic_episode
     from mgdata.zarr import ZarrWriter
     out = sys.argv[1]
     with McapWriter(out + "/log.mcap") as m, ZarrWriter(out + "/shard.zarr", image_size=(64, 64), block=8) as z:

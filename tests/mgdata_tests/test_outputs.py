@@ -10,10 +10,10 @@ import textwrap
 
 import pytest
 
-from mgdata.atomic import atomic_path, remove_stale, temporary_name, write_json
+from mgdata.files.atomic import atomic_path, remove_stale, temporary_name, write_json
 from mgdata.errors import DataError
-from mgdata.lock import LOCK_FILE, FolderLock, lock_owner
-from mgdata.outputs import claim_output, same_path
+from mgdata.files.lock import LOCK_FILE, FolderLock, lock_owner
+from mgdata.files.outputs import claim_output, same_path
 
 
 def test_atomic_path_keeps_the_old_file_when_the_write_fails(tmp_path):
@@ -87,7 +87,7 @@ def test_claim_output_kind_and_parent(tmp_path):
 def test_folder_lock_refuses_a_second_writer_and_names_the_first(tmp_path):
     holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
         import sys, time
-        from mgdata.lock import FolderLock
+        from mgdata.files.lock import FolderLock
         with FolderLock({str(tmp_path)!r}):
             print("locked", flush=True)
             time.sleep(60)

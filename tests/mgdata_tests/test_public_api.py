@@ -8,7 +8,7 @@ import pytest
 
 import mgdata
 from helpers import run_python, write_log, write_shard
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.synthetic import synthetic_episode
 
 
 def test_every_exported_name_resolves_and_importing_mgdata_loads_no_format_library():

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from mgdata.errors import DataError, VersionError
-from mgdata.records import Episode, SceneObject, Trajectory, angle_of_index, episodes_equal, index_of_angle
-from mgdata.schema import validate
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.records import Episode, SceneObject, Trajectory, angle_of_index, episodes_equal, index_of_angle
+from mgdata.episode.schema import validate
+from mgdata.episode.synthetic import synthetic_episode
 
 
 def _images(ep):
@@ -132,7 +132,7 @@ def test_episode_hop_v1_3_to_v1_4_records_the_ideal_sensor():
 
     from mgdata.migrate import HOPS, upgrade
     from mgdata.migrate.hops import episode_v1_3_to_v1_4
-    from mgdata.records import IDEAL_SENSOR
+    from mgdata.episode.records import IDEAL_SENSOR
 
     meta = synthetic_episode(0, size=32).meta()
     assert meta["sensor"] == IDEAL_SENSOR

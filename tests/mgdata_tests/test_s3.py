@@ -11,10 +11,10 @@ import pytest
 import s3server
 from helpers import cli, free_port, run_python, write_log, write_shard
 from metagrasp.cli import main
-from mgdata import remote
-from mgdata.dataset import read_collection
+from mgdata.files import remote
+from mgdata.datasets.dataset import read_collection
 from mgdata.formats import iter_episodes
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.synthetic import synthetic_episode
 from mgdata.zarr import ZarrShard
 
 s3_server, s3 = s3server.s3_server, s3server.s3  # the module's fixtures

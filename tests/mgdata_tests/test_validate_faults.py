@@ -17,9 +17,9 @@ import pytest
 import zarr
 
 from mgdata.formats import iter_episodes, write_episodes
-from mgdata.records import EPISODE_SCHEMA, episodes_equal
-from mgdata.schema import CURRENT
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.records import EPISODE_SCHEMA, episodes_equal
+from mgdata.episode.schema import CURRENT
+from mgdata.episode.synthetic import synthetic_episode
 from mgdata.zarr import ZarrShard
 
 from helpers import REPO, cli, digest, sigkill, wait_for, write_log, write_shard

@@ -17,9 +17,9 @@ import pytest
 import zarr
 
 from mgdata.errors import DataError, VersionError
-from mgdata.records import episodes_equal
-from mgdata.schema import validate
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.records import episodes_equal
+from mgdata.episode.schema import validate
+from mgdata.episode.synthetic import synthetic_episode
 from mgdata.zarr import COLUMNS, Dataset, ZarrShard, ZarrWriter, open_dataset
 
 from helpers import sigkill, wait_for, write_shard
@@ -239,7 +239,7 @@ def test_a_block_killed_before_its_commit_is_ignored_then_overwritten(tmp_path, 
 
 _CHILD = """
 import sys
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.synthetic import synthetic_episode
 from mgdata.zarr import ZarrWriter
 path, block, size = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 w = ZarrWriter(path, block=block, image_size=(size, size))

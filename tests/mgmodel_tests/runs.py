@@ -7,7 +7,7 @@ from pathlib import Path
 
 from helpers import write_shard
 from metagrasp.cli import main
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.synthetic import synthetic_episode
 
 SIZE = 64
 FAST = ["--batch", "4", "--predict-episodes", "2", "--no-progress"]

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from metagrasp.cli import main
-from mgdata.labels import BACKGROUND, GRASPABLE, UNGRASPABLE, LabelConfig
+from mgdata.episode.labels import BACKGROUND, GRASPABLE, UNGRASPABLE, LabelConfig
 from mgmodel.loader import crop_batch, open_training_data
 
 from runs import one_line, records, train_run

@@ -19,9 +19,9 @@ from markers import GREY, angle_error, marker_sample, measure
 from metagrasp.cli import main
 from mgdata.augment import VARIANTS, AugmentedShard, AugmentedView, augment, augment_depth, materialize
 from mgdata.errors import DataError
-from mgdata.labels import LabelConfig, label_map
-from mgdata.synthetic import synthetic_episode
-from mgdata.validate import validate_path
+from mgdata.episode.labels import LabelConfig, label_map
+from mgdata.episode.synthetic import synthetic_episode
+from mgdata.verbs.validate import validate_path
 from mgmodel.checkpoint import load_checkpoint, load_model
 from mgmodel.depth import fill_values, height_image, pad_depth
 from mgmodel.infer import predict

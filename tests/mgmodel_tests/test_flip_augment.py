@@ -7,8 +7,8 @@ import numpy as np
 from torch.utils.data import DataLoader
 
 from mgdata.augment import FLIP_VARIANTS, augment
-from mgdata.labels import LabelConfig, label_map, wrap
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.labels import LabelConfig, label_map, wrap
+from mgdata.episode.synthetic import synthetic_episode
 from mgdata.zarr import open_dataset
 from mgmodel.choices import AUGMENT_CHOICES
 from mgmodel.loader import GraspDataset

@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch import nn
 
-from mgdata.labels import TABLE_GREY
+from mgdata.episode.labels import TABLE_GREY
 from mgmodel.infer import (Prediction, draw_affordance, predict, prediction_grid, rotate, rotated_batch,
                            save_prediction_grid)
 from mgmodel.nets import build_model

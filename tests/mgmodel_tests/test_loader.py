@@ -21,9 +21,9 @@ from torch.utils.data import DataLoader
 from mgdata.augment import VARIANTS, augment
 from mgdata.augment import AugmentedView, materialize
 from mgdata.errors import DataError
-from mgdata.labels import LabelConfig, label_map
-from mgdata.synthetic import synthetic_episode
-from mgdata.splits import object_mask, split_by_object
+from mgdata.episode.labels import LabelConfig, label_map
+from mgdata.episode.synthetic import synthetic_episode
+from mgdata.datasets.splits import object_mask, split_by_object
 from mgmodel.loader import GraspDataset, Packed, expand
 from mgdata.zarr import open_dataset
 
@@ -84,7 +84,7 @@ def check(item: dict, want: dict) -> None:
 
 
 def test_importing_the_data_modules_loads_no_torch():
-    code = ("import sys, mgdata.sampler, mgdata.splits, mgdata.augment, mgdata.cli; "
+    code = ("import sys, mgdata.datasets.sampler, mgdata.datasets.splits, mgdata.augment, mgdata.verbs.cli; "
             "assert 'torch' not in sys.modules, 'torch'")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
 

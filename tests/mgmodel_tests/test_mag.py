@@ -17,7 +17,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from mgdata.labels import BACKGROUND, GRASPABLE, UNGRASPABLE, UNLABELED, label_map
+from mgdata.episode.labels import BACKGROUND, GRASPABLE, UNGRASPABLE, UNLABELED, label_map
 from mgmodel.infer import predict
 from mgmodel.loss import affordance_loss, model_loss
 from mgmodel.nets import ModelConfig, build_model

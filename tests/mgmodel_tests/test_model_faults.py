@@ -16,7 +16,7 @@ import torch
 from helpers import digest, main_code, wait_for, write_log, write_shard
 from metagrasp.cli import main
 from mgdata.errors import DataError
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.synthetic import synthetic_episode
 from mgmodel.choices import ARCHS, PRESETS
 from mgmodel.nets import ModelConfig
 from mgmodel.trainer import check_memory

@@ -7,7 +7,7 @@ import pytest
 
 from helpers import digest, write_shard
 from metagrasp.cli import main
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.synthetic import synthetic_episode
 from runs import FAST, SIZE, one_line
 
 pytestmark = pytest.mark.usefixtures("one_thread")

@@ -12,8 +12,8 @@ import torch
 
 import mgdata
 from metagrasp.cli import main
-from mgdata.records import TrainingSample
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.records import TrainingSample
+from mgdata.episode.synthetic import synthetic_episode
 from mgdata.zarr import ZarrShard
 from mgmodel.checkpoint import FORMAT, load_checkpoint, save_checkpoint
 from mgmodel.loader import open_training_data

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 from rerun.chunk import RrdReader
 
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.synthetic import synthetic_episode
 from mgrobot.replay.maps import trial_key
 from mgrobot.replay.trials import TRIAL_TABS, replay
 from mgrobot.replay.view import view

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mgdata.records import Camera
+from mgdata.episode.records import Camera
 from mgrobot.sim.camera import height_map, metres_per_pixel, pixel_to_world, world_to_pixel
 
 SIZE = 64

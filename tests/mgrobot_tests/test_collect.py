@@ -22,9 +22,9 @@ import pytest
 pytestmark = pytest.mark.sim
 
 from metagrasp.cli import main  # noqa: E402
-from mgdata.lock import LOCK_FILE  # noqa: E402
+from mgdata.files.lock import LOCK_FILE  # noqa: E402
 from mgdata.mcap import McapReader, mcap_summary  # noqa: E402
-from mgdata.records import IMAGE_FIELDS, episodes_equal  # noqa: E402
+from mgdata.episode.records import IMAGE_FIELDS, episodes_equal  # noqa: E402
 from mgdata.zarr import COLUMNS, ZarrShard  # noqa: E402
 from mgrobot.collect import COLLECT_FILE, CollectConfig, collect  # noqa: E402
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mgdata.records import IDEAL_SENSOR
+from mgdata.episode.records import IDEAL_SENSOR
 from mgrobot.collect import CollectConfig
 from mgrobot.collect.worker import Collector
 from mgrobot.sim.sensor import Sensor, sensor_model

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from mgdata.records import N_ANGLES, angle_of_index
+from mgdata.episode.records import N_ANGLES, angle_of_index
 from mgdata.errors import DataError
 from mgdata.mcap import McapReader, McapWriter  # noqa: E402
 from mgmodel.nets import build_model  # noqa: E402
@@ -189,7 +189,7 @@ def test_antipodal_keeps_its_contacts_within_the_fingers_reach(two_object_view):
 
 def _drawn_view(heights: np.ndarray, masks: dict) -> PolicyObservation:
     """A hand-drawn top-down view: the camera 0.75 m over the table, 1.9 mm per pixel there."""
-    from mgdata.records import Camera
+    from mgdata.episode.records import Camera
 
     size, camera_z, mpp = heights.shape[0], 0.75, 0.0019
     world_T_camera = np.eye(4)

@@ -21,7 +21,7 @@ from mgrobot.collect import CollectConfig, collect_worker  # noqa: E402
 from mgrobot.errors import FieldError  # noqa: E402
 from mgrobot.policy import (GraspPlan, Policy, PolicyObservation, make_policy, policy_names,  # noqa: E402
                             policy_options, register_policy)
-from mgdata.records import angle_of_index  # noqa: E402
+from mgdata.episode.records import angle_of_index  # noqa: E402
 
 SIZE = 64
 

@@ -15,8 +15,8 @@ import pytest
 
 from metagrasp.cli import main
 from mgdata.errors import DataError
-from mgdata.records import EPISODE_SCHEMA, Episode, episodes_equal
-from mgdata.schema import validate
+from mgdata.episode.records import EPISODE_SCHEMA, Episode, episodes_equal
+from mgdata.episode.schema import validate
 from mgrobot.collect import CollectConfig
 from mgrobot.errors import FieldError
 from mgrobot.evaluation import UNSEEN_TEXTURES, ScenarioConfig
@@ -90,7 +90,7 @@ def test_textures_are_seeded_and_varied():
 
 
 def test_records_are_schema_valid_and_bad_values_refused():
-    from mgdata.synthetic import synthetic_episode
+    from mgdata.episode.synthetic import synthetic_episode
 
     ep = synthetic_episode(0, size=32)
     rec = sample(PRESETS["standard"], np.random.default_rng(1), [o.id for o in ep.objects])

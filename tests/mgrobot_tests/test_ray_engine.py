@@ -26,8 +26,8 @@ import pytest
 
 pytestmark = pytest.mark.sim
 
-from mgdata.records import IMAGE_FIELDS  # noqa: E402
-from mgdata.validate import validate_path  # noqa: E402
+from mgdata.episode.records import IMAGE_FIELDS  # noqa: E402
+from mgdata.verbs.validate import validate_path  # noqa: E402
 from mgdata.zarr import COLUMNS, ZarrShard  # noqa: E402
 from mgrobot.collect import COLLECT_FILE  # noqa: E402
 from mgrobot.collect.engine_ray import TASK_NAME  # noqa: E402

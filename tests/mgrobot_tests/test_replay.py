@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.synthetic import synthetic_episode
 from mgrobot.replay.maps import trial_key
 from mgrobot.replay.trials import replay
 from mgrobot.replay.view import view

@@ -19,7 +19,7 @@ from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
 from mgdata.mcap import read_mcap
-from mgdata.meshes import MEDIA_TYPE, attachment_name, encode_mesh
+from mgdata.episode.meshes import MEDIA_TYPE, attachment_name, encode_mesh
 
 from helpers import cli
 

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import pytest
 
-from mgdata.dataset import check_manifest, read_collection
-from mgdata.lock import FolderLock, lock_owner
+from mgdata.datasets.dataset import check_manifest, read_collection
+from mgdata.files.lock import FolderLock, lock_owner
 from mgdata.mcap import McapWriter, mcap_summary
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.synthetic import synthetic_episode
 from mgrobot.collect import COLLECT_FILE, CollectConfig, check_run, run_collection, stored_config, write_record
 from mgrobot.collect.repair import logged_episodes
 
@@ -91,7 +91,7 @@ def test_a_busy_folder_is_refused_as_its_lock_even_where_its_record_does_not_pas
     config = _config(out)
     out.mkdir()
     write_record(config, [{"started": "2026-01-01T00:00:00+00:00"}])  # no episodes: fails the schema
-    holder = start_python("-c", "import sys, time; from mgdata.lock import FolderLock; "
+    holder = start_python("-c", "import sys, time; from mgdata.files.lock import FolderLock; "
                           f"FolderLock({str(out)!r}).acquire(); print('held', flush=True); time.sleep(60)",
                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

@@ -24,11 +24,11 @@ import trimesh
 
 from metagrasp import cli as metagrasp_cli
 from mgdata.errors import DataError
-from mgdata.lock import LOCK_FILE, lock_owner
+from mgdata.files.lock import LOCK_FILE, lock_owner
 from mgdata.mcap import McapReader, McapWriter, mcap_summary, read_meshes
-from mgdata.meshes import Mesh, mesh_digest
-from mgdata.records import SceneObject
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.meshes import Mesh, mesh_digest
+from mgdata.episode.records import SceneObject
+from mgdata.episode.synthetic import synthetic_episode
 from mgdata.zarr import ZarrShard
 from mgrobot.collect import CollectConfig, check_resources, repair_cut_logs
 from mgrobot.collect import resources as resources_mod

@@ -12,7 +12,7 @@ import pytest
 
 import s3server
 from helpers import cli, logged_count, sigkill, start_python, wait_for
-from mgdata import remote
+from mgdata.files import remote
 from mgdata.errors import DataError
 from mgdata.zarr import ZarrShard
 from mgrobot.collect.stage import open_stage, publish
@@ -63,7 +63,7 @@ def test_a_stage_downloads_on_resume_and_uploads_only_what_changed(s3, tmp_path)
 def test_view_reads_a_collection_and_an_mcap_log_at_a_url(s3, tmp_path, capsys):
     from helpers import write_log, write_shard
     from metagrasp.cli import main
-    from mgdata.synthetic import synthetic_episode
+    from mgdata.episode.synthetic import synthetic_episode
 
     d = tmp_path / "coll"
     eps = [synthetic_episode(i, seed=2, size=32, traj_len=2, shard="shard-000") for i in range(3)]

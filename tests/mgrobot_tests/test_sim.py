@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 pytestmark = pytest.mark.sim
 
 from mgdata.errors import DataError  # noqa: E402
-from mgdata.records import IMAGE_FIELDS, Episode, episodes_equal, index_of_angle  # noqa: E402
+from mgdata.episode.records import IMAGE_FIELDS, Episode, episodes_equal, index_of_angle  # noqa: E402
 from mgrobot.sim import camera as view, layouts  # noqa: E402
 from mgrobot.sim.gripper import Gripper  # noqa: E402
 from mgrobot.sim.objects import load_mesh_folder, make_box, object_set  # noqa: E402

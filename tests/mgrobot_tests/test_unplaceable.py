@@ -17,8 +17,8 @@ import trimesh
 
 pytestmark = pytest.mark.sim
 
-from mgdata.dataset import read_collection  # noqa: E402
-from mgdata.validate import validate_path  # noqa: E402
+from mgdata.datasets.dataset import read_collection  # noqa: E402
+from mgdata.verbs.validate import validate_path  # noqa: E402
 from mgdata.zarr import ZarrShard  # noqa: E402
 from mgrobot.collect import COLLECT_FILE, CollectConfig, collect  # noqa: E402
 from mgrobot.collect.worker import Collector, WorkerStats  # noqa: E402

@@ -17,7 +17,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from mgdata.errors import DataError
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.synthetic import synthetic_episode
 from mgrobot.replay.select import LABELS, Selection, matches, parse_ids, select
 from mgrobot.replay.server import DEFAULT_URL, grpc_url
 

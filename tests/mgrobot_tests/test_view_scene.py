@@ -5,8 +5,8 @@ import dataclasses
 import numpy as np
 from rerun.chunk import RrdReader
 
-from mgdata.meshes import Mesh
-from mgdata.synthetic import synthetic_episode
+from mgdata.episode.meshes import Mesh
+from mgdata.episode.synthetic import synthetic_episode
 from mgrobot.replay.meshes import RecordedMeshes
 from mgrobot.replay.view import view
 

@@ -18,7 +18,7 @@ import pytest
 import rerun as rr
 
 from mgdata.mcap import read_mcap
-from mgdata.inspect import GREEN
+from mgdata.verbs.inspect import GREEN
 
 from helpers import REPO, cli, exit_after, free_port, start_python
 

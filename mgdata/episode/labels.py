@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 from mgdata.errors import DataError
-from mgdata.records import ANGLE_STEP
+from mgdata.episode.records import ANGLE_STEP
 
 __all__ = ["BACKGROUND", "GRASPABLE", "TABLE_GREY", "TAU", "UNGRASPABLE", "UNLABELED", "LabelConfig", "LabeledSample",
            "label_map", "snap", "wrap"]

@@ -3,7 +3,7 @@
 An output that is one of the inputs is always refused (writing it would destroy what is being
 read); an output that exists is refused unless the verb was given ``--force``; its folder is
 created (as ``--out`` always did) and must be writable. The write itself then goes through
-:mod:`mgdata.atomic`, so a failure leaves the old file or nothing, never half a file.
+:mod:`mgdata.files.atomic`, so a failure leaves the old file or nothing, never half a file.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Object storage through fsspec: URLs (``s3://bucket/path``, ``file://…``), their file system, copies both ways.
 
 Every reader verb takes a Zarr shard or a collection folder at a URL (:mod:`mgdata.zarr.store`
-opens shards through zarr's ``FsspecStore``, :mod:`mgdata.dataset` lists a folder here); an MCAP
+opens shards through zarr's ``FsspecStore``, :mod:`mgdata.datasets.dataset` lists a folder here); an MCAP
 log at a URL is copied to a temporary file first (:func:`local_copy`), since the MCAP reader
 seeks. ``collect --out s3://…`` collects into a local folder and :func:`upload` s it when the run
 ends, data before metadata and the manifest last, so a reader never finds a manifest whose files

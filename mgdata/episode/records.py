@@ -15,7 +15,7 @@ import numpy as np
 
 from mgdata import __version__
 from mgdata.errors import DataError
-from mgdata.schema import CURRENT, validate
+from mgdata.episode.schema import CURRENT, validate
 
 __all__ = ["ANGLE_STEP", "AUGMENTED_SCHEMA", "EPISODE_SCHEMA", "IDEAL_SENSOR", "IMAGE_FIELDS", "NO_RANDOMIZATION",
            "N_ANGLES",

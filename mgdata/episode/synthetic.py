@@ -10,7 +10,7 @@ import math
 import cv2
 import numpy as np
 
-from mgdata.records import Camera, Episode, Grasp, SceneObject, Trajectory, angle_of_index
+from mgdata.episode.records import Camera, Episode, Grasp, SceneObject, Trajectory, angle_of_index
 
 __all__ = ["default_camera", "synthetic_episode"]
 

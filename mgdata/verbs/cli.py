@@ -1,8 +1,8 @@
 """The verbs mgdata owns: validate, inspect, convert, migrate, augment.
 
-One output policy (:func:`mgdata.outputs.claim_output`), checked from the arguments before any
+One output policy (:func:`mgdata.files.outputs.claim_output`), checked from the arguments before any
 work starts: an output that is one of the inputs is always refused, an existing one only
-replaced with ``--force``, and every output written through :mod:`mgdata.atomic`. Each handler
+replaced with ``--force``, and every output written through :mod:`mgdata.files.atomic`. Each handler
 flushes what it printed itself, so a reader that went away (``… | head``) is noticed inside
 the CLI's error boundary and not as a message at interpreter exit.
 """
@@ -103,12 +103,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _validate(args) -> int:
     from pathlib import Path
 
-    from mgdata.archive import CHECKPOINT_SUFFIXES, check_archive, is_torch_archive
-    from mgdata.dataset import iter_inputs
+    from mgdata.files.archive import CHECKPOINT_SUFFIXES, check_archive, is_torch_archive
+    from mgdata.datasets.dataset import iter_inputs
     from mgdata.errors import DataError
-    from mgdata.validate import validate_path
+    from mgdata.verbs.validate import validate_path
 
-    from mgdata.remote import StorageError
+    from mgdata.files.remote import StorageError
 
     bad = 0
     for arg in args.paths:
@@ -142,7 +142,7 @@ def _claim(dest: str, inputs, force: bool | None, folder: bool) -> None:
     """The output policy for ``dest``, with the refusal of an existing output worded as it always was
     (``force`` None: the verb has no ``--force``)."""
     from mgdata.errors import DataError
-    from mgdata.outputs import claim_output, is_url
+    from mgdata.files.outputs import claim_output, is_url
 
     local = dest[len("file://"):] if dest.startswith("file://") else dest
     if is_url(local):  # an object store: no folder to make, nothing to rename; never an input, though
@@ -163,9 +163,10 @@ def _inspect(args) -> int:
 
     from mgdata.errors import DataError
     from mgdata.formats import format_of, iter_episodes
-    from mgdata.inspect import Stats, contact_sheet, write_png
+    from mgdata.verbs.inspect import Stats, contact_sheet
+    from mgdata.files.atomic import write_png
 
-    from mgdata.dataset import iter_inputs
+    from mgdata.datasets.dataset import iter_inputs
 
     folders, paths = [], []
     for collection, files in iter_inputs(args.paths, kind="zarr"):
@@ -208,12 +209,12 @@ def _convert(args) -> int:
 
     from mgdata.errors import DataError
     from mgdata.formats import Merge, format_of, formats, get_format, output_format, write_episodes
-    from mgdata.remote import on_local
-    from mgdata.schema import CURRENT, parse_version
+    from mgdata.files.remote import on_local
+    from mgdata.episode.schema import CURRENT, parse_version
 
     if len(args.paths) < 2:
         raise DataError("convert needs at least one SRC and one DST")
-    from mgdata.dataset import expand_inputs
+    from mgdata.datasets.dataset import expand_inputs
 
     *given, dest = args.paths
     sources = expand_inputs(given, kind="zarr")
@@ -251,7 +252,7 @@ def _carried_meshes(sources: list[str], found: dict) -> dict | None:
     every input's, where every input's format carries meshes and the file says it carries its own;
     else none (one line says which input has none), and replays of the output fall back to the
     embedded sets, as for any file without meshes."""
-    from mgdata.remote import on_local
+    from mgdata.files.remote import on_local
 
     meshes: dict = {}
     carriers = [s for s in sources if found[s].meshes]
@@ -287,7 +288,7 @@ def _augment(args) -> int:
 
     if len(args.paths) < 2:
         raise DataError("augment needs at least one SRC and one DST")
-    from mgdata.dataset import expand_inputs
+    from mgdata.datasets.dataset import expand_inputs
 
     *given, dest = args.paths
     sources = expand_inputs(given, kind="zarr")

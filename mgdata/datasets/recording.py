@@ -17,8 +17,8 @@ from pathlib import Path
 
 from mgdata.errors import DataError
 from mgdata.mcap import McapReader, McapWriter, TruncatedMcapWarning
-from mgdata.meshes import Mesh
-from mgdata.records import Episode
+from mgdata.episode.meshes import Mesh
+from mgdata.episode.records import Episode
 from mgdata.zarr import DEFAULT_BLOCK, ZarrShard, ZarrWriter
 
 __all__ = ["ShardSink", "part_name", "shard_name"]
@@ -42,7 +42,7 @@ class ShardSink:
     ``ids`` are the episode ids the worker owns, in order. Opening the sink recovers: the shard
     keeps its committed samples, and the episodes the MCAP parts hold beyond them are appended, so
     :attr:`done` episodes of ``ids`` are in the shard. ``attrs`` go into a new shard's root attributes.
-    ``meshes`` (content hash → :class:`~mgdata.meshes.Mesh`): every part then carries the meshes of
+    ``meshes`` (content hash → :class:`~mgdata.episode.meshes.Mesh`): every part then carries the meshes of
     its own episodes (each part is readable alone), see :class:`~mgdata.mcap.McapWriter`.
     ``has_depth``: every episode carries its pre-grasp depth (a new shard's layout; an existing one must match).
     """

@@ -15,8 +15,12 @@ import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-__all__ = ["atomic_path", "remove_stale", "temporary_name", "write_bytes", "write_json", "write_text"]
+if TYPE_CHECKING:
+    import numpy as np
+
+__all__ = ["atomic_path", "remove_stale", "temporary_name", "write_bytes", "write_json", "write_png", "write_text"]
 
 _TEMP = re.compile(r"^\.(?P<name>.+)\.tmp-(?P<pid>\d+)(?P<ext>\.[^.]*)?$")
 
@@ -109,3 +113,19 @@ def write_text(path: str | os.PathLike, text: str) -> None:
 
 def write_json(path: str | os.PathLike, doc, indent: int | None = 2) -> None:
     write_text(path, json.dumps(doc, indent=indent) + "\n")
+
+
+def write_png(path: str | os.PathLike, rgb: np.ndarray) -> None:
+    """Write an RGB picture (its format from the name's extension), encoded in memory and renamed into place,
+    so a full disk is an OSError naming the file, never a half-written picture or a libpng message."""
+    import cv2  # on first use: the CLI imports this module to parse arguments
+
+    ext = os.path.splitext(str(path))[1] or ".png"
+    try:
+        ok, data = cv2.imencode(ext, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    except cv2.error:
+        ok = False
+    if not ok:
+        from mgdata.errors import DataError
+        raise DataError(f"{path}: cannot write an image with the extension {ext!r}; use .png")
+    write_bytes(path, data.tobytes())

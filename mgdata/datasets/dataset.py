@@ -5,7 +5,7 @@
 itself (or a glob the shell left unexpanded) through :func:`expand_inputs`, which checks the
 manifest against the folder first, so an incomplete folder is one clear error and never a
 silently smaller dataset. ``D`` may be a URL (``s3://bucket/run``): the folder is listed and
-its manifest read through fsspec (:mod:`mgdata.remote`). The manifest lists no files: what it
+its manifest read through fsspec (:mod:`mgdata.files.remote`). The manifest lists no files: what it
 names follows from its worker count (one shard each) and from the part numbers on disk (a
 session's part cannot be skipped).
 """
@@ -19,11 +19,11 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from mgdata import remote
+from mgdata.files import remote
 from mgdata.errors import DataError
-from mgdata.lock import LOCK_FILE
-from mgdata.remote import is_remote
-from mgdata.schema import validate
+from mgdata.files.lock import LOCK_FILE
+from mgdata.files.remote import is_remote
+from mgdata.episode.schema import validate
 
 __all__ = ["COLLECTION_SCHEMA", "KINDS", "MANIFEST", "Collection", "check_manifest", "expand_inputs", "is_collection",
            "iter_episodes", "iter_inputs", "open_dataset", "read_collection"]
@@ -68,7 +68,7 @@ class Collection:
 
 
 def is_collection(path: str | os.PathLike) -> bool:
-    """A folder holding a manifest: local, ``file://`` or at an fsspec URL (:mod:`mgdata.remote`).
+    """A folder holding a manifest: local, ``file://`` or at an fsspec URL (:mod:`mgdata.files.remote`).
 
     A URL named like a shard or a log (``.zarr``, ``.mcap``) is taken for one without asking the
     store, so that naming shards costs no round trip and no network before the reader opens them."""

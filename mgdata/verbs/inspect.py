@@ -6,14 +6,13 @@ import collections
 import math
 from dataclasses import dataclass, field
 
-import os
 
 import cv2
 import numpy as np
 
-from mgdata.records import Episode
+from mgdata.episode.records import Episode
 
-__all__ = ["GREEN", "RED", "Stats", "contact_sheet", "draw_grasp", "pixels_per_metre", "tile", "write_png"]
+__all__ = ["GREEN", "RED", "Stats", "contact_sheet", "draw_grasp", "pixels_per_metre", "tile"]
 
 GREEN, RED = (40, 200, 40), (220, 40, 40)
 
@@ -135,19 +134,3 @@ def contact_sheet(episodes: list[Episode], columns: int = 8, cell: int = 160) ->
         r, c = divmod(k, columns)
         sheet[r * cell:(r + 1) * cell, c * cell:(c + 1) * cell] = img
     return sheet
-
-
-def write_png(path: str | os.PathLike, rgb: np.ndarray) -> None:
-    """Write an RGB picture (its format from the name's extension), encoded in memory and renamed into place,
-    so a full disk is an OSError naming the file, never a half-written picture or a libpng message."""
-    from mgdata.atomic import write_bytes
-
-    ext = os.path.splitext(str(path))[1] or ".png"
-    try:
-        ok, data = cv2.imencode(ext, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    except cv2.error:
-        ok = False
-    if not ok:
-        from mgdata.errors import DataError
-        raise DataError(f"{path}: cannot write an image with the extension {ext!r}; use .png")
-    write_bytes(path, data.tobytes())
