@@ -78,12 +78,14 @@ PAPER = {
 CLAIMS = (
     *((f"ours > no CGS ({s})", f"ours/singular/{s}", f"nocgs/singular/{s}", "order") for s in SETS),
     *((f"ours > MAG ({s})", f"ours/singular/{s}", f"mag/singular/{s}", "order") for s in SETS),
+    *((f"MAG > random grasps ({s})", f"mag/singular/{s}", f"random/singular/{s}", "order") for s in SETS),
     *((f"texture {t} ({name}) costs nothing ({s})", f"ours/{t}/{s}", f"ours/singular/{s}", "no cost")
       for s in SETS for t, name in TEXTURES.items()),
     ("22x > flip only (household + adversarial)", "ours/singular/all", "flip/singular/all", "order"),
     ("flip only > none (household + adversarial)", "flip/singular/all", "none/singular/all", "order"),
 )
-TABLE_OF_CLAIM = {"ours > no CGS": "1", "ours > MAG": "1", "texture": "1", "22x": "ablation", "flip only": "ablation"}
+TABLE_OF_CLAIM = {"ours > no CGS": "1", "ours > MAG": "1", "MAG > random": "1", "texture": "1", "22x": "ablation",
+                  "flip only": "ablation"}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -151,11 +153,13 @@ class _Run:
         # noise that picked MAG's step 420 of 1,500 (docs/results.md)
         return run / "last.pt"
 
-    def evaluate(self, name: str, policy: str, checkpoint: Path, scenarios: list[str], sets: tuple[str, ...]) -> dict:
+    def evaluate(self, name: str, policy: str, checkpoint: Path | None, scenarios: list[str],
+                 sets: tuple[str, ...]) -> dict:
         ev = self.out / "eval" / name
         results = ev / "results.json"
+        network = ["--checkpoint", str(checkpoint)] if checkpoint is not None else []
         self.step(f"eval-{name}", f"evaluate {name}: {' '.join(scenarios)} on {' '.join(sets)}",
-                  ["evaluate", "--policy", policy, "--checkpoint", str(checkpoint), "--scenario", *scenarios,
+                  ["evaluate", "--policy", policy, *network, "--scenario", *scenarios,
                    "--objects", *sets, "--grasps", str(self.scale.grasps), "--rounds", str(self.scale.rounds),
                    "--sensor", "ideal", "--seed", str(self.args.seed), "--out", str(ev), "--force"], done=results)
         return json.loads(results.read_text())
@@ -216,12 +220,13 @@ def report(cells: dict, header: str) -> dict[str, str]:
 
     head = "| method | household | adversarial |\n|---|---|---|"
     if any(k.startswith(("ours/singular/", "ours/T", "nocgs/", "mag/")) for k in cells):
-        rows = [_row("MAG (mag-bg, CGS data)", cells, [f"mag/singular/{s}" for s in SETS]),
+        rows = [_row("Random grasps (no learning)", cells, [f"random/singular/{s}" for s in SETS]),
+                _row("MAG (mag-bg, CGS data)", cells, [f"mag/singular/{s}" for s in SETS]),
                 _row("Ours, no CGS (random rule)", cells, [f"nocgs/singular/{s}" for s in SETS]),
                 _row("Ours, grey workspace (the training's)", cells, [f"ours/singular/{s}" for s in SETS]),
                 *(_row(f"Ours, {t} ({name})", cells, [f"ours/{t}/{s}" for s in SETS]) for t, name in TEXTURES.items())]
         note = ("\nThe paper's T1/T2/T3 are real workspace textures, ours the three unseen procedural ones; our "
-                "MAG, no-CGS and grey-workspace rows meet the same scenes (same seed). Dex-Net 2.0 "
+                "random, MAG, no-CGS and grey-workspace rows meet the same scenes (same seed). Dex-Net 2.0 "
                 "(paper: 93 % adversarial) is not reproduced.")
         out["table1.md"] = "\n".join([f"# Table I: singular-object grasp success\n\n{header}\n", head, *rows]) + \
             "\n" + note + lines("1") + "\n"
@@ -261,6 +266,7 @@ def run_reproduce(args) -> int:
         cells |= cells_of("nocgs", run.evaluate("nocgs-singular", "network", nocgs, ["singular"], SETS))
         mag = run.train("mag", cgs, arch="mag-bg")  # Fig. 6b: without the background loss MAG never learns the table
         cells |= cells_of("mag", run.evaluate("mag-singular", "mag", mag, ["singular"], SETS))
+        cells |= cells_of("random", run.evaluate("random-singular", "random", None, ["singular"], SETS))
     if "2" in tables:
         cells |= cells_of("ours", run.evaluate("ours-isolated", "network", ours, ["isolated"], SETS))
         cells |= cells_of("ours", run.evaluate("ours-clutter", "network", ours, ["clutter"], ("household",)))

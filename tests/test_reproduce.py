@@ -39,6 +39,7 @@ def test_tables_put_the_paper_beside_ours_and_judge_each_claim():
             "adversarial": {"checker": (98, 160), "wood": (104, 160), "cloth": (101, 160)}})),
         **cells_of("nocgs", _results("network", "singular", {"household": (200, 320), "adversarial": (96, 160)})),
         **cells_of("mag", _results("mag", "singular", {"household": (100, 320), "adversarial": (140, 160)})),
+        **cells_of("random", _results("random", "singular", {"household": (60, 320), "adversarial": (30, 160)})),
         **cells_of("ours", _results("network", "isolated", {"household": (60, 67), "adversarial": (60, 64)})),
         **cells_of("ours", _results("network", "clutter", {"household": (93, 107)})),
         **cells_of("flip", _results("network", "singular", {"household": (250, 320), "adversarial": (98, 160)})),
@@ -56,6 +57,7 @@ def test_tables_put_the_paper_beside_ours_and_judge_each_claim():
     assert "- ours > no CGS (household): **holds**" in t1
     assert "- ours > no CGS (adversarial): **inside the noise**" in t1
     assert "- ours > MAG (adversarial): **does not hold**" in t1
+    assert "- MAG > random grasps (household): **holds**" in t1 and f"{Rate(30, 160).cell()} (paper –)" in t1
     assert "- texture T2 (wood) costs nothing (household): **does not hold**" in t1
     assert "- texture T1 (checker) costs nothing (household): **holds (inside the noise)**" in t1
     assert "- 22x > flip only (household + adversarial): **holds**" in ab  # 400/480 against 348/480
@@ -85,7 +87,8 @@ def test_tiny_reproduction_writes_the_tables_and_resumes(tmp_path):
     cells = results["cells"]
     assert cells["ours/singular/household"]["attempts"] == 16  # one grasp per household object
     assert cells["mag/singular/adversarial"]["paper"] == "80 ± 6 %"
-    assert {"ours/T3/adversarial", "nocgs/singular/all", "ours/clutter/household", "none/singular/all"} <= set(cells)
+    assert {"ours/T3/adversarial", "nocgs/singular/all", "ours/clutter/household", "none/singular/all",
+            "random/singular/household"} <= set(cells)
     assert set(results["claims"]) == {t for t, *_ in CLAIMS}
     trained = {d.name: torch.load(d / "last.pt", weights_only=True) for d in out.glob("train-*")}
     assert {k: (v["train_config"]["arch"], v["train_config"]["augment"], v["step"]) for k, v in trained.items()} == {
