@@ -187,7 +187,7 @@ def _chooser(policy: Policy, sensor: Sensor):
     on the ideal one)."""
 
     def choose(scene):
-        plan = policy.plan(PolicyObservation.from_scene(scene, None if policy.oracle else sensor))
+        plan = policy.plan(PolicyObservation.from_scene(scene, policy.sensor_for(sensor)))
         if plan is None:
             raise DataError(f"on-policy trial: the {policy.name} policy planned no grasp on a scene with its "
                             "object in view")

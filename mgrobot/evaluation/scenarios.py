@@ -24,8 +24,9 @@ executed (under the ideal view, or for an oracle, it is an error: the policy's b
 ``sensor`` names the camera every policy observes through (:data:`mgrobot.sim.sensor.SENSORS`):
 ``ideal`` (the rendered images and the simulator's masks) or ``realistic`` (noisy depth and colour,
 masks segmented from that depth); an oracle policy (:attr:`~mgrobot.policy.Policy.oracle`)
-always gets the ideal view. Which object an attempt counts under, and the masks recorded in its
-episode, come from the simulator either way: they are the judge, not the policy's perception.
+always gets the ideal view (:meth:`~mgrobot.policy.Policy.sensor_for` decides). Which object an
+attempt counts under, and the masks recorded in its episode, come from the simulator either way:
+they are the judge, not the policy's perception.
 
 ``rest`` says how singular and isolated objects come to lie (:func:`mgrobot.sim.layouts.place_object`):
 dropped from a random 3-D orientation and settled (the default, the paper's "random pose"), or
@@ -274,7 +275,7 @@ class ScenarioRun:
         self.run_s = 0.0
         self._set_key = zlib.crc32(set_name.encode())
         self._knobs = parse_randomize(config.randomize)
-        self._sensor = Sensor(sensor_model(config.sensor))
+        self._sensor = policy.sensor_for(Sensor(sensor_model(config.sensor)))  # the camera the policy sees through
         self._episode_id = 0
 
     def run(self) -> "ScenarioRun":
@@ -325,7 +326,7 @@ class ScenarioRun:
                     failures = 0
                     continue
                 plan, plan_s = self._plan(obs)
-                if plan is None and (self.policy.oracle or self._sensor.ideal):
+                if plan is None and self._sensor.ideal:
                     raise DataError(f"policy {self.policy.name!r} made no plan for {model.id}, which is in view")
                 if plan is None:  # the sensor's view showed it nothing to grasp: a miss, as on a robot
                     success = self._unseen(ws, plan_s, i, model.id)
@@ -349,7 +350,7 @@ class ScenarioRun:
         return self._observe(ws)
 
     def _observe(self, ws: Workspace) -> PolicyObservation:
-        return PolicyObservation.from_scene(ws.scene, None if self.policy.oracle else self._sensor)
+        return PolicyObservation.from_scene(ws.scene, self._sensor)
 
     # ------------------------------------------------------------------ multi-object rounds
 
@@ -445,7 +446,7 @@ class ScenarioRun:
         after = ws.scene.observe()
         post_mask = np.isin(after.seg, [o.seg_id for o in ws.in_play()])
         self._episode_id += 1
-        model = SENSORS["ideal"] if self.policy.oracle else self._sensor.model
+        model = self._sensor.model
         # the post view through the same camera, from its own stream: recording changes no frame a policy sees
         post_rgb = Sensor(model, self._seed(self._episode_id, 4)).capture_colour(after.rgb)
         episode = grasp_episode(ws.scene, outcome, plan.u, plan.v, plan.angle_index, plan.angle, objects=objects,

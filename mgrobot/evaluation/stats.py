@@ -14,6 +14,8 @@ from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Iterable
 
+from mgrobot.policy.base import sensor_seen
+
 if TYPE_CHECKING:
     from mgrobot.evaluation.scenarios import Attempt, Round, ScenarioConfig
 
@@ -116,8 +118,8 @@ class EvalResult:
 
     @property
     def sensor(self) -> str:
-        """The camera the policy really saw through: ``ideal`` for an oracle, else the configured one."""
-        return "ideal" if self.oracle else self.config.sensor
+        """The camera the policy really saw through (:func:`mgrobot.policy.base.sensor_seen`)."""
+        return sensor_seen(self.config.sensor, self.oracle)
 
     @property
     def overall(self) -> Rate:

@@ -10,7 +10,7 @@ Adding a policy is one module with a :class:`Policy` subclass, its config datacl
 :func:`register_policy` call, imported here.
 """
 
-from mgrobot.policy.base import GraspPlan, Policy, PolicyObservation
+from mgrobot.policy.base import GraspPlan, Policy, PolicyObservation, sensor_seen
 from mgrobot.policy.registry import make_policy, policy_names, policy_options, register_policy
 from mgrobot.policy.random import RandomConfig, RandomPolicy
 from mgrobot.policy.antipodal import AntipodalCandidate, AntipodalConfig, AntipodalOraclePolicy, AntipodalPolicy
@@ -19,4 +19,4 @@ from mgrobot.policy.network import NETWORK_POLICIES, RULES, NetworkConfig, Netwo
 __all__ = ["NETWORK_POLICIES", "RULES", "AntipodalCandidate", "AntipodalConfig", "AntipodalOraclePolicy",
            "AntipodalPolicy", "GraspPlan", "NetworkConfig", "NetworkPolicy", "Policy", "PolicyObservation",
            "RandomConfig", "RandomPolicy", "load_model", "make_policy", "policy_names",
-           "policy_options", "register_policy"]
+           "policy_options", "register_policy", "sensor_seen"]

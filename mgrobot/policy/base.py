@@ -29,9 +29,17 @@ from mgdata.episode.records import N_ANGLES, Camera, angle_of_index
 
 from mgrobot.policy.perception import segment
 from mgrobot.sim.camera import height_map, metres_per_pixel, pixel_to_world
-from mgrobot.sim.sensor import Sensor
+from mgrobot.sim.sensor import Sensor, sensor_model
 
-__all__ = ["GraspPlan", "Policy", "PolicyObservation"]
+__all__ = ["GraspPlan", "Policy", "PolicyObservation", "sensor_seen"]
+
+
+def sensor_seen(sensor: str, oracle: bool) -> str:
+    """The sensor (a name of :data:`mgrobot.sim.sensor.SENSORS`) a policy's run sees through when
+    ``sensor`` is the configured one: ``ideal`` for an oracle, which reads the simulator's exact images
+    and masks whatever the camera, else ``sensor``. The one place that is decided: observations,
+    recorded episodes and every result's ``sensor`` follow it (:meth:`Policy.sensor_for`)."""
+    return "ideal" if oracle else sensor
 
 
 @dataclass
@@ -126,6 +134,13 @@ class Policy:
 
     def reset(self, seed: int | list[int]) -> None:
         self.rng = np.random.default_rng(seed)
+
+    def sensor_for(self, sensor: Sensor) -> Sensor:
+        """The camera this policy's observations are made with when ``sensor`` is configured
+        (:func:`sensor_seen`): ``sensor`` itself, so the frame it sees is the one that stream records,
+        or for an oracle an ideal one."""
+        name = sensor_seen(sensor.model.name, self.oracle)
+        return sensor if name == sensor.model.name else Sensor(sensor_model(name))
 
     def plan(self, obs: PolicyObservation) -> GraspPlan | None:
         raise NotImplementedError

@@ -10,6 +10,8 @@ from mgdata.errors import DataError
 from mgrobot.evaluation.report import format_table, write_results
 from mgrobot.evaluation.scenarios import Attempt, ScenarioConfig
 from mgrobot.evaluation.stats import EvalResult
+from mgrobot.policy import AntipodalOraclePolicy, AntipodalPolicy, Policy
+from mgrobot.sim.sensor import Sensor, sensor_model
 
 
 def _result(policy: str, oracle: bool, sensor: str = "realistic") -> EvalResult:
@@ -30,19 +32,24 @@ def test_tables_and_results_mark_the_oracle(tmp_path):
 
 
 
-class _Blind:
+def test_an_oracle_sees_the_ideal_view_and_a_deployable_policy_the_configured_sensor_itself():
+    realistic = Sensor(sensor_model("realistic"))
+    assert AntipodalPolicy(0).sensor_for(realistic) is realistic  # one stream: the frame it sees is the one recorded
+    seen = AntipodalOraclePolicy(0).sensor_for(realistic)
+    assert seen.ideal and seen.model.name == "ideal"
+    ideal = Sensor(sensor_model("ideal"))
+    assert AntipodalPolicy(0).sensor_for(ideal) is ideal
+    assert [_result("x", oracle, sensor).sensor for oracle in (False, True) for sensor in ("realistic", "ideal")] == [
+        "realistic", "ideal", "ideal", "ideal"]
+
+
+class _Blind(Policy):
     """Finds nothing to grasp, whatever it is shown (a perception that misses every object)."""
 
-    name, oracle = "blind", False
-
-    def reset(self, seed):
-        pass
+    name = "blind"
 
     def plan(self, obs):
         return None
-
-    def feedback(self, obs, plan, success):
-        pass
 
 
 @pytest.mark.sim
@@ -56,3 +63,4 @@ def test_an_object_the_sensor_misses_is_a_failed_attempt_and_under_the_ideal_vie
     with pytest.raises(DataError, match="made no plan"):
         evaluate(_Blind(), "singular", models, config=ScenarioConfig(grasps=2, image_size=64, profile="fast",
                                                                        sensor="ideal"))
+
