@@ -18,8 +18,10 @@ An object that cannot be brought into view (:func:`mgrobot.sim.layouts.keep_in_v
 rests, then broadest side down) costs that attempt, which is not made: it is counted per object in
 ``ScenarioRun.unplaceable`` (with the reason in ``unplaceable_why``), outside the success rate's
 attempts, and the run goes on. A policy that finds nothing to grasp in a realistic sensor's view of
-an object in view has missed it: that is a failed attempt, reason ``unseen``, with nothing
-executed (under the ideal view, or for an oracle, it is an error: the policy's bug).
+objects in view has missed them: that is a failed attempt, reason ``unseen``, with nothing executed,
+which in a multi-object round counts against its failure budget (and under no object: ``object_id``
+''). Under the ideal view, or for an oracle, it is the policy's bug: an error in singular and texture,
+the end of a multi-object round (``no_plan``).
 
 ``sensor`` names the camera every policy observes through (:data:`mgrobot.sim.sensor.SENSORS`):
 ``ideal`` (the rendered images and the simulator's masks) or ``realistic`` (noisy depth and colour,
@@ -385,9 +387,12 @@ class ScenarioRun:
             self._randomize(ws, knob_rng)
             obs = self._observe(ws)
             plan, plan_s = self._plan(obs)
-            if plan is None:
+            if plan is None and self._sensor.ideal:
                 ended = "no_plan"
                 break
+            if plan is None:  # the sensor's view showed it nothing to grasp: a miss, against the budget
+                outcomes.append(self._unseen(ws, plan_s, r))
+                continue
             outcome = self._execute(ws, obs, plan, plan_s, r)
             outcomes.append(bool(outcome.success))
             if outcome.success:
@@ -403,9 +408,10 @@ class ScenarioRun:
         plan = self.policy.plan(obs)
         return plan, time.perf_counter() - start
 
-    def _unseen(self, ws: Workspace, plan_s: float, index: int, target: str) -> bool:
+    def _unseen(self, ws: Workspace, plan_s: float, index: int, target: str = "") -> bool:
         """Record a failed attempt, reason ``unseen``, where the policy found nothing to grasp in the sensor's
-        view of an object the simulator has in view (perception missed it); nothing is executed."""
+        view of objects the simulator has in view (perception missed them); nothing is executed. ``target``:
+        the object alone in the scene, '' in a multi-object round (no grasp points at one)."""
         attempt = Attempt(self.policy.name, self.scenario, self.set_name, base_id(target), False, "unseen", -1, -1,
                           0.0, 0, 0.0, ws.texture, index, None, 0.0, plan_s, 0.0)
         self.attempts.append(attempt)

@@ -64,3 +64,21 @@ def test_an_object_the_sensor_misses_is_a_failed_attempt_and_under_the_ideal_vie
         evaluate(_Blind(), "singular", models, config=ScenarioConfig(grasps=2, image_size=64, profile="fast",
                                                                        sensor="ideal"))
 
+
+@pytest.mark.sim
+@pytest.mark.parametrize("scenario", ["isolated", "clutter"])
+def test_a_round_the_sensor_sees_nothing_in_costs_its_failures_and_under_the_ideal_view_ends(scenario):
+    """A realistic-sensor miss in a multi-object round is a failed attempt (``unseen``, nothing executed)
+    that counts against the round's failure budget; under the ideal view the round ends as ``no_plan``."""
+    from mgrobot.evaluation.evaluate import evaluate
+    from mgrobot.sim.objects import object_set
+
+    models = object_set("blocks")[:2]
+    budgets = dict(rounds=1, isolated_objects=2, isolated_failures=2, clutter_objects=2, clutter_failures=2,
+                   image_size=64, profile="fast")
+    result = evaluate(_Blind(), scenario, models, config=ScenarioConfig(**budgets))
+    (r,) = result.rounds
+    assert r.placed > 0 and (r.ended, r.attempts, r.removed) == ("failures", 2, 0)
+    assert [(a.success, a.reason, a.u, a.object_id) for a in result.attempts] == [(False, "unseen", -1, "")] * 2
+    ideal = evaluate(_Blind(), scenario, models, config=ScenarioConfig(**budgets, sensor="ideal"))
+    assert [(r.ended, r.attempts) for r in ideal.rounds] == [("no_plan", 0)] and not ideal.attempts
