@@ -57,21 +57,17 @@ def augment(sample: TrainingSample, flip: bool, degrees: float) -> TrainingSampl
     h, w = sample.mask.shape
     if sample.rgb.shape != (h, w, 3) or sample.rgb.dtype != np.uint8:
         raise DataError(f"augment: rgb {sample.rgb.dtype} {sample.rgb.shape} does not match the {w}x{h} mask")
-    if not (math.isfinite(degrees) and -180 <= degrees <= 180):
-        raise DataError(f"augment: degrees {degrees} is outside [-180, 180]")
-    M = matrix(h, w, flip, degrees)
+    M = _variant(h, w, flip, degrees)
     u, v = M @ (float(sample.u), float(sample.v), 1.0)
     if not (-0.5 <= u < w - 0.5 and -0.5 <= v < h - 0.5):
         raise DataError(f"augment: grasp ({sample.u}, {sample.v}) leaves the {w}x{h} image under flip={flip}, "
                         f"degrees={degrees} (lands at ({u:.1f}, {v:.1f})); skip this variant")
-    mask = np.ascontiguousarray(sample.mask, dtype=np.bool_).view(np.uint8)
     if degrees == 0:
         rgb = np.ascontiguousarray(sample.rgb[::-1] if flip else sample.rgb.copy())
-        mask = np.ascontiguousarray(mask[::-1] if flip else mask.copy())
     else:
         rgb = cv2.warpAffine(np.ascontiguousarray(sample.rgb), M, (w, h), flags=cv2.INTER_LINEAR,
                              borderMode=cv2.BORDER_CONSTANT, borderValue=TABLE_GREY)
-        mask = cv2.warpAffine(mask, M, (w, h), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    mask = _nearest(np.ascontiguousarray(sample.mask, dtype=np.bool_).view(np.uint8), M, flip, degrees)
     angle = wrap((-sample.angle if flip else sample.angle) - math.radians(degrees))
     return TrainingSample(rgb, mask.view(np.bool_), float(u), float(v), angle, sample.label)
 
@@ -80,8 +76,21 @@ def augment_depth(depth: np.ndarray, flip: bool, degrees: float) -> np.ndarray:
     """A sample's depth image (H×W float32 metres, 0 = no reading) under the variant :func:`augment` gives its image."""
     if depth.ndim != 2 or depth.dtype != np.float32:
         raise DataError(f"augment: depth {depth.dtype} {depth.shape} is not an H×W float32 image")
+    return _nearest(depth, _variant(*depth.shape, flip, degrees), flip, degrees)
+
+
+def _variant(height: int, width: int, flip: bool, degrees: float) -> np.ndarray:
+    """:func:`matrix`, for a ``degrees`` the variants may take (within ±180°, finite); DataError otherwise."""
+    if not (math.isfinite(degrees) and -180 <= degrees <= 180):
+        raise DataError(f"augment: degrees {degrees} is outside [-180, 180]")
+    return matrix(height, width, flip, degrees)
+
+
+def _nearest(image: np.ndarray, M: np.ndarray, flip: bool, degrees: float) -> np.ndarray:
+    """``image`` under the variant (its matrix ``M``) by nearest neighbour, the area from outside the
+    image 0: a mask's pixels and a depth's missing readings (0) stay what they are, never blended."""
     if degrees == 0:
-        return np.ascontiguousarray(depth[::-1] if flip else depth.copy())
-    h, w = depth.shape
-    return cv2.warpAffine(np.ascontiguousarray(depth), matrix(h, w, flip, degrees), (w, h), flags=cv2.INTER_NEAREST,
+        return np.ascontiguousarray(image[::-1] if flip else image.copy())
+    h, w = image.shape[:2]
+    return cv2.warpAffine(np.ascontiguousarray(image), M, (w, h), flags=cv2.INTER_NEAREST,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
