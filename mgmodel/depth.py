@@ -19,8 +19,8 @@ metres, every pixel filled:
   around them already say;
 - an image with no valid pixel at all is flat table (0 everywhere).
 
-Units stay metres; the network scales them (:data:`HEIGHT_SCALE_M`). Padding to ``--image-size``
-and the area a rotation brings in are the table, height 0.
+Units stay metres; the network scales them (:data:`mgmodel.inputs.HEIGHT_SCALE_M`). Padding to
+``--image-size`` and the area a rotation brings in are the table, height 0 (:mod:`mgmodel.inputs`).
 """
 
 from __future__ import annotations
@@ -30,12 +30,10 @@ import numpy as np
 import torch
 
 from mgdata.errors import DataError
-from mgdata.episode.labels import TABLE_GREY
 
-__all__ = ["HEIGHT_SCALE_M", "compose", "fill_values", "height_image", "pad_depth", "table_distance"]
+from mgmodel.inputs import INPUT_LAYOUTS
 
-#: The network divides heights by this (metres): household objects stand 2–20 cm tall.
-HEIGHT_SCALE_M = 0.05
+__all__ = ["compose", "fill_values", "height_image", "pad_depth", "table_distance"]
 
 
 def table_distance(depth: np.ndarray) -> float | None:
@@ -85,8 +83,7 @@ def pad_depth(depth: np.ndarray, size: int, pad: tuple[int, int]) -> np.ndarray:
 
 def fill_values(input: str) -> tuple[float, ...]:
     """Per input channel, the value of area outside the image (padding, rotation): table grey, height 0."""
-    grey = tuple(c / 255 for c in TABLE_GREY)
-    return {"rgb": grey, "rgbd": (*grey, 0.0), "depth": (0.0,)}[input]
+    return INPUT_LAYOUTS[input].fill()
 
 
 def compose(rgb: torch.Tensor | None, heights: torch.Tensor | None, input: str) -> torch.Tensor:

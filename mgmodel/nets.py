@@ -6,7 +6,8 @@ shape (B, 3, H, W) over the channels 0 graspable, 1 ungraspable, 2 background, f
 inside the module, so every caller (training, inference, benchmarks) feeds the same thing:
 ``uint8 / 255``. With ``ModelConfig.input`` "rgbd" a fourth channel follows the colour, "depth"
 is that channel alone: height above the table in metres (:func:`mgmodel.depth.height_image`),
-divided by :data:`mgmodel.depth.HEIGHT_SCALE_M` inside the module. Only the first layer differs.
+divided by :data:`mgmodel.inputs.HEIGHT_SCALE_M` inside the module (each input's channels and their
+normalisation: :data:`mgmodel.inputs.INPUT_LAYOUTS`). Only the first layer differs.
 
 Layout (official release, docs/DESIGN.md §6):
 
@@ -35,13 +36,9 @@ from torch import nn
 from mgdata.errors import DataError
 
 from mgmodel.choices import ARCHS, INPUTS, PRESETS
-from mgmodel.depth import HEIGHT_SCALE_M
+from mgmodel.inputs import INPUT_LAYOUTS
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 N_CLASSES = 3
-#: Input channels per ``ModelConfig.input``.
-CHANNELS = {"rgb": 3, "rgbd": 4, "depth": 1}
 
 
 @dataclass(frozen=True)
@@ -53,7 +50,7 @@ class ModelConfig:
     pixel's target class: ``mag`` trains with no background loss (paper Fig. 6a), ``mag-bg`` with
     it (Fig. 6b). ``input_noise`` is the official release's N(1, σ) multiplicative noise on the
     normalised input (σ = 0.01 there); we apply it in training mode only. ``input`` is what the
-    network sees (:data:`CHANNELS`); a checkpoint written before it existed reads as "rgb".
+    network sees (:data:`mgmodel.inputs.INPUT_LAYOUTS`); a checkpoint written before it existed reads as "rgb".
     """
 
     arch: str = "metagrasp"
@@ -109,7 +106,7 @@ class ModelConfig:
 
     @property
     def channels(self) -> int:
-        return CHANNELS[self.input]
+        return INPUT_LAYOUTS[self.input].channels
 
     def build(self) -> nn.Module:
         return AffordanceNet(self) if self.arch == "metagrasp" else MAGNet(self)
@@ -236,10 +233,9 @@ class _Net(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.config = cfg
-        mean = {"rgb": IMAGENET_MEAN, "rgbd": (*IMAGENET_MEAN, 0.0), "depth": (0.0,)}[cfg.input]
-        std = {"rgb": IMAGENET_STD, "rgbd": (*IMAGENET_STD, HEIGHT_SCALE_M), "depth": (HEIGHT_SCALE_M,)}[cfg.input]
-        self.register_buffer("mean", torch.tensor(mean).view(1, -1, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(std).view(1, -1, 1, 1), persistent=False)
+        layout = INPUT_LAYOUTS[cfg.input]
+        self.register_buffer("mean", torch.tensor(layout.mean).view(1, -1, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(layout.std).view(1, -1, 1, 1), persistent=False)
         self.encoder = Encoder(cfg)
 
     def normalise(self, x: torch.Tensor) -> torch.Tensor:
