@@ -2,9 +2,9 @@
 """Write the frozen schema-1.0 fixtures in tests/fixtures/v1_0/ (an MCAP file and a Zarr shard).
 
 Version 1.0 episodes had no scene.texture_id / scene.lighting_id (nor 1.2's trajectory.object_pose, nor 1.3's
-scene.randomization and objects[].source, nor 1.4's sensor), and 1.0 shards had no next_episode_id /
-episode_schema_version. The files are committed; this script documents how they were made, and a smoke test checks
-that it still makes the same content.
+scene.randomization and objects[].source, nor 1.4's sensor, nor 1.5's images.has_post_depth), and 1.0 shards had no
+next_episode_id / episode_schema_version. The files are committed; this script documents how they were made, and a
+smoke test checks that it still makes the same content.
 """
 
 from __future__ import annotations
@@ -29,7 +29,8 @@ def downgrade_episode(doc: dict) -> dict:
     scene["objects"] = [{k: v for k, v in o.items() if k != "source"} for o in scene["objects"]]
     trajectory = {k: v for k, v in doc["trajectory"].items() if k != "object_pose"}
     old = {k: v for k, v in doc.items() if k != "sensor"}
-    return {**old, "scene": scene, "trajectory": trajectory, "schema_version": "1.0"}
+    images = {k: v for k, v in doc["images"].items() if k != "has_post_depth"}
+    return {**old, "scene": scene, "trajectory": trajectory, "images": images, "schema_version": "1.0"}
 
 
 def main(out: str = "tests/fixtures/v1_0") -> None:

@@ -17,8 +17,8 @@ from mgdata import __version__
 from mgdata.errors import DataError
 from mgdata.episode.schema import CURRENT, validate
 
-__all__ = ["ANGLE_STEP", "AUGMENTED_SCHEMA", "EPISODE_SCHEMA", "IDEAL_SENSOR", "IMAGE_FIELDS", "NO_RANDOMIZATION",
-           "N_ANGLES",
+__all__ = ["ANGLE_STEP", "AUGMENTED_SCHEMA", "DEPTH_FIELDS", "EPISODE_SCHEMA", "IDEAL_SENSOR", "IMAGE_FIELDS",
+           "NO_RANDOMIZATION", "N_ANGLES",
            "REASONS", "Camera", "Episode", "Grasp", "SceneObject", "TrainingSample", "Trajectory", "angle_of_index",
            "episodes_equal", "index_of_angle", "provenance"]
 
@@ -28,6 +28,8 @@ AUGMENTED_SCHEMA = "metagrasp.augmented_sample"
 N_ANGLES = 16
 ANGLE_STEP = math.pi / 8  # the paper's 16 bins k·π/8 over [0, 2π)
 IMAGE_FIELDS = ("pre_rgb", "pre_mask", "post_rgb", "post_mask")
+#: The optional float32 depth images of an episode (m, 0 = no reading): the pre-grasp and the post view's.
+DEPTH_FIELDS = ("depth", "post_depth")
 REASONS = ("ok", "blocked", "empty", "slipped", "unconfirmed", "too_wide", "collision")
 #: ``scene.randomization`` of an episode rendered as its scene was configured (and of every one before v1.3).
 NO_RANDOMIZATION = {"profile": "none"}
@@ -156,6 +158,9 @@ class Episode:
     randomization: dict = field(default_factory=lambda: dict(NO_RANDOMIZATION))
     #: The camera the images came from and every parameter of it (mgrobot.sim.sensor.SensorModel.to_dict()).
     sensor: dict = field(default_factory=lambda: dict(IDEAL_SENSOR))
+    #: The post view's depth as the sensor gave it (as ``depth``), the view ``post_rgb`` shows: a CGS
+    #: positive's corrected pose. None where not recorded (no depth, or recorded before v1.5).
+    post_depth: np.ndarray | None = None
 
     def __post_init__(self):
         h, w = self.camera.height, self.camera.width
@@ -169,9 +174,13 @@ class Episode:
                 raise DataError(f"{name}: dtype {arr.dtype}, expected {np.dtype(want_dtype)}")
             if arr.shape != want_shape:
                 raise DataError(f"{name}: shape {arr.shape}, expected {want_shape}")
-        if self.depth is not None:
-            if self.depth.dtype != np.float32 or self.depth.shape != (h, w):
-                raise DataError(f"depth: {self.depth.dtype} {self.depth.shape}, expected float32 {(h, w)}")
+        for name in DEPTH_FIELDS:
+            arr = getattr(self, name)
+            if arr is not None and (not isinstance(arr, np.ndarray) or arr.dtype != np.float32 or arr.shape != (h, w)):
+                got = f"{arr.dtype} {arr.shape}" if isinstance(arr, np.ndarray) else type(arr).__name__
+                raise DataError(f"{name}: {got}, expected float32 {(h, w)}")
+        if self.post_depth is not None and self.depth is None:
+            raise DataError("post_depth: recorded without the pre-grasp depth")
         if not (0 <= self.grasp.u < w and 0 <= self.grasp.v < h):
             raise DataError(f"grasp.u/v: pixel ({self.grasp.u}, {self.grasp.v}) is outside the {w}x{h} image")
         if not self.objects:
@@ -195,6 +204,19 @@ class Episode:
         rgb, mask = (self.post_rgb, self.post_mask) if self.grasp.success else (self.pre_rgb, self.pre_mask)
         g = self.grasp
         return TrainingSample(rgb, mask, g.u, g.v, g.angle, self.label)
+
+    def sample_depth(self) -> np.ndarray | None:
+        """The depth of :meth:`sample`'s view: ``post_depth`` for a success, ``depth`` for a failure; None
+        without depth. A success whose post view has no depth (recorded before v1.5) is refused: its
+        pre-grasp depth shows the object where the image does not."""
+        if self.depth is None:
+            return None
+        if not self.grasp.success:
+            return self.depth
+        if self.post_depth is None:
+            raise DataError(f"episode {self.episode_id}: a success without post_depth (recorded before episode "
+                            "v1.5): its only depth is the pre-grasp view's, not its sample's")
+        return self.post_depth
 
     def sample_pre(self) -> TrainingSample:
         """The pre-grasp view (φ, p, C, I; label), whatever the outcome: the random rule's sample."""
@@ -226,7 +248,7 @@ class Episode:
             "grasp": {"u": g.u, "v": g.v, "angle_index": g.angle_index, "angle": float(g.angle),
                       "world_point": g.world_point.tolist(), "approach_height": float(g.approach_height),
                       "width": float(g.width), "success": g.success, "reason": g.reason},
-            "images": {"has_depth": self.depth is not None},
+            "images": {"has_depth": self.depth is not None, "has_post_depth": self.post_depth is not None},
             "trajectory": {"t_ns": t.t_ns.tolist(), "pose": t.pose.tolist(), "width": t.width.tolist(),
                            "object_pose": t.object_pose.tolist()},
             "sensor": self.sensor,
@@ -237,8 +259,9 @@ class Episode:
         """Rebuild an episode from schema-valid metadata and its image arrays."""
         validate(EPISODE_SCHEMA, _structure(meta), where)
         s, c, g, t = meta["scene"], meta["camera"], meta["grasp"], meta["trajectory"]
-        if meta["images"]["has_depth"] != (images.get("depth") is not None):
-            raise DataError(f"{where}: images.has_depth does not match the stored depth image")
+        for name in DEPTH_FIELDS:
+            if meta["images"][f"has_{name}"] != (images.get(name) is not None):
+                raise DataError(f"{where}: images.has_{name} does not match the stored {name} image")
         try:
             return cls(
                 episode_id=meta["episode_id"], shard=meta["shard"], seed=meta["seed"], collector=meta["collector"],
@@ -253,7 +276,7 @@ class Episode:
                 trajectory=Trajectory(np.array(t["t_ns"], np.int64), np.array(t["pose"], np.float64).reshape(-1, 7),
                                       np.array(t["width"], np.float64),
                                       np.array(t["object_pose"], np.float64).reshape(-1, 7)),
-                **{k: images[k] for k in IMAGE_FIELDS}, depth=images.get("depth"),
+                **{k: images[k] for k in IMAGE_FIELDS}, **{k: images.get(k) for k in DEPTH_FIELDS},
             )
         except KeyError as e:
             raise DataError(f"{where}: image {e.args[0]} is missing") from None
@@ -292,9 +315,11 @@ def episodes_equal(a: Episode, b: Episode) -> bool:
     for name in IMAGE_FIELDS:
         if not np.array_equal(getattr(a, name), getattr(b, name)):
             return False
-    if (a.depth is None) != (b.depth is None):
-        return False
-    return a.depth is None or a.depth.tobytes() == b.depth.tobytes()
+    for name in DEPTH_FIELDS:
+        x, y = getattr(a, name), getattr(b, name)
+        if (x is None) != (y is None) or (x is not None and x.tobytes() != y.tobytes()):
+            return False
+    return True
 
 
 def provenance(source_episode_id: int, source_shard: str, flip: bool, degrees: float) -> dict:

@@ -19,7 +19,7 @@ __all__ = ["CURRENT", "check_version", "load", "parse_version", "validate"]
 
 #: The version this code writes, per record type.
 CURRENT = {
-    "metagrasp.grasp_episode": "1.4",
+    "metagrasp.grasp_episode": "1.5",
     "metagrasp.dataset": "1.1",
     "metagrasp.augmented_sample": "1.0",
     "metagrasp.collection": "1.0",

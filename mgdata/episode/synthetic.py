@@ -43,7 +43,8 @@ def _draw(rng: np.random.Generator, size: int, realistic: bool = False) -> tuple
 
 def synthetic_episode(episode_id: int, seed: int = 0, size: int = 224, depth: bool = False,
                       shard: str = "synthetic-0", traj_len: int = 8, realistic: bool = False) -> Episode:
-    """A valid, deterministic episode: same (episode_id, seed) → same arrays."""
+    """A valid, deterministic episode: same (episode_id, seed) → same arrays. ``depth``: with a pre and a
+    post depth of their own (drawn last, so the other arrays are those of an episode without)."""
     rng = np.random.default_rng([seed, episode_id])
     pre_rgb, pre_mask = _draw(rng, size, realistic)
     post_rgb, post_mask = _draw(rng, size, realistic)
@@ -66,4 +67,5 @@ def synthetic_episode(episode_id: int, seed: int = 0, size: int = 224, depth: bo
         pre_rgb=pre_rgb, pre_mask=pre_mask, post_rgb=post_rgb, post_mask=post_mask,
         depth=rng.uniform(0.7, 0.75, (size, size)).astype(np.float32) if depth else None,
         trajectory=Trajectory(t, pose, np.linspace(0.085, 0.03, traj_len)),
+        post_depth=rng.uniform(0.7, 0.75, (size, size)).astype(np.float32) if depth else None,
     )

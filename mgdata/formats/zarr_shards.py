@@ -54,14 +54,14 @@ def write(target: str, episodes: Iterator[Episode], options: WriteOptions) -> in
     """A new episode shard of ``episodes``; late attributes are added to its root once all are in."""
     first, n = options.first, 0
     size = (first.camera.height, first.camera.width)
-    with ZarrWriter(target, image_size=size, has_depth=first.depth is not None,
-                    attrs={"shard": options.name, **options.attrs}) as w:
+    depth = {"has_depth": first.depth is not None, "post_depth": first.post_depth is not None}
+    with ZarrWriter(target, image_size=size, attrs={"shard": options.name, **options.attrs}, **depth) as w:
         for ep in episodes:
             w.append(ep)
             n += 1
     extra = options.late()
     if extra:
-        with ZarrWriter(target, image_size=size, has_depth=first.depth is not None, attrs=extra):
+        with ZarrWriter(target, image_size=size, attrs=extra, **depth):
             pass
     return n
 

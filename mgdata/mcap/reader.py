@@ -31,7 +31,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mgdata.errors import DataError
 from mgdata.mcap.topics import EPISODE_TOPIC, IMAGE_TOPICS, MAGIC, MESHES_ATTACHED
 from mgdata.episode.meshes import ATTACHMENT_PREFIX, MEDIA_TYPE, Mesh, decode_mesh
-from mgdata.episode.records import Episode
+from mgdata.episode.records import DEPTH_FIELDS, Episode
 
 __all__ = ["McapReader", "MeshAttachments", "Scan", "TimeOrder", "TruncatedMcapWarning", "has_footer", "mcap_summary",
            "read_mcap", "read_meshes"]
@@ -47,7 +47,7 @@ class TruncatedMcapWarning(UserWarning):
 def _decode_image(field: str, schema: Schema | None, data: bytes, where: str) -> np.ndarray:
     """The inverse of the writer's image encoding; any other encoding is refused, never guessed."""
     name = schema.name if schema is not None else None
-    want = "32FC1" if field == "depth" else "rgb8" if field.endswith("rgb") else "mono8"
+    want = "32FC1" if field in DEPTH_FIELDS else "rgb8" if field.endswith("rgb") else "mono8"
     if name == "foxglove.RawImage":
         msg = RawImage.FromString(data)
         if msg.encoding != want:
@@ -60,7 +60,7 @@ def _decode_image(field: str, schema: Schema | None, data: bytes, where: str) ->
             raise DataError(f"{where}: {field} holds {len(msg.data)} bytes, not {h} rows of {msg.step}")
         rows = np.frombuffer(msg.data, np.uint8).reshape(h, msg.step)[:, :row]
         arr = rows.copy().view(dtype).reshape(shape).astype(np.float32 if want == "32FC1" else np.uint8, copy=False)
-    elif name == "foxglove.CompressedImage" and field != "depth":
+    elif name == "foxglove.CompressedImage" and field not in DEPTH_FIELDS:
         msg = CompressedImage.FromString(data)
         if msg.format != "png":
             raise DataError(f"{where}: {field} is {msg.format!r}, only lossless png is read")

@@ -4,9 +4,10 @@ Layout of one episode, contiguous in the file and finished as one chunk of its o
 (the times are :class:`~mgdata.mcap.writer.McapWriter`'s time model):
 
 - ``/pre/rgb``, ``/pre/mask`` and, when present, ``/pre/depth``, later ``/post/rgb``,
-  ``/post/mask``, as ``foxglove.RawImage`` (rgb8, mono8 with the mask as 0/255, 32FC1 depth) or,
-  with ``image_encoding="png"``, as lossless ``foxglove.CompressedImage`` (depth stays raw: PNG
-  holds no float32);
+  ``/post/mask`` and, when present, ``/post/depth`` (the post view's, since episode v1.5), as
+  ``foxglove.RawImage`` (rgb8, mono8 with the mask as 0/255, 32FC1 depth) or, with
+  ``image_encoding="png"``, as lossless ``foxglove.CompressedImage`` (depth stays raw: PNG holds no
+  float32);
 - ``/camera_info`` (``foxglove.CameraCalibration``), ``/pre/annotations`` (the grasp drawn on the
   pre image) and ``/tf`` (``foxglove.FrameTransform``: world → camera, world → gripper for every
   trajectory point), between the pre and the post images — for viewers only, the reader ignores them;
@@ -27,7 +28,8 @@ __all__ = ["ANNOTATION_TOPIC", "CALIBRATION_TOPIC", "CAMERA_FRAME", "EPISODE_TOP
 EPISODE_TOPIC = "/episode"
 #: Episode image field → topic.
 IMAGE_TOPICS = {"pre_rgb": "/pre/rgb", "pre_mask": "/pre/mask", "post_rgb": "/post/rgb",
-                "post_mask": "/post/mask", "depth": "/pre/depth"}
+                "post_mask": "/post/mask", "depth": "/pre/depth",
+                "post_depth": "/post/depth"}
 TF_TOPIC = "/tf"
 CALIBRATION_TOPIC = "/camera_info"
 ANNOTATION_TOPIC = "/pre/annotations"

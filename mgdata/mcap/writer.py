@@ -37,7 +37,7 @@ from mgdata.errors import DataError
 from mgdata.mcap.topics import (ANNOTATION_TOPIC, CALIBRATION_TOPIC, CAMERA_FRAME, EPISODE_TOPIC, GRIPPER_FRAME,
                                 IMAGE_TOPICS, MESHES_ATTACHED, TF_TOPIC, WORLD_FRAME)
 from mgdata.episode.meshes import MEDIA_TYPE, Mesh, attachment_name, encode_mesh
-from mgdata.episode.records import EPISODE_SCHEMA, Episode
+from mgdata.episode.records import DEPTH_FIELDS, EPISODE_SCHEMA, Episode
 from mgdata.episode.schema import CURRENT, load, parse_version
 
 __all__ = ["CHUNK_SIZE", "COMPRESSION", "EPISODE_GAP_NS", "McapWriter"]
@@ -84,7 +84,7 @@ def _transform(ns: int, child: str, xyz, quat_xyzw) -> FrameTransform:
 def _encode_image(field: str, arr: np.ndarray, ns: int, png: bool):
     """One image as a Foxglove message; masks become 0/255 so viewers show them."""
     h, w = arr.shape[:2]
-    if field == "depth":
+    if field in DEPTH_FIELDS:
         return RawImage(timestamp=_stamp(ns), frame_id=CAMERA_FRAME, width=w, height=h, encoding="32FC1",
                         step=4 * w, data=np.ascontiguousarray(arr, "<f4").tobytes())
     is_rgb = field.endswith("rgb")

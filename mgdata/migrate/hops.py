@@ -16,7 +16,7 @@ from mgdata.episode.records import IDEAL_SENSOR
 from mgdata.episode.schema import CURRENT, parse_version
 
 __all__ = ["HOPS", "Hop", "chain", "dataset_v1_0_to_v1_1", "episode_v1_0_to_v1_1", "episode_v1_1_to_v1_2",
-           "episode_v1_2_to_v1_3", "episode_v1_3_to_v1_4", "hop", "upgrade"]
+           "episode_v1_2_to_v1_3", "episode_v1_3_to_v1_4", "episode_v1_4_to_v1_5", "hop", "upgrade"]
 
 
 @dataclass(frozen=True)
@@ -67,6 +67,14 @@ def episode_v1_2_to_v1_3(doc: dict) -> dict:
 def episode_v1_3_to_v1_4(doc: dict) -> dict:
     # every episode before 1.4 was recorded from the rendered images
     return {**doc, "sensor": doc.get("sensor", dict(IDEAL_SENSOR)), "schema_version": "1.4"}
+
+
+@hop("metagrasp.grasp_episode", "1.4", "1.5",
+     "images gained has_post_depth (the depth of the post view, the one a positive's sample shows)")
+def episode_v1_4_to_v1_5(doc: dict) -> dict:
+    # before 1.5 only the pre-grasp depth was recorded: the post view's cannot be recovered
+    images = {**doc["images"], "has_post_depth": doc["images"].get("has_post_depth", False)}
+    return {**doc, "images": images, "schema_version": "1.5"}
 
 
 @hop("metagrasp.dataset", "1.0", "1.1", "root gained next_episode_id (resume) and episode_schema_version")

@@ -3,9 +3,10 @@
 One shard is one Zarr v3 group. Every array runs along a sample axis N:
 
 * images ``pre_rgb``/``post_rgb`` (N, H, W, 3) uint8, ``pre_mask``/``post_mask`` (N, H, W) bool and,
-  only in a shard with depth, ``depth`` (N, H, W) float32. One sample is one chunk, and the
-  sharding codec packs ``block`` samples into one file, so a dataset stays at a few files per
-  ``block`` samples while one sample can still be read alone;
+  only in a shard with depth, ``depth`` (N, H, W) float32, the pre-grasp view's, and ``post_depth``,
+  the post view's (the view ``post_rgb`` shows; shards written before episode v1.5 lack it). One
+  sample is one chunk, and the sharding codec packs ``block`` samples into one file, so a dataset
+  stays at a few files per ``block`` samples while one sample can still be read alone;
 * small per-sample columns (``episode_id``, ``label``, ``u``, ``v``, ``angle_index``, ``angle``) so
   a sampler can see labels and ids without touching an image, and ``meta``: the episode's JSON
   (``json.dumps(episode.meta())``) as a variable-length UTF-8 string, the source of truth from
@@ -47,7 +48,8 @@ from mgdata.errors import DataError
 from mgdata.episode.records import EPISODE_SCHEMA, Episode
 from mgdata.episode.schema import CURRENT
 from mgdata.zarr.store import (CODECS, COLUMNS, DATASET_SCHEMA, DEFAULT_BLOCK, KIND, META, StoredChunks, array_names,
-                               check_attrs, default_name, image_arrays, image_codecs, local_root, open_arrays,
+                               check_attrs, default_name, has_post_depth, image_arrays, image_codecs, local_root,
+                               open_arrays,
                                open_group, open_store, read_samples, remove_partials)
 
 __all__ = ["COLUMNS", "DATASET_SCHEMA", "DEFAULT_BLOCK", "KIND", "WRITER_KEYS", "Dataset", "ShardReader", "ZarrShard",
@@ -73,13 +75,15 @@ class ZarrWriter:
     image buffers) and written when a block's end is reached, then committed by raising
     ``count``. Episode ids must increase; a resumed writer accepts ids from ``next_episode_id``.
     An existing shard keeps its layout (block, codecs); ``image_size`` and ``has_depth`` must
-    match it. ``checksums``: a crc32c per image chunk (the default); False writes the layout of
+    match it. ``post_depth``: the shard stores the post view's depth too (default: a new shard with
+    depth does, an existing one as it was made); every episode must then carry it, and only then.
+    ``checksums``: a crc32c per image chunk (the default); False writes the layout of
     shards made before it, for tests and for measuring its cost.
     """
 
     def __init__(self, path: str | os.PathLike, *, block: int = DEFAULT_BLOCK, attrs: dict | None = None,
                  image_size: tuple[int, int] = (224, 224), has_depth: bool = False, codec: str = "lz4",
-                 checksums: bool = True):
+                 checksums: bool = True, post_depth: bool | None = None):
         self.path = os.fspath(path)
         attrs = dict(attrs or {})
         owned = sorted(WRITER_KEYS & attrs.keys())
@@ -92,9 +96,15 @@ class ZarrWriter:
         height, width = (int(x) for x in image_size)
         self._group = open_group(self.path, read_only=False)
         if self._group is None:
-            self._group = self._create(attrs, block, height, width, bool(has_depth))
+            post = bool(has_depth) and (post_depth is None or bool(post_depth))
+            self._group = self._create(attrs, block, height, width, bool(has_depth), post)
         stored = dict(self._group.attrs)
         check_attrs(stored, self.path)
+        post = has_post_depth(stored)
+        if post_depth is not None and bool(post_depth) != post and stored["has_depth"]:
+            raise DataError(f"{self.path}: the shard {'stores' if post else 'has no'} post_depth (the post view's "
+                            f"depth; shards written before episode v1.5 have none); the writer was asked for "
+                            f"{'it' if post_depth else 'none'}: write into a new shard")
         if (stored["image_height"], stored["image_width"], stored["has_depth"]) != (height, width, bool(has_depth)):
             raise DataError(f"{self.path}: the shard holds {stored['image_width']}x{stored['image_height']} images "
                             f"(depth: {stored['has_depth']}); the writer was asked for {width}x{height} "
@@ -109,13 +119,14 @@ class ZarrWriter:
         self._block = self._arrays["pre_rgb"].shards[0]
         self._capacity_step = _CAPACITY_BLOCKS * self._block
         self._resize(self._count)  # drop what a killed writer left beyond the commit
-        self._images = image_arrays(height, width, bool(has_depth))
+        self._images = image_arrays(height, width, bool(has_depth), post)
         layout = {**self._images, **{name: ((), dtype) for name, dtype in COLUMNS.items()}}
         self._buffers = {name: np.empty((self._block, *shape), dtype) for name, (shape, dtype) in layout.items()}
         self._meta: list[str] = []
         self._closed = False
 
-    def _create(self, attrs: dict, block: int, height: int, width: int, has_depth: bool) -> zarr.Group:
+    def _create(self, attrs: dict, block: int, height: int, width: int, has_depth: bool,
+                post_depth: bool) -> zarr.Group:
         """Write the root attributes (count 0) first; the arrays follow in :meth:`_prepare_arrays`."""
         local = local_root(self.path)
         if local and os.path.isdir(local) and os.listdir(local):
@@ -123,7 +134,8 @@ class ZarrWriter:
         root = {"schema": DATASET_SCHEMA, "schema_version": CURRENT[DATASET_SCHEMA], "software_version": __version__,
                 "kind": KIND, "shard": default_name(self.path), "count": 0, "next_episode_id": 0,
                 "image_height": height, "image_width": width, "has_depth": has_depth,
-                "arrays": array_names(has_depth), "episode_schema_version": CURRENT[EPISODE_SCHEMA], **attrs}
+                "arrays": array_names(has_depth, post_depth), "episode_schema_version": CURRENT[EPISODE_SCHEMA],
+                **attrs}
         check_attrs(root, self.path)
         try:
             return zarr.open_group(store=open_store(self.path, read_only=False), mode="w-", zarr_format=3,
@@ -143,7 +155,7 @@ class ZarrWriter:
 
     def _create_arrays(self, attrs: dict, codec: str, block: int, checksums: bool) -> dict[str, zarr.Array]:
         arrays = {}
-        images = image_arrays(attrs["image_height"], attrs["image_width"], attrs["has_depth"])
+        images = image_arrays(attrs["image_height"], attrs["image_width"], attrs["has_depth"], has_post_depth(attrs))
         for name, (sample, dtype) in images.items():
             arrays[name] = self._group.create_array(
                 name, shape=(0, *sample), dtype=dtype, chunks=(1, *sample), shards=(block, *sample),
@@ -185,6 +197,10 @@ class ZarrWriter:
         if (episode.depth is not None) != ("depth" in self._images):
             raise DataError(f"episode {eid}: depth {'present' if episode.depth is not None else 'missing'}, "
                             f"the shard's has_depth is {'depth' in self._images}")
+        if (episode.post_depth is not None) != ("post_depth" in self._images):
+            raise DataError(f"episode {eid}: post_depth {'present' if episode.post_depth is not None else 'missing'}, "
+                            f"the shard {'stores' if 'post_depth' in self._images else 'has no'} post_depth "
+                            f"(shards with depth written before episode v1.5 have none): write into a new shard")
         if eid < self._next_id:
             raise DataError(f"episode {eid}: ids must increase; the next id may be {self._next_id} or more")
         meta = json.dumps(episode.meta())
@@ -299,13 +315,14 @@ class ZarrShard(ShardReader):
         super().__init__(path_or_url)
         attrs = self._attrs
         self._arrays = open_arrays(self._group, attrs, self.path, allow_missing=self._count == 0)
-        self._images = tuple(image_arrays(attrs["image_height"], attrs["image_width"], attrs["has_depth"]))
+        self._images = tuple(image_arrays(attrs["image_height"], attrs["image_width"], attrs["has_depth"],
+                                          has_post_depth(attrs)))
         self._stored = StoredChunks(self.path)
 
     @property
     def fields(self) -> tuple[str, ...]:
         """Names of the arrays, images first."""
-        return tuple(array_names(self._attrs["has_depth"]))
+        return tuple(array_names(self._attrs["has_depth"], has_post_depth(self._attrs)))
 
     @property
     def block_size(self) -> int:
@@ -335,7 +352,8 @@ class ZarrShard(ShardReader):
 
     def _empty(self, name: str) -> np.ndarray:
         """A zero-length array for a shard whose writer died before creating its arrays (count 0)."""
-        images = image_arrays(self._attrs["image_height"], self._attrs["image_width"], self._attrs["has_depth"])
+        images = image_arrays(self._attrs["image_height"], self._attrs["image_width"], self._attrs["has_depth"],
+                              has_post_depth(self._attrs))
         if name in images:
             return np.zeros((0, *images[name][0]), images[name][1])
         return np.zeros(0, COLUMNS[name]) if name in COLUMNS else np.array([], dtype=np.dtypes.StringDType())

@@ -28,13 +28,13 @@ from zarr.registry import get_pipeline_class
 from zarr.storage import FsspecStore, LocalStore
 
 from mgdata.errors import DataError, first_line
-from mgdata.episode.records import IMAGE_FIELDS
+from mgdata.episode.records import DEPTH_FIELDS, IMAGE_FIELDS
 from mgdata.episode.schema import validate
 
 __all__ = ["CODECS", "COLUMNS", "DATASET_SCHEMA", "DEFAULT_BLOCK", "DEPTH_CODEC", "KIND", "META", "StoredChunks",
-           "array_names", "check_attrs", "default_name", "error_line", "get_array", "has_checksums", "image_arrays",
-           "image_codecs", "local_root", "missing_ranges", "open_arrays", "open_group", "open_store", "read_samples",
-           "remove_partials", "stored_keys", "unindexed_ranges"]
+           "array_names", "check_attrs", "default_name", "error_line", "get_array", "has_checksums", "has_post_depth",
+           "image_arrays", "image_codecs", "local_root", "missing_ranges", "open_arrays", "open_group", "open_store",
+           "read_samples", "remove_partials", "stored_keys", "unindexed_ranges"]
 
 DATASET_SCHEMA = "metagrasp.dataset"
 #: The ``kind`` of an episode shard.
@@ -95,19 +95,29 @@ def _settle_zarr_loop() -> None:
 atexit.register(_settle_zarr_loop)
 
 
-def image_arrays(height: int, width: int, has_depth: bool) -> dict[str, tuple[tuple[int, ...], str]]:
-    """name → (shape of one sample, dtype) of the image arrays of an episode shard."""
+def image_arrays(height: int, width: int, has_depth: bool,
+                 post_depth: bool = False) -> dict[str, tuple[tuple[int, ...], str]]:
+    """name → (shape of one sample, dtype) of the image arrays of an episode shard (``post_depth``: the
+    post view's depth too, only beside ``depth``)."""
     out = {}
     for name in IMAGE_FIELDS:
         out[name] = ((height, width, 3), "uint8") if name.endswith("rgb") else ((height, width), "bool")
     if has_depth:
         out["depth"] = ((height, width), "float32")
+        if post_depth:
+            out["post_depth"] = ((height, width), "float32")
     return out
+
+
+def has_post_depth(attrs: dict) -> bool:
+    """Whether an episode shard stores the post view's depth beside the pre-grasp one (its ``arrays``
+    list it; shards with depth written before episode v1.5 do not)."""
+    return bool(attrs.get("has_depth")) and "post_depth" in attrs.get("arrays", ())
 
 
 def image_codecs(name: str, codec: str, checksums: bool = True) -> tuple:
     """The compressors of image array ``name`` inside the sharding codec, crc32c last when ``checksums``."""
-    base = DEPTH_CODEC if name == "depth" else CODECS[codec]
+    base = DEPTH_CODEC if name in DEPTH_FIELDS else CODECS[codec]
     return (*base, CHECKSUM) if checksums else base
 
 
@@ -119,9 +129,9 @@ def has_checksums(arr: zarr.Array) -> bool:
     return False
 
 
-def array_names(has_depth: bool) -> list[str]:
+def array_names(has_depth: bool, post_depth: bool = False) -> list[str]:
     """Every array of an episode shard, images first."""
-    return [*IMAGE_FIELDS, *(["depth"] if has_depth else []), *COLUMNS, META]
+    return [*image_arrays(1, 1, has_depth, post_depth), *COLUMNS, META]
 
 
 def local_root(location: str | os.PathLike) -> str | None:
@@ -196,11 +206,11 @@ def get_array(group: zarr.Group, name: str, where: str) -> zarr.Array | None:
 
 def open_arrays(group: zarr.Group, attrs: dict, where: str, allow_missing: bool) -> dict[str, zarr.Array]:
     """An episode shard's arrays, checked against the layout its root attributes promise."""
-    h, w, depth = attrs["image_height"], attrs["image_width"], attrs["has_depth"]
+    h, w, depth, post = attrs["image_height"], attrs["image_width"], attrs["has_depth"], has_post_depth(attrs)
     listed = set(attrs["arrays"])
-    images = image_arrays(h, w, depth)
+    images = image_arrays(h, w, depth, post)
     arrays = {}
-    for name in array_names(depth):
+    for name in array_names(depth, post):
         if name not in listed:
             raise DataError(f"{where}: root attribute 'arrays' does not list {name!r}")
         arr = get_array(group, name, where)

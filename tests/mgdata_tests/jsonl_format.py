@@ -10,7 +10,7 @@ import json
 import numpy as np
 
 from mgdata.formats import Format, Migration, register_format
-from mgdata.episode.records import EPISODE_SCHEMA, IMAGE_FIELDS, Episode
+from mgdata.episode.records import DEPTH_FIELDS, EPISODE_SCHEMA, IMAGE_FIELDS, Episode
 
 HEADER = '{"jsonl_episodes": 1}'
 
@@ -44,8 +44,7 @@ def write(target: str, episodes, options) -> int:
         f.write(HEADER + "\n")
         for ep in episodes:
             images = {k: getattr(ep, k) for k in IMAGE_FIELDS}
-            if ep.depth is not None:
-                images["depth"] = ep.depth
+            images.update({k: getattr(ep, k) for k in DEPTH_FIELDS if getattr(ep, k) is not None})
             f.write(json.dumps({"meta": ep.meta(), "images": {k: _array(v) for k, v in images.items()}}) + "\n")
             n += 1
     return n

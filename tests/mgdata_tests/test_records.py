@@ -11,7 +11,8 @@ from mgdata.episode.synthetic import synthetic_episode
 
 
 def _images(ep):
-    return dict(pre_rgb=ep.pre_rgb, pre_mask=ep.pre_mask, post_rgb=ep.post_rgb, post_mask=ep.post_mask, depth=ep.depth)
+    return dict(pre_rgb=ep.pre_rgb, pre_mask=ep.pre_mask, post_rgb=ep.post_rgb, post_mask=ep.post_mask, depth=ep.depth,
+                post_depth=ep.post_depth)
 
 
 def test_meta_round_trip_is_exact():
@@ -148,3 +149,46 @@ def test_episode_hop_v1_3_to_v1_4_records_the_ideal_sensor():
     partial = {**meta, "sensor": {"name": "realistic", "depth": {"baseline_m": 0.075}, "colour": None}}
     with pytest.raises(DataError, match="sensor"):
         validate("metagrasp.grasp_episode", partial)
+
+
+def test_episode_hop_v1_4_to_v1_5_records_no_post_depth():
+    """Before 1.5 only the pre-grasp depth was stored: the hop says the post view has none, 1.5 requires the field,
+    and a migrated positive with depth refuses to hand out its pre-grasp depth as its sample's."""
+    import json
+
+    from mgdata.migrate import HOPS, upgrade
+    from mgdata.migrate.hops import episode_v1_4_to_v1_5
+
+    ep = next(e for e in (synthetic_episode(i, size=32, depth=True) for i in range(20)) if e.grasp.success)
+    meta = ep.meta()
+    assert meta["images"] == {"has_depth": True, "has_post_depth": True}
+    old = json.loads(json.dumps(meta))
+    del old["images"]["has_post_depth"]
+    with pytest.raises(DataError, match="has_post_depth"):
+        validate("metagrasp.grasp_episode", old)
+    old["schema_version"] = "1.4"
+    assert HOPS[("metagrasp.grasp_episode", "1.4")].upgrade is episode_v1_4_to_v1_5
+    new = upgrade(old)
+    validate("metagrasp.grasp_episode", new)
+    assert new == {**meta, "images": {"has_depth": True, "has_post_depth": False}}
+    images = {**_images(ep), "post_depth": None}
+    migrated = Episode.from_meta(new, images)
+    assert migrated.post_depth is None and migrated.depth is ep.depth
+    with pytest.raises(DataError, match="without post_depth"):
+        migrated.sample_depth()
+    assert ep.sample_depth() is ep.post_depth
+    with pytest.raises(DataError, match="has_post_depth"):
+        Episode.from_meta(meta, images)  # the record promises a post depth the images lack
+
+
+def test_the_sample_depth_is_the_depth_of_the_samples_view():
+    for i in range(10):
+        ep = synthetic_episode(i, size=32, depth=True)
+        assert ep.sample_depth() is (ep.post_depth if ep.grasp.success else ep.depth)
+        assert not np.array_equal(ep.post_depth, ep.depth)
+    assert synthetic_episode(0, size=32).sample_depth() is None
+    ep = synthetic_episode(0, size=32, depth=True)
+    with pytest.raises(DataError, match="post_depth: recorded without"):
+        Episode(**{**ep.__dict__, "depth": None})
+    with pytest.raises(DataError, match=r"post_depth: float64"):
+        Episode(**{**ep.__dict__, "post_depth": ep.depth.astype(np.float64)})

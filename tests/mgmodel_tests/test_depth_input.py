@@ -49,13 +49,14 @@ def depth_of(mask: np.ndarray, rng: np.random.Generator, height: float = 0.04) -
 
 
 def depth_shards(root, n: int = 24) -> list[str]:
-    """Two shards of ``n`` synthetic episodes each, every one with its pre-grasp depth (holes included)."""
+    """Two shards of ``n`` synthetic episodes each, every one with its pre-grasp and post depth (holes included)."""
     paths = []
     for k in range(2):
         rng = np.random.default_rng(k)
         eps = [synthetic_episode(i, seed=3, size=SIZE, traj_len=2, shard=f"shard-{k:03d}")
                for i in range(n * k, n * (k + 1))]
-        eps = [dataclasses.replace(e, depth=depth_of(e.pre_mask, rng)) for e in eps]
+        eps = [dataclasses.replace(e, depth=depth_of(e.pre_mask, rng), post_depth=depth_of(e.post_mask, rng))
+               for e in eps]
         path = str(root / f"shard-{k:03d}.zarr")
         write_shard(path, eps, SIZE, has_depth=True)
         paths.append(path)
