@@ -26,8 +26,9 @@ from mgdata.augment.transform import VARIANTS, augment, augment_depth, matrix
 from mgdata.errors import DataError
 from mgdata.episode.records import TrainingSample, provenance
 from mgdata.zarr.episodes import Dataset, ZarrShard, open_dataset
+from mgdata.zarr.store import has_post_depth
 
-__all__ = ["AugmentedView", "EpisodeTable", "check_variants", "landing", "read_training"]
+__all__ = ["AugmentedView", "EpisodeTable", "check_variants", "landing", "read_training", "read_training_depth"]
 
 
 def check_variants(variants: Sequence) -> tuple[tuple[bool, float], ...]:
@@ -85,7 +86,7 @@ class EpisodeTable:
     angle: np.ndarray
     trainable: np.ndarray
     objects: tuple[tuple[str, ...], ...]
-    has_depth: bool = False  # every shard carries the pre-grasp depth
+    has_depth: bool = False  # every shard carries the depth of each sample's view (pre-grasp and post)
 
     @classmethod
     def read(cls, dataset: Dataset) -> "EpisodeTable":
@@ -100,7 +101,7 @@ class EpisodeTable:
             v=dataset.column("v"), angle=dataset.column("angle"),
             trainable=np.concatenate([t for t, _ in scenes]) if scenes else np.zeros(0, bool),
             objects=tuple(ids for _, objects in scenes for ids in objects),
-            has_depth=bool(dataset.shards) and all(s.attrs["has_depth"] for s in dataset.shards))
+            has_depth=bool(dataset.shards) and all(has_post_depth(s.attrs) for s in dataset.shards))
 
     def __len__(self) -> int:
         return int(self.starts[-1])
@@ -126,6 +127,24 @@ def read_training(shard: ZarrShard, start: int, stop: int, label: np.ndarray) ->
         return data["pre_rgb"], data["pre_mask"]
     return (np.where(ok[:, None, None, None], data["post_rgb"], data["pre_rgb"]),
             np.where(ok[:, None, None], data["post_mask"], data["pre_mask"]))
+
+
+def read_training_depth(shard: ZarrShard, start: int, stop: int, label: np.ndarray) -> np.ndarray:
+    """The raw depth (m, 0 = no reading) of the training samples of episodes [start, stop), the view
+    :func:`read_training` gives their images: the post view's of a success, the pre-grasp one of a
+    failure (as :meth:`Episode.sample_depth`). A shard without the post view's depth is refused."""
+    ok = np.asarray(label, bool)
+    if not has_post_depth(shard.attrs):
+        raise DataError(f"{shard.path}: no post_depth (the shard's depth, if any, is the pre-grasp view's only, "
+                        f"as recorded before episode v1.5), so a positive's sample has no depth of its own view; "
+                        f"re-collect it (`metagrasp migrate` cannot recover that view)")
+    names = (["post_depth"] if ok.any() else []) + (["depth"] if not ok.all() else [])
+    data = shard.block(start, stop, names or ["depth"])
+    if ok.all() and len(ok):
+        return data["post_depth"]
+    if not ok.any():
+        return data["depth"]
+    return np.where(ok[:, None, None], data["post_depth"], data["depth"])
 
 
 def _inside(M: np.ndarray, u: float, v: float, height: int, width: int) -> bool:
@@ -205,13 +224,14 @@ class AugmentedView(Sequence):
         return augment(self.table.sample(i, rgb[0], mask[0]), flip, degrees)
 
     def depth(self, j: int) -> np.ndarray | None:
-        """Item j's depth (m, 0 = no reading) under its variant, as :meth:`__getitem__` gives its image;
-        None where the shards carry no depth. The episode's one depth image is the pre-grasp view's."""
+        """Item j's depth (m, 0 = no reading) under its variant, of the view :meth:`__getitem__` gives its
+        image (:func:`read_training_depth`); None where the shards carry no such depth."""
         if not self.table.has_depth:
             return None
         i, flip, degrees = self.item(j)
         k, local = self.table.locate(i)
-        return augment_depth(self._shards()[k].block(local, local + 1, ["depth"])["depth"][0], flip, degrees)
+        raw = read_training_depth(self._shards()[k], local, local + 1, self.table.label[i:i + 1])[0]
+        return augment_depth(raw, flip, degrees)
 
     def provenance(self, j: int) -> dict:
         """The schema-valid provenance record (metagrasp.augmented_sample) of item j."""

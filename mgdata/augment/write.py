@@ -31,11 +31,11 @@ from zarr.codecs import ZstdCodec
 
 from mgdata import __version__
 from mgdata.augment.transform import VARIANTS, augment, augment_depth
-from mgdata.augment.view import AugmentedView, EpisodeTable, read_training
+from mgdata.augment.view import AugmentedView, EpisodeTable, read_training, read_training_depth
 from mgdata.errors import DataError
 from mgdata.episode.records import AUGMENTED_SCHEMA
 from mgdata.episode.schema import CURRENT
-from mgdata.zarr.augmented import AUG_COLUMNS, AUG_IMAGES, AUGMENTED_KIND, AugmentedShard
+from mgdata.zarr.augmented import AUG_COLUMNS, AUG_IMAGES, AUGMENTED_KIND, SAMPLE_VIEW, AugmentedShard
 from mgdata.zarr.episodes import open_dataset
 from mgdata.zarr.store import (CODECS, DATASET_SCHEMA, DEFAULT_BLOCK, check_attrs, default_name, image_codecs,
                                local_root, open_store)
@@ -91,16 +91,17 @@ def _opened(task: _Task):
 
 
 def _read_sources(shards, table: EpisodeTable, lo: int, hi: int) -> tuple[np.ndarray, ...]:
-    """Training rgb/mask (and the depth, where the table has it) of sources [lo, hi) of ``table``, one
-    contiguous read per shard touched."""
+    """Training rgb/mask (and the depth of the same view, where the table has it) of sources [lo, hi) of
+    ``table``, one contiguous read per shard touched."""
     parts = []
     for k, shard in enumerate(shards):
         a, b = max(lo, table.starts[k]), min(hi, table.starts[k + 1])
         if a < b:
             off = table.starts[k]
-            part = read_training(shard, int(a - off), int(b - off), table.label[a - lo:b - lo])
+            label = table.label[a - lo:b - lo]
+            part = read_training(shard, int(a - off), int(b - off), label)
             if table.has_depth:
-                part = (*part, shard.block(int(a - off), int(b - off), ["depth"])["depth"])
+                part = (*part, read_training_depth(shard, int(a - off), int(b - off), label))
             parts.append(part)
     if len(parts) == 1:
         return parts[0]
@@ -248,6 +249,7 @@ def _create(partial: str, dest: str, view: AugmentedView, block: int, codec: str
              "kind": AUGMENTED_KIND, "shard": default_name(dest), "count": 0,
              "next_episode_id": int(table.episode_id.max()) + 1 if len(table) else 0,
              "image_height": h, "image_width": w, "has_depth": table.has_depth,
+             **({"depth_view": SAMPLE_VIEW} if table.has_depth else {}),
              "arrays": [*AUG_IMAGES, *(["depth"] if table.has_depth else []), *AUG_COLUMNS],
              "provenance_schema": AUGMENTED_SCHEMA, "provenance_schema_version": CURRENT[AUGMENTED_SCHEMA],
              "sources": [{"shard": name, "path": path, "count": int(table.starts[k + 1] - table.starts[k])}

@@ -5,7 +5,9 @@ images and masks one chunk per sample in shard files of ``block`` samples, per-i
 (the augmented grasp and the provenance: source shard, episode and index, variant), and the
 root attribute ``count`` as the commit marker. :func:`mgdata.augment.materialize` writes it.
 A shard made from episodes with depth (``has_depth``) also holds ``depth``: each item's raw depth
-(m, 0 = no reading) under its variant (:func:`mgdata.augment.augment_depth`).
+(m, 0 = no reading) under its variant (:func:`mgdata.augment.augment_depth`), of the view its image
+shows (a positive's post view), which its root attribute ``depth_view: "sample"`` says; shards made
+before carry the pre-grasp depth for every item, and :func:`has_sample_depth` tells them apart.
 """
 
 from __future__ import annotations
@@ -18,9 +20,10 @@ import numpy as np
 from mgdata.errors import DataError
 from mgdata.episode.records import TrainingSample, provenance
 from mgdata.zarr.episodes import ShardReader, ZarrShard
-from mgdata.zarr.store import KIND, StoredChunks, get_array, has_checksums, open_group
+from mgdata.zarr.store import KIND, StoredChunks, get_array, has_checksums, has_post_depth, open_group
 
-__all__ = ["AUGMENTED_KIND", "AUG_COLUMNS", "AUG_IMAGES", "AugmentedShard", "open_shard", "shard_kind"]
+__all__ = ["AUGMENTED_KIND", "AUG_COLUMNS", "AUG_IMAGES", "SAMPLE_VIEW", "AugmentedShard", "has_sample_depth",
+           "open_shard", "shard_kind"]
 
 AUGMENTED_KIND = "augmented"
 #: Per-sample columns of an augmented shard. u, v, angle: the augmented grasp (sub-pixel centre,
@@ -30,6 +33,17 @@ AUG_COLUMNS = {"u": "float64", "v": "float64", "angle": "float64", "label": "uin
                "degrees": "float64", "object": "int32"}
 #: The image arrays of an augmented shard: the augmented training rgb and mask (and ``depth`` with has_depth).
 AUG_IMAGES = ("image", "mask")
+#: ``depth_view`` of an augmented shard whose depth is each item's own view's.
+SAMPLE_VIEW = "sample"
+
+
+def has_sample_depth(attrs: dict) -> bool:
+    """Whether a shard (episodes or augmented, by its root attributes) holds, for every sample, the depth
+    of the view its training image shows: an episode shard its post_depth beside depth, an augmented
+    one its ``depth_view``."""
+    if attrs.get("kind") == AUGMENTED_KIND:
+        return bool(attrs.get("has_depth")) and attrs.get("depth_view") == SAMPLE_VIEW
+    return has_post_depth(attrs)
 
 
 class AugmentedShard(ShardReader):

@@ -1,7 +1,8 @@
 """From a block of a shard to label maps: read the block's images whole, then per item the
 training sample (augmented on the fly for episode shards) and its label map (:mod:`mgdata.episode.labels`).
 
-With ``depth`` the block's depth images come too: an item's raw depth goes through its variant
+With ``depth`` the block's depth images come too, each of the view its image shows (a positive's
+post view: :func:`mgdata.augment.view.read_training_depth`): an item's raw depth goes through its variant
 (:func:`mgdata.augment.augment_depth`: nearest, holes stay holes), then :func:`mgmodel.depth.height_image`
 (the one preprocessing inference uses too), then the label map's own rotation (:func:`align`).
 """
@@ -14,6 +15,7 @@ import cv2
 import numpy as np
 
 from mgdata.augment import augment, augment_depth, read_training
+from mgdata.augment.view import read_training_depth
 from mgdata.episode.labels import LabelConfig, LabeledSample, label_map, snap
 from mgdata.episode.records import ANGLE_STEP, TrainingSample
 
@@ -28,14 +30,15 @@ def read_block(index: ShardIndex, shard, unit, depth: bool = False) -> dict[str,
     k, a, b = unit
     if index.kind == "episodes":
         ga = int(index.starts[k]) + a
-        rgb, mask = read_training(shard, a, b, index.label[ga:ga + b - a])
+        label = index.label[ga:ga + b - a]
+        rgb, mask = read_training(shard, a, b, label)
         out = {"rgb": rgb, "mask": mask}
+        if depth:
+            out["depth"] = read_training_depth(shard, a, b, label)
     else:
-        d = shard.block(a, b, ("image", "mask", "u", "v", "angle", "label"))
+        d = shard.block(a, b, ("image", "mask", "u", "v", "angle", "label", *(["depth"] if depth else [])))
         out = {"rgb": d["image"], "mask": d["mask"], "u": d["u"], "v": d["v"], "angle": d["angle"],
-               "label": d["label"]}
-    if depth:
-        out["depth"] = shard.block(a, b, ["depth"])["depth"]
+               "label": d["label"], **({"depth": d["depth"]} if depth else {})}
     return out
 
 

@@ -16,16 +16,25 @@ from mgdata.datasets import sampler
 from mgdata.augment import AUGMENTED_KIND, AugmentedShard, AugmentedView, open_shard
 from mgdata.errors import DataError
 from mgdata.datasets.splits import object_mask
+from mgdata.zarr.augmented import has_sample_depth
 
 __all__ = ["ShardIndex", "require_depth"]
 
 
 def require_depth(paths: Sequence[str]) -> None:
-    """Refuse, naming it, the first shard that carries no depth images."""
+    """Refuse, naming it, the first shard that carries no depth images, or not each sample's own view's:
+    a shard recorded before episode v1.5 holds only the pre-grasp depth, where a positive's image shows
+    the object after the correction, so pairing them would teach the network two poses at once."""
     for p in paths:
-        if not open_shard(p).attrs.get("has_depth"):
+        attrs = open_shard(p).attrs
+        if not attrs.get("has_depth"):
             raise DataError(f"{p}: the shard carries no depth images (has_depth false), and the network's input "
                             f"needs depth; collect with depth, or train with --input rgb")
+        if not has_sample_depth(attrs):
+            fix = ("re-run `metagrasp augment` on episode shards that have it" if attrs.get("kind") == AUGMENTED_KIND
+                   else "re-collect it: `metagrasp migrate` cannot recover that view")
+            raise DataError(f"{p}: the shard's depth is the pre-grasp view's only, not the post view a positive's "
+                            f"image shows (made before episode v1.5); {fix}, or train with --input rgb")
 
 
 @dataclass

@@ -49,20 +49,23 @@ class TrainingData:
     _raw_index: np.ndarray  # raw indices of the held-out positives
     input: str = "rgb"  # what the network sees (mgmodel.depth)
 
+    def _predict_chosen(self, n: int, seed: int) -> np.ndarray:
+        """Raw indices of the ``n`` held-out positives :meth:`predict_samples` takes for ``seed``, in order."""
+        if n <= 0 or not len(self._raw_index):
+            return np.zeros(0, np.int64)
+        return np.sort(np.random.default_rng([seed, 2]).permutation(self._raw_index)[:n])
+
     def predict_samples(self, n: int, seed: int = 0) -> list:
         """``n`` held-out positives (a fixed choice per seed), unrotated, padded like the inputs."""
-        if n <= 0 or not len(self._raw_index):
-            return []
-        chosen = np.sort(np.random.default_rng([seed, 2]).permutation(self._raw_index)[:n])
-        return [pad_sample(self._raw_sample(int(j)), self.image_size, self.pad) for j in chosen]
+        return [pad_sample(self._raw_sample(int(j)), self.image_size, self.pad) for j in self._predict_chosen(n, seed)]
 
     def predict_inputs(self, n: int, seed: int = 0) -> list[tuple]:
-        """:meth:`predict_samples` with each sample's raw depth (m, 0 = no reading; padded as table), or
-        None beside each when the network sees colour only."""
-        samples = self.predict_samples(n, seed)
-        if self.input == "rgb" or not samples:
+        """:meth:`predict_samples` with each sample's raw depth of its own view (m, 0 = no reading; padded as
+        table), or None beside each when the network sees colour only."""
+        chosen = self._predict_chosen(n, seed)
+        samples = [pad_sample(self._raw_sample(int(j)), self.image_size, self.pad) for j in chosen]
+        if self.input == "rgb":
             return [(s, None) for s in samples]
-        chosen = np.sort(np.random.default_rng([seed, 2]).permutation(self._raw_index)[:n])
         return [(s, pad_depth(self._raw_depth(int(j)), self.image_size, self.pad)) for s, j in zip(samples, chosen)]
 
     def _raw_depth(self, j: int) -> np.ndarray:
