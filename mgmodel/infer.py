@@ -47,6 +47,7 @@ from mgdata.episode.records import N_ANGLES
 
 from mgmodel.choices import TTA
 from mgmodel.depth import compose, height_image
+from mgmodel.inputs import INPUT_LAYOUTS
 
 GREEN, RED, BLUE = (0, 255, 0), (255, 0, 0), (0, 0, 255)  # RGB: graspable, ungraspable, background
 
@@ -128,18 +129,6 @@ def image_tensor(image: np.ndarray, device: torch.device | str = "cpu") -> torch
     return t.permute(2, 0, 1).unsqueeze(0).float().div_(255)
 
 
-def rotated_batch(image: np.ndarray, n_angles: int = N_ANGLES, device: torch.device | str = "cpu",
-                  fill=TABLE_GREY) -> torch.Tensor:
-    """The n network inputs of one image, (n, 3, H, W): orientation k turned by −k·2π/n."""
-    x = image_tensor(image, device)
-    grid = _grid(n_angles, x.shape[2], x.shape[3], str(x.device), False)
-    if fill is None:
-        return F.grid_sample(x.expand(n_angles, -1, -1, -1), grid, align_corners=False)
-    f = torch.tensor(fill, dtype=torch.float32, device=x.device).view(1, 3, 1, 1) / 255
-    out = F.grid_sample((x - f).expand(n_angles, -1, -1, -1), grid, align_corners=False)
-    return out.add_(f)
-
-
 def network_input(image: np.ndarray, depth: np.ndarray | None, input: str = "rgb",
                   device: torch.device | str = "cpu") -> torch.Tensor:
     """(1, C, H, W): the colour image in [0, 1] and/or the heights of the raw ``depth`` (m), as ``input`` says."""
@@ -154,15 +143,14 @@ def network_input(image: np.ndarray, depth: np.ndarray | None, input: str = "rgb
     return compose(rgb, heights, input)
 
 
-def rotated_input(image: np.ndarray, depth: np.ndarray | None, input: str, n_angles: int = N_ANGLES,
-                  device: torch.device | str = "cpu", fill=TABLE_GREY) -> torch.Tensor:
-    """:func:`rotated_batch` of :func:`network_input`: the colour's outside is ``fill``, the heights' 0."""
-    if input == "rgb":
-        return rotated_batch(image, n_angles, device, fill)
+def rotated_batch(image: np.ndarray, n_angles: int = N_ANGLES, device: torch.device | str = "cpu",
+                  fill=TABLE_GREY, depth: np.ndarray | None = None, input: str = "rgb") -> torch.Tensor:
+    """The n network inputs of one image, (n, C, H, W): :func:`network_input` of ``image`` (and ``depth``)
+    turned by −k·2π/n for orientation k; the area rotated in is the table (``fill``: its 0–255 colour,
+    None black; height 0; :class:`mgmodel.inputs.InputLayout`)."""
     x = network_input(image, depth, input, device)
     grid = _grid(n_angles, x.shape[2], x.shape[3], str(x.device), False)
-    grey = [0.0] * 3 if fill is None else [c / 255 for c in fill]
-    f = torch.tensor([*(grey if input == "rgbd" else []), 0.0], dtype=torch.float32, device=x.device).view(1, -1, 1, 1)
+    f = torch.tensor(INPUT_LAYOUTS[input].fill(fill), dtype=torch.float32, device=x.device).view(1, -1, 1, 1)
     return F.grid_sample((x - f).expand(n_angles, -1, -1, -1), grid, align_corners=False).add_(f)
 
 
@@ -191,7 +179,8 @@ def predict(model: torch.nn.Module, image: np.ndarray, n_angles: int = N_ANGLES,
     model.eval()
     try:
         device = _device(model)
-        x = rotated_input(image, depth, getattr(getattr(model, "config", None), "input", "rgb"), n_angles, device, fill)
+        x = rotated_batch(image, n_angles, device, fill, depth,
+                          getattr(getattr(model, "config", None), "input", "rgb"))
         step = batch_size or n_angles
 
         def maps(inputs: torch.Tensor) -> torch.Tensor:
