@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from helpers import cli
+from helpers import cli, main_code
 from mgdata.errors import DataError
 from mgmodel.checkpoint import load_checkpoint, load_model
 from mgmodel.pretrained import REQUIRED_PROVENANCE, export_weights, pretrained_path, provenance, resolve_checkpoint
@@ -90,7 +90,7 @@ def test_an_exported_ensemble_predicts_its_members_mean_softmax(run, tmp_path):
     assert not (tmp_path / "x.pt").exists()
 
 
-def test_pretrained_names_each_archs_shipped_file_and_a_missing_one_in_one_line(tmp_path):
+def test_pretrained_names_each_archs_shipped_file_and_a_missing_one_in_one_line(tmp_path, monkeypatch, capsys):
     from mgmodel.pretrained import SHIPPED
 
     assert resolve_checkpoint("pretrained") == pretrained_path("metagrasp")
@@ -98,6 +98,12 @@ def test_pretrained_names_each_archs_shipped_file_and_a_missing_one_in_one_line(
     assert resolve_checkpoint(tmp_path / "x.pt", arch="mag-bg") == tmp_path / "x.pt"  # a path is itself
     with pytest.raises(DataError, match="no network of arch 'mag'"):
         pretrained_path("mag")
-    if not pretrained_path("mag-bg").is_file():
-        proc = cli("evaluate", "--policy", "mag", "--checkpoint", "mag=pretrained", "--objects", "blocks", check=2)
-        assert proc.stderr.count("\n") == 1 and "ships no mag-bg network" in proc.stderr, proc.stderr
+    # an installation without the mag-bg file: the shipped table names one that is not there
+    monkeypatch.setitem(SHIPPED, "mag-bg", "not-shipped-mag-bg.pt")
+    assert not pretrained_path("mag-bg").exists()
+    argv = ["evaluate", "--policy", "mag", "--checkpoint", "mag=pretrained", "--objects", "blocks", "--out",
+            str(tmp_path / "eval")]
+    assert main_code(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--checkpoint pretrained: this installation ships no mag-bg network" in err, err
+    assert "not-shipped-mag-bg.pt is missing" in err and not (tmp_path / "eval").exists()
