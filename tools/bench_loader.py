@@ -44,6 +44,7 @@ from mgdata.augment import augment  # noqa: E402
 from mgdata.augment import AugmentedShard, AugmentedView, materialize, read_training  # noqa: E402
 from mgdata.episode.labels import LabelConfig, label_map  # noqa: E402
 from mgdata.episode.synthetic import synthetic_episode  # noqa: E402
+from mgdata.episode.synthetic_depth import depth_of  # noqa: E402
 from mgmodel.choices import INPUTS  # noqa: E402
 from mgmodel.depth import height_image  # noqa: E402
 from mgmodel.loader import GraspDataset, labeled_batch  # noqa: E402
@@ -111,19 +112,6 @@ def measure(dataset, workers: int, items: int) -> tuple[float, float]:
     wall, cpu = time.perf_counter() - t0, _cpu(procs) - c0
     del it
     return n / wall, 1e3 * cpu / n
-
-
-def sensor_depth(mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """A 4 cm object on a table 0.75 m below the camera, with a structured-light sensor's holes: most
-    edge pixels (grazing surfaces, projector shadow) and a few dropout patches."""
-    m = mask.astype(np.uint8)
-    d = np.where(m > 0, 0.71, 0.75).astype(np.float32)
-    kernel = np.ones((3, 3), np.uint8)
-    d[(cv2.dilate(m, kernel) != cv2.erode(m, kernel)) & (rng.random(m.shape) < 0.6)] = 0
-    for _ in range(6):
-        y, x = rng.integers(0, m.shape[0] - 8, 2)
-        d[y:y + 8, x:x + 8] = 0
-    return d
 
 
 def depth_cost(view: AugmentedView, reps: int = 3) -> float:
@@ -211,7 +199,7 @@ def _source(args, root: str) -> tuple[list[str], str]:
     with ZarrWriter(path, image_size=(224, 224), attrs={"object_set": "synthetic"}, has_depth=depth) as w:
         for i in range(n):
             e = synthetic_episode(i, realistic=True)
-            w.append(dataclasses.replace(e, depth=sensor_depth(e.pre_mask, rng)) if depth else e)
+            w.append(dataclasses.replace(e, depth=depth_of(e.pre_mask, rng, patches=6, patch=8)) if depth else e)
     print(f"synthesized {n} render-like episodes in {time.perf_counter() - t:.1f} s", file=sys.stderr)
     return [path], "synthetic (realistic=True" + (", with sensor-like depth)" if depth else ")")
 

@@ -21,6 +21,7 @@ from mgdata.augment import VARIANTS, AugmentedShard, AugmentedView, augment, aug
 from mgdata.errors import DataError
 from mgdata.episode.labels import LabelConfig, label_map
 from mgdata.episode.synthetic import synthetic_episode
+from mgdata.episode.synthetic_depth import depth_of
 from mgdata.verbs.validate import validate_path
 from mgmodel.checkpoint import load_checkpoint, load_model
 from mgmodel.depth import fill_values, height_image, pad_depth
@@ -32,20 +33,6 @@ from runs import FAST, SIZE, one_line
 
 TABLE = 0.75
 H = W = 96
-
-
-def depth_of(mask: np.ndarray, rng: np.random.Generator, height: float = 0.04) -> np.ndarray:
-    """A top-down depth image of a ``height``-tall object on the table, with a structured-light
-    sensor's holes: most edge pixels (grazing surfaces, projector shadow) and a few dropout patches."""
-    m = mask.astype(np.uint8)
-    d = np.where(m > 0, TABLE - height, TABLE).astype(np.float32)
-    kernel = np.ones((3, 3), np.uint8)
-    edge = cv2.dilate(m, kernel) != cv2.erode(m, kernel)
-    d[edge & (rng.random(m.shape) < 0.6)] = 0
-    for _ in range(3):
-        y, x = rng.integers(0, m.shape[0] - 4, 2)
-        d[y:y + 4, x:x + 4] = 0
-    return d
 
 
 def depth_shards(root, n: int = 24) -> list[str]:
