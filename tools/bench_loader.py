@@ -199,7 +199,10 @@ def _source(args, root: str) -> tuple[list[str], str]:
     with ZarrWriter(path, image_size=(224, 224), attrs={"object_set": "synthetic"}, has_depth=depth) as w:
         for i in range(n):
             e = synthetic_episode(i, realistic=True)
-            w.append(dataclasses.replace(e, depth=depth_of(e.pre_mask, rng, patches=6, patch=8)) if depth else e)
+            if depth:  # each view its own holed depth, the pre-grasp one and the post view's
+                e = dataclasses.replace(e, depth=depth_of(e.pre_mask, rng, patches=6, patch=8),
+                                        post_depth=depth_of(e.post_mask, rng, patches=6, patch=8))
+            w.append(e)
     print(f"synthesized {n} render-like episodes in {time.perf_counter() - t:.1f} s", file=sys.stderr)
     return [path], "synthetic (realistic=True" + (", with sensor-like depth)" if depth else ")")
 
