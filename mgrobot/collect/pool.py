@@ -105,6 +105,8 @@ class CollectSummary:
                 "collected": t("collected"), "recovered": t("recovered"), "episodes": t("episodes"), **self.engine}
         if self.unplaceable:
             line["unplaceable"] = self.unplaceable
+        if self.unplanned:
+            line["unplanned"] = self.unplanned
         return {**line, "repaired_logs": self.repaired} if self.repaired else line
 
     @property
@@ -114,6 +116,11 @@ class CollectSummary:
         for w in self.workers:
             total.update(w.get("unplaceable", {}))
         return dict(sorted(total.items()))
+
+    @property
+    def unplanned(self) -> int:
+        """Trials skipped because the on-policy choice planned no grasp on their view."""
+        return sum(w.get("unplanned", 0) for w in self.workers)
 
     def report(self) -> str:
         c, t = self.config, self.total
@@ -135,6 +142,9 @@ class CollectSummary:
             each = ", ".join(f"{k} {n}" for k, n in self.unplaceable.items())
             lines.append(f"  {sum(self.unplaceable.values())} trials skipped: the object never came to rest in view "
                          f"({each})")
+        if self.unplanned:
+            lines.append(f"  {self.unplanned} trials skipped: the {c.policy} policy planned no grasp on their view "
+                         f"(a new scene each)")
         for r in self.repaired:
             lines.append(f"  {r['part']}: cut by a kill, {r['action']} ({r['episodes']} complete episodes)")
         for w in self.workers:

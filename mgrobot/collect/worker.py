@@ -11,9 +11,13 @@ drawn for it stay the same).
 
 Sensing: the recorded colour images, and the depth recorded beside them, are what the
 collection's ``sensor`` (:mod:`mgrobot.sim.sensor`) gives of the rendered ones, its noise seeded
-from the trial like everything else; an on-policy grasp is planned on that same view. The
+from the trial like everything else; an on-policy grasp is planned on that same view, the one
+frame captured once (:class:`FrameOnce`). Each view's depth is recorded: the pre-grasp one and
+the post view's (a CGS positive's corrected pose, the view its training sample shows). The
 labels and the stored masks stay the simulator's: they are the teacher, not what a robot sees.
-Under the ideal sensor the rendered images are recorded as before, without depth.
+Under the ideal sensor the rendered images are recorded as before, without depth. A policy that
+plans no grasp on a trial's view (a realistic sensor's segmentation found no object) gets a new
+scene, as an object that never came into view does; :data:`MAX_UNPLANNED` in a row end the id.
 
 :func:`collect_worker` is a plain function of plain arguments so any engine (the local process
 pool of :mod:`mgrobot.collect.pool`, Ray tasks) can run it. SAPIEN is imported only when a
@@ -35,10 +39,12 @@ from mgrobot.collect.config import CollectConfig
 from mgrobot.policy import Policy, PolicyObservation, make_policy
 from mgrobot.sim.sensor import Sensor, sensor_model
 
-__all__ = ["MAX_ATTEMPTS", "MAX_UNPLACEABLE", "Collector", "Progress", "WorkerStats", "collect_worker", "fill"]
+__all__ = ["MAX_ATTEMPTS", "MAX_UNPLACEABLE", "MAX_UNPLANNED", "Collector", "FrameOnce", "Progress", "Unplanned",
+           "WorkerStats", "collect_worker", "fill"]
 
 MAX_ATTEMPTS = 1000  # per episode id; only a pathological setup drops this many unconfirmed grasps in a row
 MAX_UNPLACEABLE = 20  # per episode id: trials in a row whose object never came into view (a set that cannot be seen)
+MAX_UNPLANNED = 20  # per episode id: trials in a row on whose view the policy planned nothing (it sees no object)
 
 Progress = Callable[[dict], None]
 
@@ -50,6 +56,42 @@ class WorkerStats:
     reasons: Counter = field(default_factory=Counter)
     record_s: float = 0.0
     unplaceable: Counter = field(default_factory=Counter)  # trials skipped, per object: it never came into view
+    unplanned: int = 0  # trials skipped: the on-policy choice planned no grasp on the view
+
+
+class Unplanned(Exception):
+    """The on-policy choice planned no grasp on a trial's view (its sensor's perception found no object)."""
+
+
+class FrameOnce:
+    """``sensor`` capturing each rendered frame once between resets: the on-policy choice and the
+    recorded episode share the one noisy frame of the pre-grasp view instead of making it twice
+    (about 17 ms at 224²). The rendered frame is the scene's cached one, so it is told by identity."""
+
+    def __init__(self, sensor: Sensor):
+        self.sensor = sensor
+        self._last: tuple | None = None
+
+    @property
+    def model(self):
+        return self.sensor.model
+
+    @property
+    def ideal(self) -> bool:
+        return self.sensor.ideal
+
+    def reset(self, seed: int | list[int]) -> None:
+        self.sensor.reset(seed)
+        self._last = None
+
+    def capture(self, rgb, depth, K):
+        """:meth:`Sensor.capture`, or the frame it gave for these very arrays since the last reset."""
+        last = self._last
+        if last is not None and last[0] is rgb and last[1] is depth:
+            return last[2]
+        out = self.sensor.capture(rgb, depth, K)
+        self._last = (rgb, depth, out)
+        return out
 
 
 class Collector:
@@ -65,8 +107,9 @@ class Collector:
         self.scene, self.gripper = build_workspace(config.image_size, config.profile, rest=config.rest)
         self.randomization = parse_randomize(config.randomize)
         self.sensor = Sensor(sensor_model(config.sensor))
+        self.frames = FrameOnce(self.sensor)
         self.policy = _on_policy(config)
-        self.choose = _chooser(self.policy, self.sensor) if self.policy is not None else None
+        self.choose = _chooser(self.policy, self.frames) if self.policy is not None else None
         self._base = replace(self.scene.stats)
 
     def warm_up(self) -> float:
@@ -113,20 +156,20 @@ class Collector:
             place_object(self.scene, obj, rng)
         # its own stream (spawn draws nothing from rng): the objects and poses do not depend on the profile
         randomize(self.scene, self.randomization, rng.spawn(1)[0])
-        sensor_seed = [c.seed, episode_id, attempt, 2]
-        self.sensor.reset(sensor_seed)  # an on-policy choice sees the very frame the episode records
+        self.frames.sensor = self.sensor  # the collection's camera, also where one was swapped in
+        self.frames.reset([c.seed, episode_id, attempt, 2])  # an on-policy choice sees the frame the episode records
         episode = run_trial(self.scene, self.gripper, obj, rng, c.collector, c.confirm, episode_id=episode_id,
                             shard=self.shard, seed=c.seed, continuous_angle=c.continuous_angle, replace=False,
                             choose=self.choose, with_depth=not self.sensor.ideal)
-        self.sensor.reset(sensor_seed)
-        return _sensed(episode, self.sensor)
+        return _sensed(episode, self.frames)
 
     def episode(self, episode_id: int, stats: WorkerStats, progress: Progress | None = None):
         """The first trainable trial for ``episode_id``; unconfirmed first successes are dropped and counted,
-        and so are trials whose object could not be brought into view (the next attempt draws afresh)."""
+        and so are trials whose object could not be brought into view and trials on whose view the policy
+        planned nothing (the next attempt draws a new scene)."""
         from mgrobot.sim.layouts import Unplaceable
 
-        skipped = 0
+        skipped = unplanned = 0
         for attempt in range(MAX_ATTEMPTS):
             try:
                 episode = self.trial(episode_id, attempt)
@@ -135,6 +178,13 @@ class Collector:
                 skipped += 1
                 if skipped >= MAX_UNPLACEABLE:
                     raise DataError(f"episode {episode_id}: {skipped} trials in a row could not place their object; "
+                                    f"the last: {e}") from None
+                continue
+            except Unplanned as e:
+                stats.unplanned += 1
+                unplanned += 1
+                if unplanned >= MAX_UNPLANNED:
+                    raise DataError(f"episode {episode_id}: {unplanned} trials, each in a new scene, planned no grasp; "
                                     f"the last: {e}") from None
                 continue
             stats.trials += 1
@@ -171,26 +221,31 @@ def _on_policy(config: CollectConfig) -> Policy | None:
     return policy
 
 
-def _sensed(episode, sensor: Sensor):
-    """``episode`` as ``sensor`` records it: its colour images and pre-grasp depth (the rendered one in
-    ``episode.depth``) through the sensor, and the sensor's parameters; masks and labels as they were."""
+def _sensed(episode, sensor: Sensor | FrameOnce):
+    """``episode`` as ``sensor`` records it: its colour images and both views' depth (the rendered ones in
+    ``episode.depth`` and ``episode.post_depth``) through the sensor, and the sensor's parameters; masks
+    and labels as they were."""
     if sensor.ideal:
         return replace(episode, sensor=sensor.model.to_dict())
-    pre_rgb, depth = sensor.capture(episode.pre_rgb, episode.depth, episode.camera.K)
-    same = episode.post_rgb is episode.pre_rgb  # no corrected view: the sample reuses the pre-grasp one
-    post_rgb = pre_rgb if same else sensor.capture_colour(episode.post_rgb)
-    return replace(episode, pre_rgb=pre_rgb, post_rgb=post_rgb, depth=depth, sensor=sensor.model.to_dict())
+    K = episode.camera.K
+    pre_rgb, depth = sensor.capture(episode.pre_rgb, episode.depth, K)
+    if episode.post_rgb is episode.pre_rgb:  # no corrected view: the sample reuses the pre-grasp one
+        post_rgb, post_depth = pre_rgb, depth
+    else:
+        post_rgb, post_depth = sensor.capture(episode.post_rgb, episode.post_depth, K)
+    return replace(episode, pre_rgb=pre_rgb, post_rgb=post_rgb, depth=depth, post_depth=post_depth,
+                   sensor=sensor.model.to_dict())
 
 
-def _chooser(policy: Policy, sensor: Sensor):
+def _chooser(policy: Policy, sensor: FrameOnce):
     """The on-policy grasp choice: ``policy``'s plan on ``sensor``'s view of the scene (an oracle policy's
-    on the ideal one)."""
+    on the ideal one); :class:`Unplanned` where it plans none."""
 
     def choose(scene):
         plan = policy.plan(PolicyObservation.from_scene(scene, policy.sensor_for(sensor)))
         if plan is None:
-            raise DataError(f"on-policy trial: the {policy.name} policy planned no grasp on a scene with its "
-                            "object in view")
+            raise Unplanned(f"the {policy.name} policy planned no grasp on a view with its object in it (under a "
+                            f"realistic sensor: its segmentation found no object)")
         return plan.u, plan.v, plan.angle_index
 
     return choose
@@ -237,6 +292,6 @@ def collect_worker(config: dict, worker: int, ids: range, out_dir: str, progress
             "committed_before": sink.committed, "recovered": sink.recovered,
             "collected": sink.done - sink.committed - sink.recovered, "truncated_logs": sink.truncated_parts,
             "trials": stats.trials, "dropped_unconfirmed": stats.dropped_unconfirmed,
-            "reasons": dict(stats.reasons), "unplaceable": dict(stats.unplaceable),
+            "reasons": dict(stats.reasons), "unplaceable": dict(stats.unplaceable), "unplanned": stats.unplanned,
             "startup_s": started - t0, "collect_s": collect_s,
             **collector.sim_totals(), "record_s": stats.record_s}

@@ -56,7 +56,8 @@ def grasp_episode(scene: GraspScene, outcome: GraspOutcome, u: int, v: int, angl
                   objects: list[SceneObject], pre_rgb: np.ndarray, pre_mask: np.ndarray, post_rgb: np.ndarray,
                   post_mask: np.ndarray, episode_id: int, shard: str, seed: int, collector: str,
                   success: bool | None = None, reason: str | None = None, trajectory: Trajectory | None = None,
-                  depth: np.ndarray | None = None, stamp_ns: int | None = None) -> Episode:
+                  depth: np.ndarray | None = None, stamp_ns: int | None = None,
+                  post_depth: np.ndarray | None = None) -> Episode:
     """The episode of a grasp at (u, v, angle) executed in ``scene``, for collection and evaluation alike.
 
     ``objects`` are the records taken before the grasp; ``outcome`` is what the gripper felt, and
@@ -69,7 +70,7 @@ def grasp_episode(scene: GraspScene, outcome: GraspOutcome, u: int, v: int, angl
         grasp=Grasp(u, v, angle_index, angle, outcome.world_point, outcome.approach_height, outcome.width,
                     outcome.success if success is None else success, outcome.reason if reason is None else reason),
         pre_rgb=pre_rgb, pre_mask=pre_mask, post_rgb=post_rgb, post_mask=post_mask, depth=depth,
-        trajectory=outcome.trajectory if trajectory is None else trajectory,
+        post_depth=post_depth, trajectory=outcome.trajectory if trajectory is None else trajectory,
         workspace_size=scene.config.workspace, texture_id=scene.config.texture_id,
         lighting_id=scene.config.lighting_id, randomization=dict(scene.appearance.randomization),
     )
@@ -91,7 +92,9 @@ def run_trial(scene: GraspScene, gripper: Gripper, obj: PlacedObject | None, rng
     """Run one trial on ``obj`` (already in ``scene``; None: on the pile in play) and return its episode.
 
     ``continuous_angle`` draws φ uniformly in [0, 2π) instead of the 16 bins (the bin index is then
-    the nearest one). ``replace`` drops the object at a new random pose afterwards. ``choose``
+    the nearest one). ``with_depth``: the rendered depth of both views too, the pre-grasp one and
+    the post view's (the corrected pose's, or the pre-grasp one again where there is none).
+    ``replace`` drops the object at a new random pose afterwards. ``choose``
     picks the grasp instead of the random draw (module docstring). An object (or pile) that cannot be
     brought into view raises :class:`~mgrobot.sim.layouts.Unplaceable` before anything is grasped.
     """
@@ -125,10 +128,10 @@ def run_trial(scene: GraspScene, gripper: Gripper, obj: PlacedObject | None, rng
 
     first = gripper.execute_grasp(u, v, angle, track=track)
     success, reason, trajectory = first.success, first.reason, first.trajectory
-    post_rgb, post_mask = obs.rgb, pre_mask
+    post_rgb, post_mask, post_depth = obs.rgb, pre_mask, obs.depth
     if collector == "cgs" and first.success:
         corrected = scene.observe()
-        post_rgb, post_mask = corrected.rgb, corrected.mask(obj)
+        post_rgb, post_mask, post_depth = corrected.rgb, corrected.mask(obj), corrected.depth
         if confirm:
             again = gripper.execute_grasp(u, v, angle, track=track)
             dt_ns = int(round(scene.config.physics.timestep * 1e9))
@@ -139,7 +142,8 @@ def run_trial(scene: GraspScene, gripper: Gripper, obj: PlacedObject | None, rng
     episode = grasp_episode(scene, first, u, v, index, angle, objects=pre_objects, pre_rgb=obs.rgb,
                             pre_mask=pre_mask, post_rgb=post_rgb, post_mask=post_mask, episode_id=episode_id,
                             shard=shard, seed=seed, collector=collector, success=success, reason=reason,
-                            trajectory=trajectory, depth=obs.depth if with_depth else None, stamp_ns=stamp_ns)
+                            trajectory=trajectory, depth=obs.depth if with_depth else None, stamp_ns=stamp_ns,
+                            post_depth=post_depth if with_depth else None)
     if replace and obj is not None:
         place_object(scene, obj, rng)
     return episode
