@@ -15,9 +15,13 @@ earlier, 66.6 kB of files at 1024²). The estimate takes ≈ 1.25× the randomiz
 the grey one: 559 kB and 40 kB per episode at 224². Piles stayed inside both margins, so they get
 no term of their own. Those were images as rendered (``--sensor ideal``). Behind the realistic
 sensor (the default) the colour noise leaves no scene compressible and the sensor's float32 depth
-is recorded too: 133 kB per episode at 96² and 564 kB at 224² randomized, 117 and 507 kB grey
-(32 episodes at 224², 16 at 96²), ≈ 36 kB + 10.5 bytes per pixel; the estimate takes 1.25× that
-whatever the scene, 707 kB at 224².
+of both views is recorded too (the pre-grasp one and the post view's, a duplicate of it where
+there was no corrected view): 145 kB per episode at 96² and 626 kB at 224² randomized, 129 and
+567 kB grey (32 episodes at 224², 16 at 96², 38–53 % positive), ≈ 37 kB + 11.7 bytes per pixel
+(before the post view's depth: 133 and 564 kB randomized). A positive costs ≈ 28 kB at 224² more
+than a negative (its post depth in the log does not repeat the pre one), so an all-positive
+collection would take ≈ 640 kB; the estimate takes ≈ 1.25× the fit whatever the scene, 784 kB at
+224².
 
 Bounds: at most :data:`WORKERS_PER_CPU` workers per CPU this process may use (more only queue for
 the same cores) and no more than the available memory holds at the estimate above: more is an
@@ -59,7 +63,7 @@ def episode_bytes(image_size: int, randomized: bool = True, sensor: str = "reali
     sizes (see above); ``randomized``: any scene randomization but ``none``; ``sensor``: the collection's."""
     pixels = image_size * image_size
     if sensor != "ideal":
-        return int(45_000 + 13.2 * pixels)
+        return int(46_000 + 14.7 * pixels)
     return int(32_000 + 10.5 * pixels) if randomized else int(36_000 + 0.08 * pixels)
 
 

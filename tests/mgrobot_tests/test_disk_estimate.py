@@ -15,7 +15,7 @@ from mgdata.errors import DataError
 from mgrobot.collect import CollectConfig, check_resources
 from mgrobot.collect.resources import episode_bytes
 
-SAMPLES = 20  # at 224² behind the realistic sensor: ≈ 14 MB by the estimate, ≈ 11 MB measured; ideal grey: ≈ 0.8 MB
+SAMPLES = 20  # at 224² behind the realistic sensor: ≈ 15.7 MB by the estimate, ≈ 12.5 MB measured; ideal grey: ≈ 0.8 MB
 
 
 @pytest.fixture
@@ -27,8 +27,8 @@ def small_disk(tmp_path):
 def test_a_randomized_collection_too_big_for_the_disk_is_refused_up_front(small_disk):
     """Before: 29.2 kB per episode whatever the scene, so 20 randomized episodes (≈ 9 MB) looked like 0.6 MB."""
     out = small_disk / "c"
-    with pytest.raises(DataError, match=rf"^samples: {SAMPLES} episodes at 224² need ≈ 14\.1 MB more on disk, "
-                                        r"6\.\d MB is free .*\(≈ 707\.3 kB per episode, randomized scenes, "
+    with pytest.raises(DataError, match=rf"^samples: {SAMPLES} episodes at 224² need ≈ 15\.7 MB more on disk, "
+                                        r"6\.\d MB is free .*\(≈ 783\.6 kB per episode, randomized scenes, "
                                         r"realistic sensor\)"):
         check_resources(CollectConfig(samples=SAMPLES, out=str(out)))
     with pytest.raises(DataError, match=r"≈ 558\.8 kB per episode, randomized scenes, ideal sensor"):
@@ -39,7 +39,7 @@ def test_a_randomized_collection_too_big_for_the_disk_is_refused_up_front(small_
     proc = cli("collect", "--out", out, "--samples", SAMPLES)
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1, proc.stdout + proc.stderr
-    assert re.match(rf"^metagrasp collect: error: --samples: {SAMPLES} episodes at 224² need ≈ 14\.1 MB", lines[0])
+    assert re.match(rf"^metagrasp collect: error: --samples: {SAMPLES} episodes at 224² need ≈ 15\.7 MB", lines[0])
     assert time.perf_counter() - started < 60 and list(small_disk.iterdir()) == []  # no worker ran, nothing left
 
 
