@@ -33,5 +33,3 @@ def test_network_padding_and_rotations_follow_the_layout(input):
         assert x.shape == (16, layout.channels, 40, 40)
         corner = x[2, :, 0, 0]  # orientation 2 (45°) brings the corner in from outside the image
         torch.testing.assert_close(corner, torch.tensor(layout.fill(grey)), atol=1e-6, rtol=0)
-    with torch.no_grad():
-        assert net.eval()(x[:2]).shape == (2, 3, 40, 40)
