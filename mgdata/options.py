@@ -23,8 +23,9 @@ from pathlib import Path
 from mgdata.files.atomic import write_json
 from mgdata.errors import DataError
 
-__all__ = ["CONFIG_FILE", "IMAGE_SIZE", "IMAGE_SIZES", "add_config_flag", "add_options", "declared", "fallbacks",
-           "flag_of", "given", "option", "problems", "read_config", "write_config"]
+__all__ = ["CONFIG_FILE", "IMAGE_SIZE", "IMAGE_SIZES", "add_config_flag", "add_options", "check", "declared",
+           "fallbacks", "flag_of", "from_args", "given", "option", "problems", "read_config", "resolve_into",
+           "write_config"]
 
 #: The square image side every verb collects, evaluates and trains at unless told, and the sides it accepts.
 IMAGE_SIZE = 224
@@ -38,7 +39,8 @@ _KEY = "metagrasp.option"
 def option(default=None, *, help: str, flag: str | None = None, metavar: str | None = None,
            choices: Iterable | None = None, low: float | None = None, high: float | None = None,
            off: float | None = None, units: str = "", fallback=dataclasses.MISSING, default_text: str | None = None,
-           nargs: str | None = None, action: str | None = None, const=None, cli: bool = True):
+           nargs: str | None = None, action: str | None = None, const=None, cli: bool = True,
+           alias: str | None = None):
     """A config field that is also a command-line option.
 
     ``choices``: the allowed values, or a function returning them (a registry that grows after the
@@ -47,12 +49,12 @@ def option(default=None, *, help: str, flag: str | None = None, metavar: str | N
     defers to a stored run first, as train's do); ``default_text`` says the default where it is no
     plain value ("the shards' size"); ``action`` ``store_true``/``store_false`` makes a switch
     (``flag`` then names it, e.g. ``--no-confirm``), ``both`` a pair (``--clip``/``--no-clip``);
-    ``cli=False`` keeps a field out of the parser."""
+    ``cli=False`` keeps a field out of the parser; ``alias`` is a second, short flag (``-n``)."""
     if choices is not None and not callable(choices):
         choices = tuple(choices)
     meta = {"help": help, "flag": flag, "metavar": metavar, "choices": choices,
             "low": low, "high": high, "off": off, "units": units, "fallback": fallback,
-            "default_text": default_text, "nargs": nargs, "action": action, "const": const, "cli": cli}
+            "default_text": default_text, "nargs": nargs, "action": action, "const": const, "cli": cli, "alias": alias}
     if isinstance(default, (list, dict, set)):
         raise TypeError("option: give a tuple, not a mutable default")
     return dataclasses.field(default=default, metadata={_KEY: meta})
@@ -170,7 +172,7 @@ def add_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls, 
                 kw["type"] = _scalar(f)
             if meta["metavar"]:
                 kw["metavar"] = meta["metavar"]
-        parser.add_argument(flag_of(f), **kw)
+        parser.add_argument(*filter(None, (meta["alias"], flag_of(f))), **kw)
 
 
 def given(args: argparse.Namespace, cls, skip: Iterable[str] = ()) -> dict:
@@ -211,6 +213,22 @@ def problems(config) -> list[tuple[str, str]]:
                     (isinstance(v, float) and not math.isfinite(v)):
                 out.append((f.name, _outside(v, low, high, off)))
     return out
+
+
+def check(config) -> None:
+    """Refuse ``config``'s first field of the wrong kind (a file may hold any JSON) or outside its
+    bounds or choices, in one line that names its flag."""
+    flags = {f.name: flag_of(f) for f in declared(config)}
+    for f in declared(config):
+        value, kind = getattr(config, f.name), str(f.type)
+        if value is None:
+            continue
+        if kind.startswith("bool") and not isinstance(value, bool):
+            raise DataError(f"{flags[f.name]}: {value!r} is not true or false")
+        if kind.startswith("int") and (isinstance(value, bool) or not isinstance(value, int)):
+            raise DataError(f"{flags[f.name]}: {value!r} is not a whole number")
+    for name, problem in problems(config):
+        raise DataError(f"{flags[name]}: {problem}")
 
 
 def _outside(value, low, high, off) -> str:
@@ -259,6 +277,21 @@ def read_config(path: str | os.PathLike, cls, *, nested: str | None = None, igno
     if unknown:
         raise DataError(f"--config {path}: unknown keys {', '.join(unknown)}")
     return {k: tuple(v) if isinstance(v, list) else v for k, v in doc.items() if k in known}
+
+
+def from_args(cls, args: argparse.Namespace, **read: object):
+    """``cls`` made from the ``--config`` file ``args`` names (if any; ``read``: :func:`read_config`'s
+    keywords) with the flags given on the command line over it."""
+    path = getattr(args, "config", None)
+    loaded = read_config(path, cls, **read) if path else {}
+    return cls(**{**loaded, **given(args, cls)})
+
+
+def resolve_into(args: argparse.Namespace, cls, **read: object):
+    """:func:`from_args`, its values also set on ``args`` (a handler reads them as it read its flags)."""
+    config = from_args(cls, args, **read)
+    vars(args).update({f.name: getattr(config, f.name) for f in dataclasses.fields(config)})
+    return config
 
 
 def write_config(path: str | os.PathLike, values: Mapping) -> Path:

@@ -11,10 +11,27 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from dataclasses import dataclass
 
 from mgdata.cliargs import one_line_errors
+from mgdata.options import add_config_flag, add_options, check, option, resolve_into
 
-__all__ = ["register"]
+__all__ = ["LerobotOptions", "register"]
+
+
+@dataclass(frozen=True)
+class LerobotOptions:
+    """How ``export lerobot`` merges its inputs and encodes the images (declared once: the parser,
+    its defaults and bounds, and ``--config`` come from here)."""
+
+    renumber: bool = option(False, action="store_true",
+                            help="inputs whose episode ids repeat an earlier input's get their ids shifted past them; "
+                                 "without it such inputs are refused")
+    png_level: int = option(1, metavar="0..9", low=0, high=9, default_text="1, LeRobot's own: fastest",
+                            help="PNG compression level (lossless at every level)")
+
+    def __post_init__(self):
+        check(self)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -32,11 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "LeRobot 0.4.4 writes them. Readable offline by LeRobot's LeRobotDataset(repo_id, root=DST).")
     q.add_argument("paths", nargs="+", metavar="SRC... DST",
                    help="collection folders, Zarr shards or MCAP files, then the new dataset folder")
-    q.add_argument("--renumber", action="store_true",
-                   help="inputs whose episode ids repeat an earlier input's get their ids shifted past them; "
-                        "without it such inputs are refused")
-    q.add_argument("--png-level", type=int, choices=range(10), default=1, metavar="0..9",
-                   help="PNG compression level (lossless at every level; default 1, LeRobot's own: fastest)")
+    add_options(q, LerobotOptions)
+    add_config_flag(q, "an object of renumber, png_level")
     q.add_argument("--force", action="store_true", help="replace DST if it exists (an input is never replaced)")
     q.set_defaults(func=_lerobot)
     one_line_errors(q)
@@ -51,6 +65,7 @@ def _lerobot(args) -> int:
     from mgdata.formats import Merge, format_of
     from mgdata.files.outputs import claim_output, is_url
 
+    resolve_into(args, LerobotOptions)
     if len(args.paths) < 2:
         raise DataError("export lerobot needs at least one SRC and one DST")
     *given, dest = args.paths

@@ -15,14 +15,20 @@ import json
 import os
 import sys
 
-from mgdata.cliargs import at_least, one_line_errors
+from mgdata.cliargs import one_line_errors
+from mgdata.options import add_config_flag, add_options, resolve_into
+from mgdata.verbs.options import AugmentOptions, ConvertOptions, InspectOptions, MigrateOptions
 
 __all__ = ["register"]
 
 
-def _flushed(handler):
+def _flushed(handler, options=None):
+    """``handler`` with its verb's declared ``options`` resolved onto ``args`` (``--config`` under the
+    flags given), and what it printed flushed."""
     @functools.wraps(handler)
     def run(args) -> int:
+        if options is not None:
+            resolve_into(args, options)
         code = handler(args)
         sys.stdout.flush()
         return code
@@ -49,11 +55,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("paths", nargs="+", metavar="PATH",
                    help="MCAP file(s), Zarr shard(s) or collection folder(s): paths or URLs (s3://bucket/run)")
     p.add_argument("--grid", metavar="OUT.png", help="write a contact sheet of samples to this PNG")
-    p.add_argument("-n", "--samples", type=at_least(1), default=64, help="samples on the contact sheet (default 64)")
-    p.add_argument("--seed", type=int, default=0, help="which random samples go on the sheet")
-    p.add_argument("--json", action="store_true", help="print the statistics as JSON")
+    add_options(p, InspectOptions)
     _force(p, "the --grid file")
-    p.set_defaults(func=_flushed(_inspect))
+    p.set_defaults(func=_flushed(_inspect, InspectOptions))
     one_line_errors(p)
 
     p = sub.add_parser("convert", help="MCAP ↔ Zarr, or several inputs into one",
@@ -61,14 +65,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "from --to or its name (.mcap → MCAP, anything else → Zarr shard).")
     p.add_argument("paths", nargs="+", metavar="SRC... DST",
                    help="inputs (files or collection folders, paths or s3:// URLs), then DST")
-    p.add_argument("--to", metavar="FORMAT",
-                   help="output format: any registered format that writes, by name (built in: zarr, mcap; "
-                        "default: from DST's name)")
-    p.add_argument("--renumber", action="store_true",
-                   help="inputs whose episode ids repeat an earlier input's get their ids shifted past them (the "
-                        "offsets are recorded in DST); without it such a merge is refused")
+    add_options(p, ConvertOptions)
     _force(p, "DST")
-    p.set_defaults(func=_flushed(_convert))
+    p.set_defaults(func=_flushed(_convert, ConvertOptions))
     one_line_errors(p)
 
     p = sub.add_parser("migrate", help="bring an older file to the current schema version",
@@ -78,9 +77,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "complete episode is kept and migrated, PATH is left as it is.")
     p.add_argument("path", metavar="PATH")
     p.add_argument("--out", metavar="NEW", help="write the migrated copy here and leave PATH as it is")
-    p.add_argument("--dry-run", action="store_true", help="only print the hops that would run")
+    add_options(p, MigrateOptions)
     _force(p, "--out")
-    p.set_defaults(func=_flushed(_migrate))
+    p.set_defaults(func=_flushed(_migrate, MigrateOptions))
     one_line_errors(p)
 
     p = sub.add_parser("augment", help="write the 22 augmented variants of every sample into a new Zarr shard",
@@ -91,13 +90,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "the image are counted and listed in the shard's attributes, never written.")
     p.add_argument("paths", nargs="+", metavar="SRC... DST",
                    help="episode shards (paths or URLs) or collection folders, then the new output")
-    p.add_argument("--block", type=at_least(1), default=64, help="samples per shard file (default 64)")
-    p.add_argument("--workers", type=at_least(1), help="worker processes (default: one per core)")
-    p.add_argument("--codec", choices=("lz4", "zstd"), default="lz4",
-                   help="image compressor (default lz4: fastest to read; zstd: smaller, slower)")
+    add_options(p, AugmentOptions)
+    add_config_flag(p, "an object of block, workers, codec")
     p.add_argument("--force", action="store_true",
                    help="replace an existing DST (an input never); the old shard stays until the new one is complete")
-    p.set_defaults(func=_flushed(_augment))
+    p.set_defaults(func=_flushed(_augment, AugmentOptions))
+    one_line_errors(p)
 
 
 def _validate(args) -> int:
