@@ -14,17 +14,17 @@ from pathlib import Path
 from mgdata.cliargs import at_least, one_line_errors
 from mgdata.errors import DataError
 from mgdata.options import (CONFIG_FILE, IMAGE_SIZE, add_config_flag, add_options, declared, flag_of, given,
-                            read_config, write_config)
+                            read_config, resolve_into, write_config)
 from mgdata.files.outputs import claim_output, removed_if_failed
 
 from mgrobot.errors import FieldError
 from mgrobot.evaluation.report import PLOT_NAME, RESULTS_NAME
 from mgrobot.evaluation.scenarios import EvaluationRun, ScenarioConfig
-from mgrobot.options import ADDRESS_HELP, COLLISION_HELP, RECORDED_BEFORE, UNITS_HELP, CollectConfig
+from mgrobot.options import ADDRESS_HELP, RECORDED_BEFORE, CollectConfig, ObjectsOptions
 from mgrobot.policy import NETWORK_POLICIES, load_model, make_policy
-from mgrobot.replay.select import LABELS, Selection, parse_ids
+from mgrobot.replay.options import ReplayOptions, ViewOptions
 from mgrobot.replay.server import DEFAULT_URL, require_listener
-from mgrobot.sim.constants import COLLISIONS, PROCEDURAL, SET_NAMES, UNITS
+from mgrobot.sim.constants import PROCEDURAL, SET_NAMES
 
 __all__ = ["register", "register_evaluate"]
 
@@ -74,9 +74,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "objects in 3D at their poses when the MCAP files carry their meshes.")
     p.add_argument("paths", nargs="+", metavar="PATH",
                    help="MCAP file(s), Zarr shard(s) or collection folder(s): paths or URLs (s3://bucket/run)")
-    _add_viewer_flags(p, "episodes")
+    _add_viewer_flags(p, ViewOptions)
     p.add_argument("--force", action="store_true", help="replace an existing --save file (an input never)")
-    p.add_argument("--limit", type=at_least(1), metavar="N", help="only the first N episodes (of the selection)")
     p.set_defaults(func=_view)
     one_line_errors(p)
 
@@ -88,9 +87,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "or a folder of them. The meshes are the ones the file carries (older files: "
                                    "the embedded sets'; other objects drawn as axes, with a warning).")
     p.add_argument("run", metavar="RUN", help="MCAP file or folder with *.mcap")
-    _add_viewer_flags(p, "trials")
-    p.add_argument("--trials", type=at_least(1), default=20, metavar="N",
-                   help="replay the first N trials (of the selection; default 20)")
+    _add_viewer_flags(p, ReplayOptions)
     p.add_argument("--frames", metavar="DIR",
                    help="render each trial's replay to DIR/<shard>_trial_<id>.png (policy view, affordance map, "
                         "frames over time) instead of opening the viewer; with --save, --connect or --serve, both. "
@@ -108,15 +105,9 @@ _SAVE_HELP = ("write a recording file instead of opening the viewer (a new .rrd 
               "--force; never an input; written whole or not at all)")
 
 
-def _episode_ids(text: str):
-    try:
-        return parse_ids(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-
-
-def _add_viewer_flags(p: argparse.ArgumentParser, what: str) -> None:
-    """One sink of --save, --connect and --serve (none: a viewer is spawned), and which episodes to show."""
+def _add_viewer_flags(p: argparse.ArgumentParser, options) -> None:
+    """One sink of --save, --connect and --serve (none: a viewer is spawned), and which episodes to show
+    (``options``: the verb's declared ones, which ``--config`` may give)."""
     sink = p.add_mutually_exclusive_group()
     sink.add_argument("--save", metavar="OUT.rrd", help=_SAVE_HELP)
     sink.add_argument("--connect", nargs="?", const=DEFAULT_URL, metavar="URL",
@@ -125,17 +116,8 @@ def _add_viewer_flags(p: argparse.ArgumentParser, what: str) -> None:
     sink.add_argument("--serve", action="store_true",
                       help="serve a web viewer on 127.0.0.1 only, print the URL to open, and keep serving "
                            "until Ctrl-C")
-    p.add_argument("--episodes", type=_episode_ids, metavar="IDS",
-                   help=f"only the {what} with these episode ids (the id the viewer's summary shows), e.g. "
-                        "0-9,15; an id several files share picks each")
-    p.add_argument("--label", choices=sorted(LABELS), help=f"only the {what} whose grasp is a success or a failure")
-    p.add_argument("--object", action="append", default=[], metavar="ID",
-                   help=f"only the {what} grasping at object ID (a pile's mug#2 counts as mug; repeat the flag "
-                        "for several)")
-
-
-def _selection(args) -> Selection:
-    return Selection(args.episodes, LABELS.get(args.label), frozenset(args.object))
+    add_options(p, options)
+    add_config_flag(p, f"an object of {', '.join(f.name for f in declared(options))}")
 
 
 def _show(args, show) -> int:
@@ -401,6 +383,7 @@ def _view(args) -> int:
 
     from mgrobot.replay.meshes import recorded_meshes
 
+    selection = resolve_into(args, ViewOptions).selection()
     if args.connect:
         require_listener(args.connect)
     paths = expand_inputs(args.paths, kind="zarr")
@@ -411,7 +394,7 @@ def _view(args) -> int:
 
         def show(connect: str | None) -> str:
             n = view(iter_episodes(paths), save=args.save, limit=args.limit,
-                     meshes=meshes if meshes.meshes else None, connect=connect, selection=_selection(args))
+                     meshes=meshes if meshes.meshes else None, connect=connect, selection=selection)
             return f"logged {n} episodes to {args.save or connect or 'the Rerun viewer'}"
 
         return _show(args, show)
@@ -422,6 +405,7 @@ def _replay(args) -> int:
 
     from mgrobot.replay.trials import load_meshes, load_trials, replay
 
+    selection = resolve_into(args, ReplayOptions).selection()
     if args.connect:
         require_listener(args.connect)
     expand_inputs([args.run], kind="mcap")  # a collection folder missing a part its manifest names: refused here
@@ -431,7 +415,7 @@ def _replay(args) -> int:
         empty = frames.is_dir() and not any(frames.iterdir())
         claim_output(frames, [args.run], force=args.force or empty, folder=True)
     meshes = load_meshes(args.run)  # first: a damaged mesh is named, not found as the file's bad checksum
-    episodes, maps = load_trials(args.run, args.trials, _selection(args))
+    episodes, maps = load_trials(args.run, args.trials, selection)
     if args.frames:
         from mgrobot.replay.frames import write_frames
 
@@ -456,10 +440,8 @@ def _register_objects(sub: argparse._SubParsersAction) -> None:
     p.add_argument("spec", metavar="SPEC",
                    help=f"an embedded set ({', '.join(SET_NAMES)}), {PROCEDURAL}[:N[:SEED]], or a mesh folder")
     p.add_argument("--sheet", metavar="OUT.png", help="also write the picture here (whole or not at all)")
-    p.add_argument("--limit", type=at_least(1), metavar="N", help="only the first N objects (listed and drawn)")
     p.add_argument("--force", action="store_true", help="replace an existing --sheet file")
-    p.add_argument("--units", choices=UNITS, default="auto", help=UNITS_HELP + " (default auto)")
-    p.add_argument("--collision", choices=COLLISIONS, default="auto", help=COLLISION_HELP + " (default auto)")
+    add_options(p, ObjectsOptions)
     p.set_defaults(func=_objects)
     one_line_errors(p)
 
@@ -467,6 +449,7 @@ def _register_objects(sub: argparse._SubParsersAction) -> None:
 def _objects(args) -> int:
     from mgrobot.sim.objects import resolve_objects
 
+    resolve_into(args, ObjectsOptions)
     if args.sheet:
         claim_output(args.sheet, [args.spec], force=args.force)
     name, models = resolve_objects(args.spec, skip_bad=True, units=args.units, collision=args.collision)

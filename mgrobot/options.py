@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 
 from mgdata.errors import DataError
-from mgdata.options import IMAGE_SIZE, IMAGE_SIZES, option, problems
+from mgdata.options import IMAGE_SIZE, IMAGE_SIZES, check, option, problems
 
 from mgmodel.choices import TTA
 
@@ -23,7 +23,7 @@ from mgrobot.sim.randomize import parse_randomize
 from mgrobot.sim.sensor import SENSORS
 
 __all__ = ["ADDRESS_HELP", "BLOCK", "COLLISION_HELP", "MAX_PILE", "OBJECTS_HELP", "PROCEDURAL_HELP", "RANDOMIZE_HELP",
-           "RECORDED_BEFORE", "REST_HELP", "UNITS_HELP", "CollectConfig"]
+           "RECORDED_BEFORE", "REST_HELP", "UNITS_HELP", "CollectConfig", "ObjectsOptions"]
 
 MAX_PILE = 20
 #: mgdata.zarr.DEFAULT_BLOCK, not imported: zarr would add 0.3-0.7 s to every ``--help`` (a test
@@ -169,3 +169,14 @@ def _only_with(option: str) -> str:
     return f"only with --policy {' or '.join(n for n in policy_names() if option in policy_options(n))}"
 
 
+@dataclass(frozen=True)
+class ObjectsOptions:
+    """How ``objects`` reads a set and how many of its objects it lists (the set and ``--sheet`` are its
+    arguments)."""
+
+    limit: int | None = option(metavar="N", low=1, help="only the first N objects (listed and drawn)")
+    units: str = option("auto", choices=UNITS, help=UNITS_HELP)
+    collision: str = option("auto", choices=COLLISIONS, help=COLLISION_HELP)
+
+    def __post_init__(self):
+        check(self)
