@@ -15,7 +15,10 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import asdict, dataclass
 from pathlib import Path
+
+from mgdata.options import CONFIG_FILE, add_config_flag, add_options, check, option, resolve_into, write_config
 
 
 #: What the demo trains with beyond ``train``'s defaults (the recipe's optimizer, which trains from
@@ -24,23 +27,46 @@ from pathlib import Path
 TRAIN_RECIPE = ("--crop", "0")
 
 
+@dataclass(frozen=True)
+class DemoOptions:
+    """What a demo run is; each field declares its flag (:func:`mgdata.options.option`), and the run
+    records them in DIR/config.json, which ``--config`` reads back."""
+
+    out: str = option("metagrasp-demo", metavar="DIR", default_text="./metagrasp-demo", help="report folder")
+    samples: int = option(1500, metavar="N", low=64, help="episodes to collect")
+    steps: int = option(1500, metavar="S", low=1, help="training steps of batch 8")
+    grasps: int = option(5, metavar="G", low=1, help="evaluation grasps per household object")
+    workers: int = option(2, metavar="N", low=1, help="collector processes")
+    seed: int = option(0, metavar="S", low=0, help="seed of every step")
+
+    def __post_init__(self):
+        check(self)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
-    from mgdata.cliargs import at_least, one_line_errors
+    from mgdata.cliargs import one_line_errors
 
     p = sub.add_parser("demo", help="the whole pipeline in one command (≈ 6 min on 2 cores)",
                        description="Collect a small dataset on the embedded train set, train the small network with "
                                    "augmentation, evaluate it on household against the random and antipodal baselines, "
-                                   "and write a report folder (table, plots, contact sheet, affordance maps, .rrd).")
-    p.add_argument("--out", default="metagrasp-demo", metavar="DIR", help="report folder (default ./metagrasp-demo)")
-    p.add_argument("--samples", type=at_least(64), default=1500, metavar="N", help="episodes to collect (default 1500)")
-    p.add_argument("--steps", type=at_least(1), default=1500, metavar="S",
-                   help="training steps of batch 8 (default 1500)")
-    p.add_argument("--grasps", type=at_least(1), default=5, metavar="G",
-                   help="evaluation grasps per household object (default 5)")
-    p.add_argument("--workers", type=at_least(1), default=2, metavar="N", help="collector processes (default 2)")
-    p.add_argument("--seed", type=at_least(0), default=0, metavar="S", help="seed of every step (default 0)")
-    p.set_defaults(func=run_demo)
+                                   f"and write a report folder (table, plots, contact sheet, affordance maps, .rrd, "
+                                   f"and {CONFIG_FILE}: the options, for --config).")
+    add_options(p, DemoOptions)
+    add_config_flag(p, f"a demo's DIR/{CONFIG_FILE}")
+    p.set_defaults(func=recorded(DemoOptions, run_demo))
     one_line_errors(p)
+
+
+def recorded(options, run):
+    """The handler of a multi-verb job (the demo, the recipe, the reproduction): ``run`` with its
+    ``options`` resolved (``--config``, the flags given over it) and written to DIR/config.json
+    before its first step, so a killed or finished job can be run again from that file."""
+    def handler(args) -> int:
+        resolved = resolve_into(args, options)
+        Path(resolved.out).mkdir(parents=True, exist_ok=True)
+        write_config(Path(resolved.out) / CONFIG_FILE, asdict(resolved))
+        return run(args)
+    return handler
 
 
 def run_step(job: str, title: str, argv: list[str]) -> None:

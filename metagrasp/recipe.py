@@ -26,12 +26,15 @@ import datetime
 import shlex
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
 
+from mgdata.options import CONFIG_FILE, add_config_flag, add_options, check, option
+
 from mgmodel.options import CROP
 
-from metagrasp.demo import run_step
+from metagrasp.demo import recorded, run_step
 
 #: The fine-tuning learning rate of an on-policy round: half the training's.
 TUNE_LR = "0.005"
@@ -69,8 +72,44 @@ SCALES = {"full": Scale(20000, 3000, 10000, 10, 0, 2, 3000, 3000),
           "paper": Scale(6370, 0, 10000, 10, 0, 1, 3000, 3000), "tiny": Scale(64, 16, 4, 1, 1, 1, 16, 2)}
 
 
+_SCALES_HELP = "; ".join(f"{k} = {v.samples} + {v.pile_samples} pile episodes / {v.steps} steps x {v.ensemble} "
+                         f"network(s), rounds of {v.round_samples} episodes / {v.round_steps} steps"
+                         for k, v in SCALES.items())
+
+
+@dataclass(frozen=True)
+class RecipeOptions:
+    """What a recipe run is; each field declares its flag (:func:`mgdata.options.option`), and the run
+    records them in DIR/config.json (None: the scale's), which ``--config`` reads back."""
+
+    out: str = option("metagrasp-recipe", metavar="DIR", default_text="./metagrasp-recipe", help="run folder")
+    scale: str = option("full", choices=SCALES, help=_SCALES_HELP)
+    objects: str = option("procedural", metavar="SET|DIR", default_text="procedural: the generated set of 2,000",
+                          help="training objects")
+    samples: int | None = option(metavar="N", low=16, default_text="the scale's", help="episodes to collect")
+    pile_samples: int | None = option(metavar="N", low=0, default_text="the scale's; 0: none",
+                                      help=f"episodes of piles of {PILE} objects to collect beside them")
+    steps: int | None = option(metavar="S", low=1, default_text="the scale's", help="training steps of batch 8")
+    rounds: int | None = option(
+        metavar="R", low=0, default_text="the scale's — none at full and paper, one at tiny; 0: the paper's method "
+                                         "alone",
+        help="on-policy rounds after the training: the network picks the grasps of a new collection, then is "
+             "fine-tuned on all the data")
+    ensemble: int | None = option(
+        metavar="N", low=1, default_text="the scale's, 2 at full; 1 with --rounds, which fine-tune one network",
+        help="train N networks on the same data with seeds S, S+1, ... and export them as one that averages their "
+             "softmax")
+    workers: int = option(2, metavar="N", low=1, help="collector processes")
+    seed: int = option(0, metavar="S", low=0, help="seed of every step")
+    evaluate: bool = option(False, action="store_true",
+                            help="then evaluate the network against antipodal on household (singular)")
+
+    def __post_init__(self):
+        check(self)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
-    from mgdata.cliargs import at_least, one_line_errors
+    from mgdata.cliargs import one_line_errors
 
     p = sub.add_parser("recipe", help="collect + train the headline network and export it (≈ 65 min on 2 cores)",
                        description="Collect grasp episodes with the corrective grasp strategy, train the small "
@@ -78,31 +117,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "seeds S and S+1, averaged as one network), and export DIR/metagrasp.pt "
                                    "(the best checkpoint with its provenance: this command, the data seed, the "
                                    "commit), which tools/ship_pretrained.py makes the shipped --checkpoint "
-                                   "pretrained. Running it again continues a killed run.")
-    p.add_argument("--out", default="metagrasp-recipe", metavar="DIR", help="run folder (default ./metagrasp-recipe)")
-    scales = "; ".join(f"{k} = {v.samples} + {v.pile_samples} pile episodes / {v.steps} steps x {v.ensemble} "
-                       f"network(s), rounds of {v.round_samples} episodes / {v.round_steps} steps"
-                       for k, v in SCALES.items())
-    p.add_argument("--scale", choices=SCALES, default="full", help=f"default full; {scales}")
-    p.add_argument("--objects", default="procedural", metavar="SET|DIR",
-                   help="training objects (default procedural: the generated set of 2,000)")
-    p.add_argument("--samples", type=at_least(16), metavar="N", help="episodes to collect (default: the scale's)")
-    p.add_argument("--pile-samples", type=at_least(0), metavar="N",
-                   help=f"episodes of piles of {PILE} objects to collect beside them (default: the scale's; 0: none)")
-    p.add_argument("--steps", type=at_least(1), metavar="S", help="training steps of batch 8 (default: the scale's)")
-    p.add_argument("--rounds", type=at_least(0), metavar="R",
-                   help="on-policy rounds after the training: the network picks the grasps of a new collection, "
-                        "then is fine-tuned on all the data (default: the scale's — none at full and paper, one at "
-                        "tiny; 0: the paper's method alone)")
-    p.add_argument("--ensemble", type=at_least(1), metavar="N",
-                   help="train N networks on the same data with seeds S, S+1, ... and export them as one that "
-                        "averages their softmax (default: the scale's, 2 at full; 1 with --rounds, which fine-tune "
-                        "one network)")
-    p.add_argument("--workers", type=at_least(1), default=2, metavar="N", help="collector processes (default 2)")
-    p.add_argument("--seed", type=at_least(0), default=0, metavar="S", help="seed of every step (default 0)")
-    p.add_argument("--evaluate", action="store_true",
-                   help="then evaluate the network against antipodal on household (singular)")
-    p.set_defaults(func=run_recipe)
+                                   f"pretrained. The options are recorded in DIR/{CONFIG_FILE}, for --config. "
+                                   "Running it again continues a killed run.")
+    add_options(p, RecipeOptions)
+    add_config_flag(p, f"a recipe's DIR/{CONFIG_FILE}")
+    p.set_defaults(func=recorded(RecipeOptions, run_recipe))
     one_line_errors(p)
 
 

@@ -21,13 +21,17 @@ import json
 import shlex
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
 
-from metagrasp.demo import run_step
+from mgdata.options import CONFIG_FILE, add_config_flag, add_options, check, option
+
+from metagrasp.demo import recorded, run_step
 from metagrasp.recipe import CROP, train_settings
 
-__all__ = ["CLAIMS", "PAPER", "SCALES", "TRAIN_FLAGS", "Scale", "cells_of", "register", "report", "verdict"]
+__all__ = ["CLAIMS", "PAPER", "SCALES", "TABLES", "TRAIN_FLAGS", "ReproduceOptions", "Scale", "cells_of", "register",
+           "report", "verdict"]
 
 #: Household and adversarial: the paper's two test sets.
 SETS = ("household", "adversarial")
@@ -88,12 +92,35 @@ TABLE_OF_CLAIM = {"ours > no CGS": "1", "ours > MAG": "1", "MAG > random": "1", 
                   "flip only": "ablation"}
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    from mgdata.cliargs import at_least, one_line_errors
+#: What ``--table`` may ask for.
+TABLES = ("1", "2", "ablation")
 
-    scales = "; ".join(f"{k} = {v.samples} + {v.samples} episodes, {v.steps} steps per network, {v.grasps} "
-                       f"grasp(s)/object, {v.rounds} round(s), {v.image_size}² images: {v.minutes}"
-                       for k, v in SCALES.items())
+
+def _scales_help() -> str:
+    return "; ".join(f"{k} = {v.samples} + {v.samples} episodes, {v.steps} steps per network, {v.grasps} "
+                     f"grasp(s)/object, {v.rounds} round(s), {v.image_size}² images: {v.minutes}"
+                     for k, v in SCALES.items())
+
+
+@dataclass(frozen=True)
+class ReproduceOptions:
+    """What a reproduction is; each field declares its flag (:func:`mgdata.options.option`), and the
+    run records them in DIR/config.json, which ``--config`` reads back."""
+
+    table: tuple[str, ...] = option(TABLES, nargs="+", choices=TABLES, default_text="all three: 1 2 ablation",
+                                    help="which to produce")
+    scale: str = option("small", choices=SCALES, help=_scales_help())
+    out: str = option("metagrasp-reproduce", metavar="DIR", default_text="./metagrasp-reproduce", help="run folder")
+    workers: int = option(2, metavar="N", low=1, help="collector processes")
+    seed: int = option(0, metavar="S", low=0, help="seed of every step")
+
+    def __post_init__(self):
+        check(self)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from mgdata.cliargs import one_line_errors
+
     p = sub.add_parser("reproduce", help="the paper's Table I/II comparisons and the augmentation ablation",
                        description="Collect CGS and random-rule (no CGS) episodes on the procedural training set, "
                                    "train the AIN on each and MAG on the CGS data (and, for the ablation, the AIN "
@@ -101,16 +128,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "protocol (Table I: singular, household and adversarial, three unseen "
                                    "textures; Table II: isolated 6 objects, clutter 10 household objects) with the "
                                    "ideal sensor, and write DIR/table1.md, table2.md, ablation.md and results.json: "
-                                   "the paper's number beside ours, 95 % Wilson intervals, a verdict per claim. "
-                                   "Running it again continues a killed run. Wall time on 2 cores: " + scales)
-    p.add_argument("--table", nargs="+", choices=("1", "2", "ablation"), default=["1", "2", "ablation"],
-                   help="which to produce (default all three: 1 2 ablation)")
-    p.add_argument("--scale", choices=SCALES, default="small", help="default small; " + scales)
-    p.add_argument("--out", default="metagrasp-reproduce", metavar="DIR",
-                   help="run folder (default ./metagrasp-reproduce)")
-    p.add_argument("--workers", type=at_least(1), default=2, metavar="N", help="collector processes (default 2)")
-    p.add_argument("--seed", type=at_least(0), default=0, metavar="S", help="seed of every step (default 0)")
-    p.set_defaults(func=run_reproduce)
+                                   "the paper's number beside ours, 95 % Wilson intervals, a verdict per claim; "
+                                   f"the options go to DIR/{CONFIG_FILE}, for --config. "
+                                   "Running it again continues a killed run. Wall time on 2 cores: " + _scales_help())
+    add_options(p, ReproduceOptions)
+    add_config_flag(p, f"a reproduction's DIR/{CONFIG_FILE}")
+    p.set_defaults(func=recorded(ReproduceOptions, run_reproduce))
     one_line_errors(p)
 
 
