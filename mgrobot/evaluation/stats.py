@@ -138,7 +138,10 @@ class EvalResult:
         return f", {self.unplaceable_total} not made (unplaceable: {each})"
 
     def per_object(self) -> dict[str, Rate]:
-        return dict(sorted(_grouped(self.attempts, lambda a: a.object_id).items()))
+        """Each object's rate; an attempt that charged no object (a multi-object round's ``unseen``: the
+        policy found nothing to grasp) counts in the overall rate only."""
+        charged = [a for a in self.attempts if a.object_id]
+        return dict(sorted(_grouped(charged, lambda a: a.object_id).items()))
 
     def per_texture(self) -> dict[str, Rate]:
         return _grouped(self.attempts, lambda a: a.texture)

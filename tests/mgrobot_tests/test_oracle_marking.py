@@ -9,7 +9,7 @@ import pytest
 from mgdata.errors import DataError
 from mgrobot.evaluation.report import format_table, write_results
 from mgrobot.evaluation.scenarios import Attempt, ScenarioConfig
-from mgrobot.evaluation.stats import EvalResult
+from mgrobot.evaluation.stats import EvalResult, Rate
 from mgrobot.policy import AntipodalOraclePolicy, AntipodalPolicy, Policy
 from mgrobot.sim.sensor import Sensor, sensor_model
 
@@ -80,5 +80,6 @@ def test_a_round_the_sensor_sees_nothing_in_costs_its_failures_and_under_the_ide
     (r,) = result.rounds
     assert r.placed > 0 and (r.ended, r.attempts, r.removed) == ("failures", 2, 0)
     assert [(a.success, a.reason, a.u, a.object_id) for a in result.attempts] == [(False, "unseen", -1, "")] * 2
+    assert result.overall == Rate(0, 2) and result.per_object() == {}  # no object charged, no '' row
     ideal = evaluate(_Blind(), scenario, models, config=ScenarioConfig(**budgets, sensor="ideal"))
     assert [(r.ended, r.attempts) for r in ideal.rounds] == [("no_plan", 0)] and not ideal.attempts
