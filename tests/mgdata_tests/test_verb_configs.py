@@ -55,3 +55,9 @@ def test_export_takes_its_config_and_a_given_flag_wins(shard, tmp_path, capsys):
     assert main_code(["export", "lerobot", str(shard), str(tmp_path / "bad"), "--config", str(config)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--png-level: 12 is outside 0..9" in err and not (tmp_path / "bad").exists()
+
+
+def test_a_bad_augment_flag_is_one_line(tmp_path, capsys):
+    assert main_code(["augment", "a.zarr", str(tmp_path / "b.zarr"), "--block", "x"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--block" in err and "'x' is not a whole number" in err
