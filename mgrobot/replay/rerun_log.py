@@ -62,8 +62,9 @@ def log_episode(rec: rr.RecordingStream, ep: Episode, step: int, prefix: str = "
         rec.log(f"{prefix}{stage}/rgb/grasp", rr.LineStrips2D([line], colors=[color], radii=1.0))
         rec.log(f"{prefix}{stage}/rgb/centre", rr.Points2D([[ep.grasp.u, ep.grasp.v]], colors=[CENTRE_COLOUR],
                                                            radii=2.0))
-    if ep.depth is not None:
-        rec.log(f"{prefix}pre/depth", rr.DepthImage(ep.depth, meter=1.0))
+    for stage, depth in (("pre", ep.depth), ("post", ep.post_depth)):
+        if depth is not None:
+            rec.log(f"{prefix}{stage}/depth", rr.DepthImage(depth, meter=1.0))
     rec.log(f"{prefix}episode", rr.AnyValues(**_record(ep)))
     rec.log(f"{prefix}episode/summary", rr.TextDocument(_summary(ep)))
 
@@ -114,24 +115,31 @@ def log_episodes(rec: rr.RecordingStream, episodes: list[Episode], start: int) -
         rec.send_columns(f"{stage}/rgb/centre", index, rr.Points2D.columns(
             positions=centres, colors=[CENTRE_COLOUR] * n, radii=[2.0] * n))
     for k, ep in enumerate(episodes):
-        if ep.depth is not None:
-            rec.set_time("episode", sequence=start + k)
-            rec.log("pre/depth", rr.DepthImage(ep.depth, meter=1.0))
+        for stage, depth in (("pre", ep.depth), ("post", ep.post_depth)):
+            if depth is not None:
+                rec.set_time("episode", sequence=start + k)
+                rec.log(f"{stage}/depth", rr.DepthImage(depth, meter=1.0))
     records = [_record(e) for e in episodes]
     rec.send_columns("episode", index, rr.AnyValues.columns(**{k: [r[k] for r in records] for k in records[0]}))
     rec.send_columns("episode/summary", index, rr.TextDocument.columns(text=[_summary(e) for e in episodes]))
 
 
-def episode_views(prefix: str = "") -> rrb.Container:
+def episode_views(prefix: str = "", depth: bool = False) -> rrb.Container:
     """Pre and post side by side (each image with its mask and grasp: a 2D view's origin is the
-    stage, the overlays are the image's children), the episode's summary below."""
+    stage, the overlays are the image's children), with ``depth`` the sensor's depth of each below
+    them, and the episode's summary at the bottom."""
     def stage(name: str) -> rrb.Spatial2DView:
         return rrb.Spatial2DView(origin=f"{prefix}{name}", name=name,
                                  contents=["+ $origin/rgb/**"])
 
-    return rrb.Vertical(rrb.Horizontal(stage("pre"), stage("post")),
-                        rrb.TextDocumentView(origin=f"{prefix}episode/summary", name="episode"),
-                        row_shares=[4, 1])
+    def depth_of(name: str) -> rrb.Spatial2DView:
+        return rrb.Spatial2DView(origin=f"{prefix}{name}/depth", name=f"{name} depth")
+
+    rows = [rrb.Horizontal(stage("pre"), stage("post"))]
+    if depth:
+        rows.append(rrb.Horizontal(depth_of("pre"), depth_of("post")))
+    summary = rrb.TextDocumentView(origin=f"{prefix}episode/summary", name="episode")
+    return rrb.Vertical(*rows, summary, row_shares=[4, 3, 1] if depth else [4, 1])
 
 
 def mask_classes() -> rr.AnnotationContext:

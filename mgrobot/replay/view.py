@@ -27,10 +27,10 @@ BATCH = 256  # episodes sent as one column per entity: few large chunks instead 
 SCENE = "scene"  # the 3D objects' entity root
 
 
-def view_blueprint(scene: bool = False) -> rrb.Blueprint:
-    """Pre and post with their masks and grasp side by side, the record below, paged by ``episode``;
-    with ``scene``, the objects in 3D beside them."""
-    views = episode_views()
+def view_blueprint(scene: bool = False, depth: bool = False) -> rrb.Blueprint:
+    """Pre and post with their masks and grasp side by side, with ``depth`` their depth below, the
+    record at the bottom, paged by ``episode``; with ``scene``, the objects in 3D beside them."""
+    views = episode_views(depth=depth)
     if scene:
         views = rrb.Horizontal(views, rrb.Spatial3DView(origin=SCENE, name="objects"), column_shares=[3, 2])
     return rrb.Blueprint(views, rrb.TimePanel(timeline="episode"), collapse_panels=False)
@@ -47,7 +47,10 @@ def view(episodes: Iterable[Episode], save: str | None = None, limit: int | None
     episodes = episodes if not limit else itertools.islice(episodes, limit)
     n = 0
     scene = _Scene() if meshes is not None else None
-    with recording("view", save, view_blueprint(scene is not None), connect) as rec:
+    first = list(itertools.islice(episodes, BATCH))  # whether the depth views are worth a row
+    depth = any(e.depth is not None for e in first)
+    episodes = itertools.chain(first, episodes)
+    with recording("view", save, view_blueprint(scene is not None, depth), connect) as rec:
         while batch := list(itertools.islice(episodes, BATCH)):
             log_episodes(rec, batch, n)
             if scene is not None:

@@ -56,6 +56,16 @@ def test_view_rrd_opens_on_pre_and_post_with_their_masks(tmp_path):
     assert set(views) == {"pre", "post", "episode"}
 
 
+def test_view_of_sensor_depth_adds_a_row_of_depth_views(tmp_path):
+    out = tmp_path / "view.rrd"
+    assert view([synthetic_episode(i, size=32, depth=True) for i in range(3)], save=str(out)) == 3
+    views = {name: rest for name, *rest in blueprint(out)["views"]}
+    assert set(views) == {"pre", "post", "pre depth", "post depth", "episode"}
+    assert [views[f"{s} depth"][:2] for s in ("pre", "post")] == [["2D", "pre/depth"], ["2D", "post/depth"]]
+    assert {(e, c) for e, c, _ in logged(out)} >= {("/pre/depth", "DepthImage:buffer"),
+                                                    ("/post/depth", "DepthImage:buffer")}
+
+
 def test_replay_rrd_gives_each_trial_its_own_3d_view(tmp_path):
     eps = [synthetic_episode(i, size=32, shard="eval-bp") for i in range(TRIAL_TABS + 2)]
     chosen = eps[0].grasp.angle_index
@@ -134,6 +144,7 @@ def test_view_in_columns_logs_what_a_row_per_episode_logs(tmp_path):
     assert {(e, c) for e, c, _ in rows} >= {
         ("/pre/rgb", "Image:buffer"), ("/post/rgb/mask", "SegmentationImage:buffer"),
         ("/pre/rgb/grasp", "LineStrips2D:strips"), ("/pre/depth", "DepthImage:buffer"),
+        ("/post/depth", "DepthImage:buffer"),
         ("/episode/summary", "TextDocument:text")}
     assert {s for _, _, s in rows} == set(range(10, 15))
     assert columns == rows
