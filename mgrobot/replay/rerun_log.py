@@ -36,8 +36,8 @@ from mgdata.episode.records import Episode
 
 from mgrobot.sim.constants import MAX_OPENING
 
-__all__ = ["CENTRE_COLOUR", "OBJECT_CLASS", "close_recording", "episode_views", "grasp_line", "log_episode",
-           "log_episodes", "mask_classes", "open_recording", "recording"]
+__all__ = ["CENTRE_COLOUR", "OBJECT_CLASS", "close_recording", "depth_image", "episode_views", "grasp_line",
+           "log_episode", "log_episodes", "mask_classes", "open_recording", "recording"]
 
 OBJECT_CLASS = 1
 CENTRE_COLOUR = (250, 220, 0)
@@ -64,9 +64,19 @@ def log_episode(rec: rr.RecordingStream, ep: Episode, step: int, prefix: str = "
                                                            radii=2.0))
     for stage, depth in (("pre", ep.depth), ("post", ep.post_depth)):
         if depth is not None:
-            rec.log(f"{prefix}{stage}/depth", rr.DepthImage(depth, meter=1.0))
+            rec.log(f"{prefix}{stage}/depth", depth_image(depth))
     rec.log(f"{prefix}episode", rr.AnyValues(**_record(ep)))
     rec.log(f"{prefix}episode/summary", rr.TextDocument(_summary(ep)))
+
+
+def depth_image(depth: np.ndarray) -> rr.DepthImage:
+    """A sensor depth image (metres, 0 where the sensor returned nothing), its colour range set to the
+    valid pixels: ranged from 0, the few centimetres between table and object would be one colour."""
+    valid = depth[depth > 0]
+    if not valid.size:
+        return rr.DepthImage(depth, meter=1.0)
+    lo, hi = np.percentile(valid, [0.5, 99.5])
+    return rr.DepthImage(depth, meter=1.0, depth_range=(float(lo), float(max(hi, lo + 1e-3))))
 
 
 def _record(ep: Episode) -> dict:
@@ -118,7 +128,7 @@ def log_episodes(rec: rr.RecordingStream, episodes: list[Episode], start: int) -
         for stage, depth in (("pre", ep.depth), ("post", ep.post_depth)):
             if depth is not None:
                 rec.set_time("episode", sequence=start + k)
-                rec.log(f"{stage}/depth", rr.DepthImage(depth, meter=1.0))
+                rec.log(f"{stage}/depth", depth_image(depth))
     records = [_record(e) for e in episodes]
     rec.send_columns("episode", index, rr.AnyValues.columns(**{k: [r[k] for r in records] for k in records[0]}))
     rec.send_columns("episode/summary", index, rr.TextDocument.columns(text=[_summary(e) for e in episodes]))
