@@ -353,13 +353,13 @@ def test_workers_are_bounded_by_memory_and_samples_by_disk(tmp_path, monkeypatch
         check_resources(eight)
     notes = check_resources(eight, resume=True)  # the collection's own count: slow, not refused
     assert [n.split(":")[0] for n in notes] == ["--workers"] and "it will run, slowly" in notes[0]
-    too_many = r"^samples: 1000000000 episodes at 224² need ≈ 707\.3 TB more on disk.*realistic sensor"
+    too_many = r"^samples: 1000000000 episodes at 224² need ≈ 783\.6 TB more on disk.*realistic sensor"
     with pytest.raises(DataError, match=too_many):
         check_resources(CollectConfig(samples=10**9, out=str(tmp_path / "c")))
     room = resources_mod.episode_bytes(224) * 150  # 100 episodes fit, but take two thirds of the room
     monkeypatch.setattr(resources_mod.shutil, "disk_usage", lambda path: SimpleNamespace(free=room))
     notes = check_resources(config)
-    assert len(notes) == 1 and notes[0].startswith("--samples: the collection will take ≈ 70.7 MB of the 106.1 MB free")
+    assert len(notes) == 1 and notes[0].startswith("--samples: the collection will take ≈ 78.4 MB of the 117.5 MB free")
 
 
 def test_absurd_samples_are_refused_with_the_estimate(tmp_path, capsys):
