@@ -62,9 +62,10 @@ class Scale(NamedTuple):
 #: test (as small as the tools allow: 64² images, whole-image training, one grasp per object, one round).
 SCALES = {
     "tiny": Scale(16, 4, 1, 1, 64, 0, "≈ 5-7 min (measured at load 10-12)"),
-    "small": Scale(1000, 10000, 5, 3, 224, CROP, "≈ 2 h idle (estimated: 13-15 min per network, 5 networks, "
-                                                 "and 6 min of collection)"),
-    "paper": Scale(6370, 10000, 20, 10, 224, CROP, "≈ 4 h idle (estimated from the small run's steps)"),
+    "small": Scale(1000, 10000, 5, 3, 224, CROP, "≈ 1.5 h idle (estimated: ≈ 15 min per network); measured "
+                                                 "1 h 49 min on cores shared with other work (load 4-14)"),
+    "paper": Scale(6370, 10000, 20, 10, 224, CROP, "≈ 2.5 h idle (estimated: the small run's trainings, 6.4x its "
+                                                   "collections, 4x its evaluations)"),
 }
 
 #: The paper's numbers (metagrasp-paper.tex, Table I and §V): (rate %, ± %) or (successes, attempts).
@@ -298,7 +299,7 @@ def run_reproduce(args) -> int:
             net = run.train(f"augment-{mode}", cgs, augment=mode)
             cells |= cells_of(mode, run.evaluate(f"augment-{mode}-singular", "network", net, ["singular"], SETS))
     command = f"metagrasp reproduce --table {' '.join(args.table)} --scale {args.scale} --seed {args.seed}"
-    losses = ", ".join(f"{arch} `{' '.join(flags)}`" if flags else f"{arch} the recipe's settings"
+    losses = ", ".join(f"{arch}: the recipe's settings" + (f" and `{' '.join(flags)}`" if flags else "")
                        for arch, flags in TRAIN_FLAGS.items())
     header = (f"`{command}`: {scale.samples} episodes per collection, {scale.steps} steps per network "
               f"({losses}), {scale.grasps} grasp(s) per object, {scale.rounds} round(s); {SENSING}.")

@@ -81,7 +81,8 @@ def test_tiny_reproduction_writes_the_tables_and_resumes(tmp_path):
     results = json.loads((out / "results.json").read_text())
     for name in ("table1.md", "table2.md", "ablation.md"):
         text = (out / name).read_text()
-        assert "--sensor ideal" in text and "metagrasp the recipe's settings" in text
+        losses = "metagrasp: the recipe's settings, mag-bg: the recipe's settings and `--reduction weight`"
+        assert "--sensor ideal" in text and losses in text
     for data in ("data-cgs", "data-random"):  # the paper's sensing in the training data too
         assert json.loads((out / data / "collect.json").read_text())["config"]["sensor"] == "ideal"
     cells = results["cells"]
