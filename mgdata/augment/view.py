@@ -115,36 +115,35 @@ class EpisodeTable:
         return TrainingSample(rgb, mask, int(self.u[i]), int(self.v[i]), float(self.angle[i]), int(self.label[i]))
 
 
+def _by_outcome(shard: ZarrShard, start: int, stop: int, label: np.ndarray, post: tuple[str, ...],
+                pre: tuple[str, ...]) -> tuple[np.ndarray, ...]:
+    """Arrays ``post`` for the successes of episodes [start, stop) and ``pre`` for the failures, pairwise,
+    in one whole-block read of only the arrays the block's outcomes need."""
+    ok = np.asarray(label, bool)
+    names = (list(post) if ok.any() else []) + (list(pre) if not ok.all() else [])
+    data = shard.block(start, stop, names or list(pre))
+    if ok.all() and len(ok):
+        return tuple(data[n] for n in post)
+    if not ok.any():
+        return tuple(data[n] for n in pre)
+    return tuple(np.where(ok.reshape(-1, *[1] * (data[a].ndim - 1)), data[a], data[b]) for a, b in zip(post, pre))
+
+
 def read_training(shard: ZarrShard, start: int, stop: int, label: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """rgb and mask of the training samples of episodes [start, stop) in whole-block reads: the post-grasp
     images of a success, the pre-grasp ones of a failure (as :meth:`Episode.sample`)."""
-    ok = np.asarray(label, bool)
-    names = (["post_rgb", "post_mask"] if ok.any() else []) + (["pre_rgb", "pre_mask"] if not ok.all() else [])
-    data = shard.block(start, stop, names or ["pre_rgb", "pre_mask"])
-    if ok.all() and len(ok):
-        return data["post_rgb"], data["post_mask"]
-    if not ok.any():
-        return data["pre_rgb"], data["pre_mask"]
-    return (np.where(ok[:, None, None, None], data["post_rgb"], data["pre_rgb"]),
-            np.where(ok[:, None, None], data["post_mask"], data["pre_mask"]))
+    return _by_outcome(shard, start, stop, label, ("post_rgb", "post_mask"), ("pre_rgb", "pre_mask"))
 
 
 def read_training_depth(shard: ZarrShard, start: int, stop: int, label: np.ndarray) -> np.ndarray:
     """The raw depth (m, 0 = no reading) of the training samples of episodes [start, stop), the view
     :func:`read_training` gives their images: the post view's of a success, the pre-grasp one of a
     failure (as :meth:`Episode.sample_depth`). A shard without the post view's depth is refused."""
-    ok = np.asarray(label, bool)
     if not has_post_depth(shard.attrs):
         raise DataError(f"{shard.path}: no post_depth (the shard's depth, if any, is the pre-grasp view's only, "
                         f"as recorded before episode v1.5), so a positive's sample has no depth of its own view; "
                         f"re-collect it (`metagrasp migrate` cannot recover that view)")
-    names = (["post_depth"] if ok.any() else []) + (["depth"] if not ok.all() else [])
-    data = shard.block(start, stop, names or ["depth"])
-    if ok.all() and len(ok):
-        return data["post_depth"]
-    if not ok.any():
-        return data["depth"]
-    return np.where(ok[:, None, None], data["post_depth"], data["depth"])
+    return _by_outcome(shard, start, stop, label, ("post_depth",), ("depth",))[0]
 
 
 def _inside(M: np.ndarray, u: float, v: float, height: int, width: int) -> bool:
