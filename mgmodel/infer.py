@@ -267,7 +267,7 @@ def prediction_grid(image: np.ndarray, pred: Prediction, cols: int = 4, length_p
 
 
 def write_image(path: str | Path, rgb: np.ndarray) -> Path:
-    """Write an RGB picture atomically (:func:`mgdata.verbs.inspect.write_png`: the format from the extension)."""
+    """Write an RGB picture atomically (:func:`mgdata.files.atomic.write_png`: the format from the extension)."""
     path = Path(path)
     if not cv2.haveImageWriter(str(path)):
         raise DataError(f"{path}: no image format for this name; use a .png or .jpg file name")
