@@ -49,8 +49,7 @@ from mgdata.episode.records import EPISODE_SCHEMA, Episode
 from mgdata.episode.schema import CURRENT
 from mgdata.zarr.store import (CODECS, COLUMNS, DATASET_SCHEMA, DEFAULT_BLOCK, KIND, META, StoredChunks, array_names,
                                check_attrs, default_name, has_post_depth, image_arrays, image_codecs, local_root,
-                               open_arrays,
-                               open_group, open_store, read_samples, remove_partials)
+                               open_arrays, open_group, open_store, read_samples, remove_partials, stored_images)
 
 __all__ = ["COLUMNS", "DATASET_SCHEMA", "DEFAULT_BLOCK", "KIND", "WRITER_KEYS", "Dataset", "ShardReader", "ZarrShard",
            "ZarrWriter", "open_dataset", "parse_meta"]
@@ -155,7 +154,7 @@ class ZarrWriter:
 
     def _create_arrays(self, attrs: dict, codec: str, block: int, checksums: bool) -> dict[str, zarr.Array]:
         arrays = {}
-        images = image_arrays(attrs["image_height"], attrs["image_width"], attrs["has_depth"], has_post_depth(attrs))
+        images = stored_images(attrs)
         for name, (sample, dtype) in images.items():
             arrays[name] = self._group.create_array(
                 name, shape=(0, *sample), dtype=dtype, chunks=(1, *sample), shards=(block, *sample),
@@ -315,8 +314,7 @@ class ZarrShard(ShardReader):
         super().__init__(path_or_url)
         attrs = self._attrs
         self._arrays = open_arrays(self._group, attrs, self.path, allow_missing=self._count == 0)
-        self._images = tuple(image_arrays(attrs["image_height"], attrs["image_width"], attrs["has_depth"],
-                                          has_post_depth(attrs)))
+        self._images = tuple(stored_images(attrs))
         self._stored = StoredChunks(self.path)
 
     @property
@@ -352,8 +350,7 @@ class ZarrShard(ShardReader):
 
     def _empty(self, name: str) -> np.ndarray:
         """A zero-length array for a shard whose writer died before creating its arrays (count 0)."""
-        images = image_arrays(self._attrs["image_height"], self._attrs["image_width"], self._attrs["has_depth"],
-                              has_post_depth(self._attrs))
+        images = stored_images(self._attrs)
         if name in images:
             return np.zeros((0, *images[name][0]), images[name][1])
         return np.zeros(0, COLUMNS[name]) if name in COLUMNS else np.array([], dtype=np.dtypes.StringDType())

@@ -34,7 +34,7 @@ from mgdata.episode.schema import validate
 __all__ = ["CODECS", "COLUMNS", "DATASET_SCHEMA", "DEFAULT_BLOCK", "DEPTH_CODEC", "KIND", "META", "StoredChunks",
            "array_names", "check_attrs", "default_name", "error_line", "get_array", "has_checksums", "has_post_depth",
            "image_arrays", "image_codecs", "local_root", "missing_ranges", "open_arrays", "open_group", "open_store",
-           "read_samples", "remove_partials", "stored_keys", "unindexed_ranges"]
+           "read_samples", "remove_partials", "stored_images", "stored_keys", "unindexed_ranges"]
 
 DATASET_SCHEMA = "metagrasp.dataset"
 #: The ``kind`` of an episode shard.
@@ -107,6 +107,11 @@ def image_arrays(height: int, width: int, has_depth: bool,
         if post_depth:
             out["post_depth"] = ((height, width), "float32")
     return out
+
+
+def stored_images(attrs: dict) -> dict[str, tuple[tuple[int, ...], str]]:
+    """:func:`image_arrays` of the layout an episode shard's root attributes say it has."""
+    return image_arrays(attrs["image_height"], attrs["image_width"], attrs["has_depth"], has_post_depth(attrs))
 
 
 def has_post_depth(attrs: dict) -> bool:
@@ -206,11 +211,10 @@ def get_array(group: zarr.Group, name: str, where: str) -> zarr.Array | None:
 
 def open_arrays(group: zarr.Group, attrs: dict, where: str, allow_missing: bool) -> dict[str, zarr.Array]:
     """An episode shard's arrays, checked against the layout its root attributes promise."""
-    h, w, depth, post = attrs["image_height"], attrs["image_width"], attrs["has_depth"], has_post_depth(attrs)
     listed = set(attrs["arrays"])
-    images = image_arrays(h, w, depth, post)
+    images = stored_images(attrs)
     arrays = {}
-    for name in array_names(depth, post):
+    for name in array_names(attrs["has_depth"], has_post_depth(attrs)):
         if name not in listed:
             raise DataError(f"{where}: root attribute 'arrays' does not list {name!r}")
         arr = get_array(group, name, where)
