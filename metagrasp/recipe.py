@@ -30,8 +30,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
 
+from mgdata.errors import DataError
 from mgdata.options import CONFIG_FILE, add_config_flag, add_options, check, option
 
+from mgmodel.choices import INPUTS
 from mgmodel.options import CROP
 
 from metagrasp.demo import recorded, run_step
@@ -99,6 +101,9 @@ class RecipeOptions:
         metavar="N", low=1, default_text="the scale's, 2 at full; 1 with --rounds, which fine-tune one network",
         help="train N networks on the same data with seeds S, S+1, ... and export them as one that averages their "
              "softmax")
+    input: str = option("rgb", choices=INPUTS,
+                        help="what the network sees (train --input): rgb, the paper's, or the sensor's depth with it "
+                             "(rgbd) or alone (depth)")
     workers: int = option(2, metavar="N", low=1, help="collector processes")
     seed: int = option(0, metavar="S", low=0, help="seed of every step")
     evaluate: bool = option(False, action="store_true",
@@ -106,6 +111,11 @@ class RecipeOptions:
 
     def __post_init__(self):
         check(self)
+        scale = SCALES[self.scale]
+        rounds = scale.rounds if self.rounds is None else self.rounds
+        if (self.ensemble or 1) > 1 and rounds:  # checked here, before the run records its options
+            raise DataError(f"--ensemble {self.ensemble} with {rounds} on-policy round(s): an on-policy round "
+                            "fine-tunes one network; pass --rounds 0 or --ensemble 1")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -139,7 +149,6 @@ def _resume(done: Path) -> list[str]:
 
 def run_recipe(args) -> int:
     from mgdata import __version__
-    from mgdata.errors import DataError
     from mgmodel.pretrained import current_commit, export_weights
 
     scale = SCALES[args.scale]
@@ -147,9 +156,6 @@ def run_recipe(args) -> int:
     piles = scale.pile_samples if args.pile_samples is None else args.pile_samples
     rounds = scale.rounds if args.rounds is None else args.rounds
     ensemble = args.ensemble or (1 if rounds else scale.ensemble)  # rounds fine-tune one network
-    if ensemble > 1 and rounds:
-        raise DataError(f"--ensemble {ensemble} with {rounds} on-policy round(s): an on-policy round "
-                        "fine-tunes one network; pass --rounds 0 or --ensemble 1")
     objects = args.objects
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -175,7 +181,7 @@ def run_recipe(args) -> int:
                                                        else "")
         _step(f"{next(n)}/{total} train {what}",
               ["train", "--data", *map(str, collected), "--out", str(member), "--steps", str(steps),
-               "--seed", str(args.seed + k), *split, *_resume(member / "last.pt")])
+               "--seed", str(args.seed + k), "--input", args.input, *split, *_resume(member / "last.pt")])
     for r in range(1, rounds + 1):
         policy_data, tuned = out / f"on-policy-{r}", out / f"tuned-{r}"
         _step(f"{next(n)}/{total} on-policy round {r}: the network picks every grasp of a new collection",
@@ -186,17 +192,17 @@ def run_recipe(args) -> int:
         _step(f"{next(n)}/{total} on-policy round {r}: fine-tune it on all the data so far",
               ["train", "--data", *map(str, collected), "--out", str(tuned), "--init", str(_best(run)),
                "--steps", str(scale.round_steps), "--seed", str(args.seed), "--eval-every",
-               str(max(1, scale.round_steps // 3)), *split, *train_settings(lr=TUNE_LR),
+               str(max(1, scale.round_steps // 3)), "--input", args.input, *split, *train_settings(lr=TUNE_LR),
                *_resume(tuned / "last.pt")])
         run = tuned
     best = _best(run)
     command = (f"metagrasp recipe --scale {args.scale} --objects {shlex.quote(objects)} --samples {samples} "
                f"--pile-samples {piles} --steps {steps} --rounds {rounds} --ensemble {ensemble} "
-               f"--workers {args.workers} --seed {args.seed}")
+               f"--input {args.input} --workers {args.workers} --seed {args.seed}")
     provenance = {"command": command, "data_seed": args.seed, "commit": commit,
                   "software_version": __version__, "created": datetime.date.today().isoformat(),
                   "objects": objects, "samples": samples, "pile_samples": piles, "pile_objects": PILE,
-                  "steps": steps, "checkpoint": str(best.relative_to(out)),
+                  "steps": steps, "input": args.input, "checkpoint": str(best.relative_to(out)),
                   "on_policy_rounds": rounds, "on_policy_samples": scale.round_samples * rounds,
                   "on_policy_steps": scale.round_steps * rounds, "ensemble": ensemble,
                   "ensemble_checkpoints": [str(_best(m).relative_to(out)) for m in members[1:]]}
