@@ -3,7 +3,8 @@
 collect (CGS on the procedural object set, random poses, randomized scenes; then a share of piles
 of 8 of them, where CGS grasps one object among others — measured, they take the unseen textures'
 loss from 6.2 to 2.7 points at equal yardstick) →
-train (small preset, 22× augmentation on the fly, on 128² windows around each grasp — 2.7× the
+train (small preset, on the sensor's depth alone — ahead of colour and of colour with depth in
+clutter, measured —, 22× augmentation on the fly, on 128² windows around each grasp — 2.7× the
 samples a second of whole images —, held-out grasped objects: ``--split target``, as piles chain
 all objects into one scene group) →
 on-policy rounds (DAgger-like): the network itself picks every grasp of a new collection
@@ -101,9 +102,10 @@ class RecipeOptions:
         metavar="N", low=1, default_text="the scale's, 2 at full; 1 with --rounds, which fine-tune one network",
         help="train N networks on the same data with seeds S, S+1, ... and export them as one that averages their "
              "softmax")
-    input: str = option("rgb", choices=INPUTS,
-                        help="what the network sees (train --input): rgb, the paper's, or the sensor's depth with it "
-                             "(rgbd) or alone (depth)")
+    input: str = option("depth", choices=INPUTS,
+                        help="what the network sees (train --input): the sensor's depth, alone (the shipped "
+                             "network's: measured ahead of rgb and rgbd) or with the colour (rgbd), or rgb, the "
+                             "paper's")
     workers: int = option(2, metavar="N", low=1, help="collector processes")
     seed: int = option(0, metavar="S", low=0, help="seed of every step")
     evaluate: bool = option(False, action="store_true",
@@ -123,8 +125,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("recipe", help="collect + train the headline network and export it (≈ 65 min on 2 cores)",
                        description="Collect grasp episodes with the corrective grasp strategy, train the small "
-                                   "network with 22x augmentation on held-out objects (at the full scale twice, "
-                                   "seeds S and S+1, averaged as one network), and export DIR/metagrasp.pt "
+                                   "network on the sensor's depth with 22x augmentation on held-out objects (at the "
+                                   "full scale twice, seeds S and S+1, averaged as one network), and export "
+                                   "DIR/metagrasp.pt "
                                    "(the best checkpoint with its provenance: this command, the data seed, the "
                                    "commit), which tools/ship_pretrained.py makes the shipped --checkpoint "
                                    f"pretrained. The options are recorded in DIR/{CONFIG_FILE}, for --config. "

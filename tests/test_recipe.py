@@ -16,8 +16,8 @@ from mgmodel.pretrained import REQUIRED_PROVENANCE, provenance, resolve_checkpoi
 @pytest.mark.sim
 def test_tiny_recipe_collects_trains_and_exports_a_network_with_its_provenance(tmp_path, monkeypatch):
     out = tmp_path / "r"
-    proc = cli("recipe", "--scale", "tiny", "--out", str(out), "--objects", "train", "--workers", "1", "--input", "rgbd",
-               check=0)
+    proc = cli("recipe", "--scale", "tiny", "--out", str(out), "--objects", "train", "--workers", "1",
+               "--input", "rgbd", check=0)
     assert "recipe finished" in proc.stdout
     weights = out / "metagrasp.pt"
     prov = provenance(weights)
@@ -49,8 +49,8 @@ def test_tiny_recipe_collects_trains_and_exports_a_network_with_its_provenance(t
     assert provenance()["command"] == prov["command"]
     model, ckpt = load_model(resolve_checkpoint("pretrained"))
     assert ckpt["step"] == 2  # the fine-tuning's steps
-    again = cli("recipe", "--scale", "tiny", "--out", str(out), "--objects", "train", "--workers", "1", "--input", "rgbd",
-                check=0)
+    again = cli("recipe", "--scale", "tiny", "--out", str(out), "--objects", "train", "--workers", "1",
+                "--input", "rgbd", check=0)
     assert "--resume" in again.stderr  # a second run continues, it does not start over
     recorded = (out / "config.json").read_text()
     mixed = cli("recipe", "--scale", "tiny", "--out", str(out), "--ensemble", "2", check=2)
