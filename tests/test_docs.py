@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import cv2
+import numpy as np
 import pytest
 
 from helpers import CLI_TIMEOUT, REPO, python_env, run_python, write_log, write_shard
@@ -49,7 +50,8 @@ def test_the_readme_is_a_front_door():
 
 @pytest.fixture(scope="module")
 def snippet_folder(tmp_path_factory):
-    """A collection folder ``data/`` (two workers' shards and MCAP parts) and an image ``image.png``."""
+    """A collection folder ``data/`` (two workers' shards and MCAP parts), an image ``image.png`` and its
+    depth ``depth.npy``."""
     root = tmp_path_factory.mktemp("snippets")
     data = root / "data"
     data.mkdir()
@@ -61,6 +63,8 @@ def snippet_folder(tmp_path_factory):
         "software_version": "0.1.0", "config": {"workers": 2, "samples": 6},
         "sessions": [{"started": "2026-01-01T00:00:00+00:00", "episodes": 6}]}))
     cv2.imwrite(str(root / "image.png"), cv2.cvtColor(eps[0].pre_rgb, cv2.COLOR_RGB2BGR))
+    twin = synthetic_episode(eps[0].episode_id, seed=eps[0].seed, size=96, depth=True, realistic=True)  # the same image
+    np.save(root / "depth.npy", twin.depth)
     return root
 
 

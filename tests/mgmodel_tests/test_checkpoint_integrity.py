@@ -141,8 +141,12 @@ def test_predict_native_refuses_an_image_too_large_to_infer_naming_the_largest_t
         pytest.skip(f"{available} bytes free: an image that cannot fit would be too large to write here")
     image = tmp_path / "huge.png"
     cv2.imwrite(str(image), np.full((side, side, 3), 128, np.uint8))
+    depth = []  # the depth image a network that sees depth needs beside the colour one
+    if load_checkpoint(SHIPPED)["model_config"].input != "rgb":
+        np.save(tmp_path / "huge.npy", np.full((side, side), 0.7, np.float32))
+        depth = ["--depth", str(tmp_path / "huge.npy")]
     out = tmp_path / "pred.png"
-    assert main(["predict", str(image), "--checkpoint", "pretrained", "--out", str(out),
+    assert main(["predict", str(image), "--checkpoint", "pretrained", "--out", str(out), *depth,
                  "--size-mismatch", "native"]) == 2
     message = one_line(capsys)
     fits = int(message.split("images up to about ")[1].split("x")[0])

@@ -11,6 +11,7 @@ import pytest
 from helpers import cli, main_code
 from mgdata.errors import DataError
 from mgmodel.checkpoint import load_checkpoint, load_model
+from mgmodel.inputs import INPUT_LAYOUTS
 from mgmodel.pretrained import REQUIRED_PROVENANCE, export_weights, pretrained_path, provenance, resolve_checkpoint
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -24,7 +25,7 @@ def test_the_shipped_network_loads_and_its_provenance_is_complete():
     model, ckpt = load_model(resolve_checkpoint("pretrained"))
     assert ckpt["model_config"].arch == "metagrasp" and "optimizer_state" not in ckpt
     assert (ckpt["data"] or {}).get("image_size"), "predict needs the trained image size"
-    x = np.zeros((1, 3, 64, 64), np.float32)
+    x = np.zeros((1, INPUT_LAYOUTS[ckpt["model_config"].input].channels, 64, 64), np.float32)
     import torch
 
     with torch.no_grad():
@@ -37,8 +38,12 @@ def test_predict_with_the_pretrained_network_from_a_fresh_process(tmp_path):
     cv2.rectangle(rgb, (w // 2 - 15, h // 2 - 30), (w // 2 + 15, h // 2 + 30), (200, 60, 40), -1)
     image = tmp_path / "scene.png"
     cv2.imwrite(str(image), rgb[..., ::-1])
+    depth = np.full((h, w), 0.75, np.float32)  # the table 0.75 m away, the box 6 cm above it
+    depth[h // 2 - 30:h // 2 + 31, w // 2 - 15:w // 2 + 16] = 0.69
+    np.save(tmp_path / "scene.npy", depth)
+    seen = load_checkpoint(resolve_checkpoint("pretrained"))["model_config"].input
     proc = cli("predict", str(image), "--checkpoint", "pretrained", "--out", str(tmp_path / "maps.png"), "--json",
-               check=0)
+               *(["--depth", str(tmp_path / "scene.npy")] if seen != "rgb" else []), check=0)
     g = json.loads(proc.stdout)
     assert 0 <= g["u"] < w and 0 <= g["v"] < h and 0 <= g["angle_index"] < 16
     assert cv2.imread(str(tmp_path / "maps.png")) is not None

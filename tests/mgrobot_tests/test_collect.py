@@ -260,7 +260,7 @@ def test_on_policy_collection_grasps_where_the_network_points(tmp_path):
     torch.set_num_threads(1)  # the workers' thread count: the same sums, so the same argmax
     try:
         for e in ZarrShard(out / "shard-000.zarr").iter_episodes():
-            pred = predict(model, e.pre_rgb, return_maps=False)
+            pred = predict(model, e.pre_rgb, return_maps=False, depth=e.depth)  # the view's own depth
             assert (e.grasp.u, e.grasp.v, e.grasp.angle_index) == (pred.u, pred.v, pred.angle_index)
             assert e.trainable and e.collector == "cgs"
     finally:
@@ -286,7 +286,7 @@ def test_on_policy_collection_picks_with_the_evaluated_rule(tmp_path):
     torch.set_num_threads(1)
     try:
         episodes = list(ZarrShard(out / "shard-000.zarr").iter_episodes())
-        argmax = [predict(model, e.pre_rgb, return_maps=False) for e in episodes]
+        argmax = [predict(model, e.pre_rgb, return_maps=False, depth=e.depth) for e in episodes]
     finally:
         torch.set_num_threads(threads)
     assert all(e.pre_mask[e.grasp.v, e.grasp.u] for e in episodes)
