@@ -113,11 +113,18 @@ class RecipeOptions:
 
     def __post_init__(self):
         check(self)
-        scale = SCALES[self.scale]
-        rounds = scale.rounds if self.rounds is None else self.rounds
-        if (self.ensemble or 1) > 1 and rounds:  # checked here, before the run records its options
-            raise DataError(f"--ensemble {self.ensemble} with {rounds} on-policy round(s): an on-policy round "
-                            "fine-tunes one network; pass --rounds 0 or --ensemble 1")
+        rounds_and_ensemble(self.scale, self.rounds, self.ensemble)  # refused before the run records its options
+
+
+def rounds_and_ensemble(scale: str, rounds: int | None, ensemble: int | None) -> tuple[int, int]:
+    """The on-policy rounds and ensemble members a run makes (None: the scale's; rounds fine-tune one
+    network, so the scale's ensemble gives way to them and an explicit one is refused beside them)."""
+    defaults = SCALES[scale]
+    rounds = defaults.rounds if rounds is None else rounds
+    if (ensemble or 1) > 1 and rounds:
+        raise DataError(f"--ensemble {ensemble} with {rounds} on-policy round(s): an on-policy round "
+                        "fine-tunes one network; pass --rounds 0 or --ensemble 1")
+    return rounds, ensemble or (1 if rounds else defaults.ensemble)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -157,8 +164,7 @@ def run_recipe(args) -> int:
     scale = SCALES[args.scale]
     samples, steps = args.samples or scale.samples, args.steps or scale.steps
     piles = scale.pile_samples if args.pile_samples is None else args.pile_samples
-    rounds = scale.rounds if args.rounds is None else args.rounds
-    ensemble = args.ensemble or (1 if rounds else scale.ensemble)  # rounds fine-tune one network
+    rounds, ensemble = rounds_and_ensemble(args.scale, args.rounds, args.ensemble)
     objects = args.objects
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
