@@ -33,7 +33,8 @@ def test_the_shipped_network_loads_and_its_provenance_is_complete():
 
 
 def test_predict_with_the_pretrained_network_from_a_fresh_process(tmp_path):
-    h, w = load_checkpoint(resolve_checkpoint("pretrained"))["data"]["image_size"]
+    shipped = load_checkpoint(resolve_checkpoint("pretrained"))
+    h, w = shipped["data"]["image_size"]
     rgb = np.full((h, w, 3), 128, np.uint8)
     cv2.rectangle(rgb, (w // 2 - 15, h // 2 - 30), (w // 2 + 15, h // 2 + 30), (200, 60, 40), -1)
     image = tmp_path / "scene.png"
@@ -41,9 +42,8 @@ def test_predict_with_the_pretrained_network_from_a_fresh_process(tmp_path):
     depth = np.full((h, w), 0.75, np.float32)  # the table 0.75 m away, the box 6 cm above it
     depth[h // 2 - 30:h // 2 + 31, w // 2 - 15:w // 2 + 16] = 0.69
     np.save(tmp_path / "scene.npy", depth)
-    seen = load_checkpoint(resolve_checkpoint("pretrained"))["model_config"].input
     proc = cli("predict", str(image), "--checkpoint", "pretrained", "--out", str(tmp_path / "maps.png"), "--json",
-               *(["--depth", str(tmp_path / "scene.npy")] if seen != "rgb" else []), check=0)
+               *(["--depth", str(tmp_path / "scene.npy")] if shipped["model_config"].input != "rgb" else []), check=0)
     g = json.loads(proc.stdout)
     assert 0 <= g["u"] < w and 0 <= g["v"] < h and 0 <= g["angle_index"] < 16
     assert cv2.imread(str(tmp_path / "maps.png")) is not None
