@@ -113,7 +113,8 @@ class ScenarioConfig:
     rule: str = option("argmax", choices=RULES,
                        help="network/mag decision rule over the 16 maps: argmax (the paper's eq. 1: the most "
                             "graspable of every grasp) or clear: the most graspable one centred on a perceived "
-                            "object whose open fingers come down on none (the antipodal baseline's finger check), "
+                            "object whose open fingers come down on none, with a 2 px margin for the rim a depth edge "
+                            "loses, and not beyond the image (the antipodal baseline's finger footprint), "
                             "or ranked: the antipodal baseline's feasible grasps with fingers clear, the network "
                             "choosing among them (Dex-Net's candidate-and-rank; README Evaluation)")
     sensor: str = option("realistic", choices=SENSORS,

@@ -81,12 +81,13 @@ def within_reach(heights: np.ndarray, union: np.ndarray, u: int, v: int, contact
     return True
 
 
-def fingers_hit(union: np.ndarray, u, v, angle, opening_px, thickness_px, pad_px) -> np.ndarray:
+def fingers_hit(union: np.ndarray, u, v, angle, opening_px, thickness_px, pad_px,
+                outside: bool = False) -> np.ndarray:
     """For each grasp (arrays broadcast to N), whether an open finger would come down on ``union``.
 
     Each finger's footprint (``thickness_px`` along the closing line, ``pad_px`` across it, centred
     ``(opening_px + thickness_px) / 2`` from the grasp centre) is sampled at 3 × 5 points; points
-    off the image are clear.
+    off the image count as ``outside`` (False: clear; True: occupied, as the camera did not see them).
     """
     u, v, angle, opening_px, thickness_px, pad_px = (
         a.reshape(-1, 1, 1, 1) for a in np.broadcast_arrays(*(np.asarray(x, np.float64) for x in
@@ -101,6 +102,6 @@ def fingers_hit(union: np.ndarray, u, v, angle, opening_px, thickness_px, pad_px
     y = np.round(v + reach * gy + a * gy + b * ny).astype(np.int64)
     h, w = union.shape
     inside = (x >= 0) & (x < w) & (y >= 0) & (y < h)
-    hit = np.zeros(x.shape, bool)
+    hit = np.full(x.shape, outside, bool)
     hit[inside] = union[y[inside], x[inside]]
     return hit.reshape(len(hit), -1).any(axis=1)

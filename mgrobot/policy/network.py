@@ -3,7 +3,8 @@
 The two differ only in the checkpoint they accept (:data:`NETWORK_POLICIES`). Their decision
 ``rule`` (:data:`RULES`) over the 16 maps is the paper's ``argmax`` of every grasp, or ``clear``:
 the most graspable grasp centred on a perceived object whose open fingers come down on none — the
-antipodal baseline's finger footprint, over every perceived object at any height —, or
+antipodal baseline's finger footprint, over every perceived object at any height, with a margin
+for the rim the sensor loses and nothing assumed free beyond the image —, or
 ``ranked``: Dex-Net's candidate-and-rank scheme, the antipodal sampler proposing and the network
 choosing among the feasible, clear grasps it proposes. A network trained to see depth
 (``--input rgbd`` or ``depth``, which its checkpoint records) gets the observation's depth as the
@@ -18,6 +19,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from mgdata.errors import DataError
@@ -71,7 +73,9 @@ class NetworkPolicy(Policy):
     will close on nothing, which is what a real robot would do. ``rule="clear"`` takes the most
     graspable of the ``clear_candidates`` best grasps that is centred on a perceived object and
     whose open fingers (the antipodal baseline's footprint, scaled by the seen depth) come down on
-    no object; where none of them is, the argmax. ``rule="ranked"`` lets the antipodal baseline's
+    no object, with a margin of ``clear_margin_px`` (a depth sensor loses a pixel or two of every
+    object's rim, :mod:`mgrobot.sim.sensor`) and not beyond the image, which the camera did not
+    see; where none of them is, the argmax. ``rule="ranked"`` lets the antipodal baseline's
     sampler propose (its ``ranked_candidates`` best grasps, checked on both pad edges) and takes,
     of those with fingers clear and antipodal quality at least ``ranked_min_quality``, the one the
     network finds most graspable (the better of its two bins for that closing line); where none
@@ -84,6 +88,7 @@ class NetworkPolicy(Policy):
     _patch_change = 0.10  # ...and the scene there has changed when this share of the patch has
     _max_failed = 16
     clear_candidates = 4000  # best grasps the clear rule checks, of 16 × H × W
+    clear_margin_px = 2  # the clear rule's fingers keep this far from a perceived object: the rim a depth edge loses
     ranked_candidates = 32  # antipodal grasps the ranked rule lets the network choose from ...
     ranked_min_quality = 0.8  # ... of those whose worse contact angle is within ~37° of the closing line
 
@@ -184,8 +189,8 @@ class NetworkPolicy(Policy):
         k, v, u = top // (h * w), (top // w) % h, top % w
         c = AntipodalConfig()
         mpp = obs.metres_per_pixel * obs.depth[v, u].astype(np.float64) / float(obs.camera.world_T_camera[2, 3])
-        hit = fingers_hit(obs.mask, u, v, k * (2 * math.pi / n), c.max_opening / mpp, c.finger_thickness / mpp,
-                           c.pad_width / mpp)
+        hit = fingers_hit(_grown(obs.mask, self.clear_margin_px), u, v, k * (2 * math.pi / n), c.max_opening / mpp,
+                          c.finger_thickness / mpp, c.pad_width / mpp, outside=True)
         if hit.all():
             return None
         i = int(np.argmin(hit))
@@ -214,6 +219,14 @@ class NetworkPolicy(Policy):
             for dk in (-1, 0, 1, N_ANGLES // 2 - 1, N_ANGLES // 2, N_ANGLES // 2 + 1):
                 exclude[(f.angle_index + dk) % N_ANGLES] |= disk
         return exclude
+
+
+def _grown(mask: np.ndarray, px: int) -> np.ndarray:
+    """``mask`` grown by a disk of ``px`` pixels (unchanged for 0)."""
+    if px <= 0:
+        return mask
+    disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
+    return cv2.dilate(mask.astype(np.uint8), disk).astype(bool)
 
 
 def load_model(path: str | Path):

@@ -10,6 +10,7 @@ import shutil
 import subprocess
 import sys
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -25,6 +26,7 @@ from mgrobot.sim.layouts import place_apart, place_object  # noqa: E402
 from mgrobot.sim.objects import make_box, object_set  # noqa: E402
 from mgrobot.policy import (AntipodalConfig, AntipodalPolicy, GraspPlan, NetworkPolicy, Policy,  # noqa: E402
                             PolicyObservation, RandomPolicy, make_policy)
+from mgrobot.policy.geometry import fingers_hit  # noqa: E402
 from mgrobot.evaluation.scenarios import (Attempt, Round, ScenarioConfig, Workspace,  # noqa: E402
                                counted_failures)
 
@@ -270,6 +272,22 @@ def test_network_policy_does_not_retry_a_failure_in_an_unchanged_scene(two_objec
     assert (off.plan(obs).u, off.plan(obs).v, off.plan(obs).angle_index) == (first.u, first.v, first.angle_index)
 
 
+def test_a_finger_beyond_the_image_is_clear_or_occupied_as_asked():
+    """``fingers_hit``: a finger point off the image counts as ``outside``; one over the mask is a hit either way."""
+    empty = np.zeros((64, 64), bool)
+    opening, thickness, pad = 30.0, 4.0, 10.0  # px: the fingers' centres 17 px either side of the grasp
+    u = np.array([32, 10, 32])  # in the middle; 10 px from the left edge (one finger off it); in the middle
+    v = np.array([32, 32, 32])
+    angle = np.array([0.0, 0.0, math.pi / 2])
+    assert not fingers_hit(empty, u, v, angle, opening, thickness, pad).any()
+    assert fingers_hit(empty, u, v, angle, opening, thickness, pad, outside=True).tolist() == [False, True, False]
+    under = empty.copy()
+    under[13:17, 30:35] = True  # under the upper finger of the vertical grasp only
+    for outside in (False, True):
+        assert fingers_hit(under, u, v, angle, opening, thickness, pad, outside=outside).tolist() == [False, outside,
+                                                                                                       True]
+
+
 def _open_finger_on(mask, u, v, angle, mpp) -> bool:
     """The gripper's open fingers (85 mm apart, 8 mm thick, 20 mm pads) over ``mask``, point by point."""
     g, n = np.array([math.cos(angle), math.sin(angle)]), np.array([-math.sin(angle), math.cos(angle)])
@@ -285,18 +303,25 @@ def _open_finger_on(mask, u, v, angle, mpp) -> bool:
 @pytest.mark.sim
 def test_the_clear_rule_takes_the_most_graspable_grasp_on_an_object_with_its_fingers_clear(two_object_view, small_net):
     """Brute force over every grasp centred on an object: the clear rule's pick is the best one whose open
-    fingers touch no object mask, and it is not the argmax's pick, which lies off the objects or under a finger."""
+    fingers touch no object mask grown by its margin (none, and the default: the rim a depth edge loses), and
+    it is not the argmax's pick, which lies off the objects or under a finger."""
     _, obs = two_object_view
-    clear = NetworkPolicy(small_net, "network", 1, rule="clear")
-    clear.keep_maps, clear.clear_candidates = True, N_ANGLES * SIZE * SIZE
-    plan = clear.plan(obs)
-    graspable = clear.last_maps[:, 0]
     camera_z = obs.camera.world_T_camera[2, 3]
     mpp = obs.metres_per_pixel * obs.depth / camera_z
-    best = max(graspable[k, v, u] for v, u in zip(*np.nonzero(obs.mask)) for k in range(N_ANGLES)
-               if not _open_finger_on(obs.mask, u, v, angle_of_index(k), mpp[v, u]))
-    assert plan.extras["clear"] and obs.mask[plan.v, plan.u]
-    assert graspable[plan.angle_index, plan.v, plan.u] == best
+    bests = []
+    for margin in (0, NetworkPolicy.clear_margin_px):
+        clear = NetworkPolicy(small_net, "network", 1, rule="clear")
+        clear.keep_maps, clear.clear_candidates, clear.clear_margin_px = True, N_ANGLES * SIZE * SIZE, margin
+        plan = clear.plan(obs)
+        graspable = clear.last_maps[:, 0]
+        grown = cv2.dilate(obs.mask.astype(np.uint8), cv2.getStructuringElement(
+            cv2.MORPH_ELLIPSE, (2 * margin + 1, 2 * margin + 1))).astype(bool)
+        best = max((graspable[k, v, u], (u, v, k)) for v, u in zip(*np.nonzero(obs.mask)) for k in range(N_ANGLES)
+                   if not _open_finger_on(grown, u, v, angle_of_index(k), mpp[v, u]))
+        assert plan.extras["clear"] and obs.mask[plan.v, plan.u]
+        assert graspable[plan.angle_index, plan.v, plan.u] == best[0]
+        bests.append(best[1])
+    assert NetworkPolicy.clear_margin_px > 0 and bests[0] != bests[1]  # the margin rules out the bare best
     argmax = NetworkPolicy(small_net, "network", 1).plan(obs)
     assert not obs.mask[argmax.v, argmax.u] or _open_finger_on(obs.mask, argmax.u, argmax.v, argmax.angle,
                                                                mpp[argmax.v, argmax.u])
