@@ -7,13 +7,14 @@ train (small preset, on the sensor's depth alone — ahead of colour and of colo
 clutter, measured —, 22× augmentation on the fly, on 128² windows around each grasp — 2.7× the
 samples a second of whole images —, held-out grasped objects: ``--split target``, as piles chain
 all objects into one scene group) →
-on-policy rounds (DAgger-like): the network itself picks every grasp of a new collection
-(``collect --policy network``), labelled by the same CGS rule, and is fine-tuned on all the data
-so far (``train --init``) — it learns from the grasps it actually makes, and where they fail —
-or, with ``--ensemble N``, N - 1 more trainings on the same data with the next seeds, exported as
-one network that averages their softmax (:class:`mgmodel.nets.Ensemble`) →
-``DIR/metagrasp.pt``, the last network's best checkpoint without optimizer state and with its
-provenance (this command, the data seed, the commit): what ``tools/ship_pretrained.py`` turns
+with ``--ensemble N``, N - 1 more trainings on the same data with the next seeds, read as one
+network that averages their softmax (:class:`mgmodel.nets.Ensemble`) →
+on-policy rounds (DAgger-like): the network itself, under its own rule, picks every grasp of a
+new collection (``collect --policy network``), labelled by the same CGS rule, and each member is
+fine-tuned on all the data so far (``train --init``) — it learns from the grasps it actually
+makes, and where they fail →
+``DIR/metagrasp.pt``, the members' best checkpoints as one network, without optimizer state and
+with its provenance (this command, the data seed, the commit): what ``tools/ship_pretrained.py`` turns
 into the shipped ``--checkpoint pretrained``. Every step resumes: running the recipe again
 continues a killed run. ``--evaluate`` adds the development yardstick (network against antipodal
 on household, singular). The ``full`` scale runs no round (the paper's method alone) unless
@@ -31,7 +32,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
 
-from mgdata.errors import DataError
 from mgdata.options import CONFIG_FILE, add_config_flag, add_options, check, option
 
 from mgmodel.choices import INPUTS
@@ -41,6 +41,8 @@ from metagrasp.demo import recorded, run_step
 
 #: The fine-tuning learning rate of an on-policy round: half the training's.
 TUNE_LR = "0.005"
+#: How the network picks the grasps of an on-policy round: its own rule, as the headline evaluates it.
+OWN_RULE = ("--tta", "flip", "--rule", "clear")
 #: Objects in each scene of the pile collection (``collect --pile``).
 PILE = 8
 #: The pile collection's seed is the recipe's plus this (what was measured: seed 2 beside seed 0);
@@ -99,7 +101,7 @@ class RecipeOptions:
         help="on-policy rounds after the training: the network picks the grasps of a new collection, then is "
              "fine-tuned on all the data")
     ensemble: int | None = option(
-        metavar="N", low=1, default_text="the scale's, 2 at full; 1 with --rounds, which fine-tune one network",
+        metavar="N", low=1, default_text="the scale's, 2 at full",
         help="train N networks on the same data with seeds S, S+1, ... and export them as one that averages their "
              "softmax")
     input: str = option("depth", choices=INPUTS,
@@ -113,18 +115,6 @@ class RecipeOptions:
 
     def __post_init__(self):
         check(self)
-        rounds_and_ensemble(self.scale, self.rounds, self.ensemble)  # refused before the run records its options
-
-
-def rounds_and_ensemble(scale: str, rounds: int | None, ensemble: int | None) -> tuple[int, int]:
-    """The on-policy rounds and ensemble members a run makes (None: the scale's; rounds fine-tune one
-    network, so the scale's ensemble gives way to them and an explicit one is refused beside them)."""
-    defaults = SCALES[scale]
-    rounds = defaults.rounds if rounds is None else rounds
-    if (ensemble or 1) > 1 and rounds:
-        raise DataError(f"--ensemble {ensemble} with {rounds} on-policy round(s): an on-policy round "
-                        "fine-tunes one network; pass --rounds 0 or --ensemble 1")
-    return rounds, ensemble or (1 if rounds else defaults.ensemble)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -157,6 +147,20 @@ def _resume(done: Path) -> list[str]:
     return ["--resume"] if done.exists() else []
 
 
+def _picker(dest: Path, members: list[Path], commit: str, seed: int) -> Path:
+    """The ensemble of ``members``' best checkpoints as one network, for a round's collection to pick
+    with; written once, so a resumed round finds the same network its collection began with."""
+    from mgdata import __version__
+    from mgmodel.pretrained import export_weights
+
+    if not dest.exists():
+        export_weights(_best(members[0]), dest, {
+            "command": f"metagrasp recipe: the ensemble that picks the grasps of {dest.stem}", "data_seed": seed,
+            "commit": commit, "software_version": __version__, "created": datetime.date.today().isoformat()},
+            members=[_best(m) for m in members[1:]])
+    return dest
+
+
 def run_recipe(args) -> int:
     from mgdata import __version__
     from mgmodel.pretrained import current_commit, export_weights
@@ -164,12 +168,13 @@ def run_recipe(args) -> int:
     scale = SCALES[args.scale]
     samples, steps = args.samples or scale.samples, args.steps or scale.steps
     piles = scale.pile_samples if args.pile_samples is None else args.pile_samples
-    rounds, ensemble = rounds_and_ensemble(args.scale, args.rounds, args.ensemble)
+    rounds = scale.rounds if args.rounds is None else args.rounds
+    ensemble = args.ensemble or scale.ensemble
     objects = args.objects
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     data, pile, run = out / "data", out / "pile", out / "run"
-    total = 3 + bool(piles) + 2 * rounds + ensemble - 1
+    total = 3 + bool(piles) + ensemble - 1 + rounds * (1 + ensemble)
     n = iter(range(1, total + 1))
     started = time.perf_counter()
     commit = current_commit()  # the code that collects and trains, not whatever is checked out at the export
@@ -192,18 +197,24 @@ def run_recipe(args) -> int:
               ["train", "--data", *map(str, collected), "--out", str(member), "--steps", str(steps),
                "--seed", str(args.seed + k), "--input", args.input, *split, *_resume(member / "last.pt")])
     for r in range(1, rounds + 1):
-        policy_data, tuned = out / f"on-policy-{r}", out / f"tuned-{r}"
-        _step(f"{next(n)}/{total} on-policy round {r}: the network picks every grasp of a new collection",
+        policy_data = out / f"on-policy-{r}"
+        picker = _picker(out / f"picker-{r}.pt", members, commit, args.seed) if ensemble > 1 else _best(members[0])
+        _step(f"{next(n)}/{total} on-policy round {r}: the network picks every grasp of a new collection "
+              "(its own rule)",
               [*collect, "--samples", str(scale.round_samples), "--seed", str(args.seed + PILE_SEED + r),
-               "--policy", "network", "--checkpoint", str(_best(run)), "--out", str(policy_data),
+               "--policy", "network", "--checkpoint", str(picker), *OWN_RULE, "--out", str(policy_data),
                *_resume(policy_data / "collect.json")])
         collected.append(policy_data)
-        _step(f"{next(n)}/{total} on-policy round {r}: fine-tune it on all the data so far",
-              ["train", "--data", *map(str, collected), "--out", str(tuned), "--init", str(_best(run)),
-               "--steps", str(scale.round_steps), "--seed", str(args.seed), "--eval-every",
-               str(max(1, scale.round_steps // 3)), "--input", args.input, *split, *train_settings(lr=TUNE_LR),
-               *_resume(tuned / "last.pt")])
-        run = tuned
+        tuned = [out / (f"tuned-{r}" + (f"-{k}" if k else "")) for k in range(ensemble)]
+        for k, (member, fine) in enumerate(zip(members, tuned)):
+            what = f" (ensemble member {k + 1} of {ensemble})" if ensemble > 1 else ""
+            _step(f"{next(n)}/{total} on-policy round {r}: fine-tune the network{what} on all the data so far",
+                  ["train", "--data", *map(str, collected), "--out", str(fine), "--init", str(_best(member)),
+                   "--steps", str(scale.round_steps), "--seed", str(args.seed + k), "--eval-every",
+                   str(max(1, scale.round_steps // 3)), "--input", args.input, *split,
+                   *train_settings(lr=TUNE_LR), *_resume(fine / "last.pt")])
+        members = tuned
+    run = members[0]
     best = _best(run)
     command = (f"metagrasp recipe --scale {args.scale} --objects {shlex.quote(objects)} --samples {samples} "
                f"--pile-samples {piles} --steps {steps} --rounds {rounds} --ensemble {ensemble} "
