@@ -3,7 +3,8 @@
 collect (CGS, embedded train set) → inspect (contact sheet) → train (small preset, on-the-fly
 22× augmentation, held-out objects) → predict (affordance maps of one held-out image) →
 evaluate on household (network vs random vs antipodal, trials recorded), and the shipped
-pretrained network on the same scenes beside it → Rerun recordings of
+pretrained network on the same scenes beside it, under its own rule (flip and the clear rule, as
+the headline evaluates it) → Rerun recordings of
 the dataset and of the evaluation trials, and the first trials' replays rendered to PNG. Every
 step is resumable: running the demo again continues where a killed run stopped and redoes only
 the evaluation.
@@ -118,10 +119,10 @@ def run_demo(args) -> int:
           ["evaluate", "--policy", "network", "random", "antipodal", "--checkpoint", str(checkpoint),
            "--scenario", "singular", "--objects", "household", "--grasps", str(args.grasps),
            "--seed", str(args.seed), "--out", str(ev), "--record", str(trials), "--force"])
-    _step("   the shipped pretrained network on the same scenes (--checkpoint pretrained)",
-          ["evaluate", "--policy", "network", "--checkpoint", "pretrained", "--scenario", "singular",
-           "--objects", "household", "--grasps", str(args.grasps), "--seed", str(args.seed), "--out", str(ev_pre),
-           "--force"])
+    _step("   the shipped pretrained network on the same scenes, under its own rule (--checkpoint pretrained)",
+          ["evaluate", "--policy", "network", "--checkpoint", "pretrained", "--tta", "flip", "--rule", "clear",
+           "--scenario", "singular", "--objects", "household", "--grasps", str(args.grasps), "--seed",
+           str(args.seed), "--out", str(ev_pre), "--force"])
     _step("6/6 Rerun recordings: the dataset and the evaluation trials",
           ["view", *shards, "--limit", "200", "--save", str(out / "dataset.rrd"), "--force"])
     _step("   replay", ["replay", str(trials), "--trials", "30", "--save", str(out / "trials.rrd"),
@@ -130,7 +131,8 @@ def run_demo(args) -> int:
     table = json.loads((ev / "results.json").read_text())["table"]
     pretrained = json.loads((ev_pre / "results.json").read_text())["table"]
     table = (f"Trained here ({args.samples} episodes, {args.steps} steps):\n{table}\n\n"
-             f"The shipped pretrained network, same scenes:\n{pretrained}")
+             f"The shipped pretrained network under its own rule (--tta flip --rule clear), same scenes:\n"
+             f"{pretrained}")
     made = sorted([out / "contact_sheet.png", out / "affordance.png", run / "curves.png", ev / "success_rate.png",
                    ev / "results.json", ev_pre / "results.json", out / "dataset.rrd", out / "trials.rrd",
                    out / "frames", data, run])

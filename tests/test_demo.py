@@ -25,10 +25,12 @@ def test_tiny_demo_writes_the_whole_report(tmp_path):
     results = json.loads((out / "eval" / "results.json").read_text())
     assert {r["policy"] for r in results["results"]} == {"network", "random", "antipodal"}
     assert all(r["success"]["attempts"] == 16 for r in results["results"])  # 16 household objects × 1 grasp
-    assert "The shipped pretrained network, same scenes" in report
+    assert "The shipped pretrained network under its own rule (--tta flip --rule clear), same scenes" in report
     pretrained = json.loads((out / "eval-pretrained" / "results.json").read_text())["results"]
     assert [(r["policy"], r["success"]["attempts"]) for r in pretrained] == [("network", 16)]
     assert pretrained[0]["checkpoint"].endswith("metagrasp.pt")
+    config = json.loads((out / "eval-pretrained" / "results.json").read_text())["config"]
+    assert (config["tta"], config["rule"]) == ("flip", "clear")
     for name in ("contact_sheet.png", "run/curves.png", "eval/success_rate.png"):
         assert cv2.imread(str(out / name)) is not None, name
     frames = sorted((out / "frames").glob("*.png"))
