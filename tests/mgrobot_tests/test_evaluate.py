@@ -288,14 +288,15 @@ def test_a_finger_beyond_the_image_is_clear_or_occupied_as_asked():
                                                                                                        True]
 
 
-def _open_finger_on(mask, u, v, angle, mpp) -> bool:
-    """The gripper's open fingers (85 mm apart, 8 mm thick, 20 mm pads) over ``mask``, point by point."""
+def _open_finger_on(mask, u, v, angle, mpp, outside: bool = False) -> bool:
+    """The gripper's open fingers (85 mm apart, 8 mm thick, 20 mm pads) over ``mask``, point by point;
+    a point beyond the image counts as ``outside``."""
     g, n = np.array([math.cos(angle), math.sin(angle)]), np.array([-math.sin(angle), math.cos(angle)])
     for side in (-1, 1):
         for a in np.linspace(-0.004, 0.004, 3):
             for b in np.linspace(-0.01, 0.01, 5):
                 x, y = np.round(np.array([u, v]) + (side * (0.085 + 0.008) / 2 + a) / mpp * g + b / mpp * n).astype(int)
-                if 0 <= x < mask.shape[1] and 0 <= y < mask.shape[0] and mask[y, x]:
+                if (mask[y, x] if 0 <= x < mask.shape[1] and 0 <= y < mask.shape[0] else outside):
                     return True
     return False
 
@@ -317,7 +318,7 @@ def test_the_clear_rule_takes_the_most_graspable_grasp_on_an_object_with_its_fin
         grown = cv2.dilate(obs.mask.astype(np.uint8), cv2.getStructuringElement(
             cv2.MORPH_ELLIPSE, (2 * margin + 1, 2 * margin + 1))).astype(bool)
         best = max((graspable[k, v, u], (u, v, k)) for v, u in zip(*np.nonzero(obs.mask)) for k in range(N_ANGLES)
-                   if not _open_finger_on(grown, u, v, angle_of_index(k), mpp[v, u]))
+                   if not _open_finger_on(grown, u, v, angle_of_index(k), mpp[v, u], outside=True))
         assert plan.extras["clear"] and obs.mask[plan.v, plan.u]
         assert graspable[plan.angle_index, plan.v, plan.u] == best[0]
         bests.append(best[1])
