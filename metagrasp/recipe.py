@@ -120,7 +120,7 @@ class RecipeOptions:
 def register(sub: argparse._SubParsersAction) -> None:
     from mgdata.cliargs import one_line_errors
 
-    p = sub.add_parser("recipe", help="collect + train the headline network and export it (≈ 45 min on 2 cores)",
+    p = sub.add_parser("recipe", help="collect + train the headline network and export it (≈ 67 min on 2 cores)",
                        description="Collect grasp episodes with the corrective grasp strategy, train the small "
                                    "network on the sensor's depth with 22x augmentation on held-out objects (at the "
                                    "full scale twice, seeds S and S+1, averaged as one network), and export "
