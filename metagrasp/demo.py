@@ -26,6 +26,9 @@ from mgdata.options import CONFIG_FILE, add_config_flag, add_options, check, opt
 #: scratch at 224² in minutes where the paper's plain SGD at lr 1e-3 with the probability clip stalls):
 #: whole images, as its measured run did.
 TRAIN_RECIPE = ("--crop", "0")
+#: The network's own rule, as the headline evaluates it: the demo's shipped network and the recipe's
+#: on-policy rounds pick with it.
+OWN_RULE = ("--tta", "flip", "--rule", "clear")
 
 
 @dataclass(frozen=True)
@@ -120,9 +123,9 @@ def run_demo(args) -> int:
            "--scenario", "singular", "--objects", "household", "--grasps", str(args.grasps),
            "--seed", str(args.seed), "--out", str(ev), "--record", str(trials), "--force"])
     _step("   the shipped pretrained network on the same scenes, under its own rule (--checkpoint pretrained)",
-          ["evaluate", "--policy", "network", "--checkpoint", "pretrained", "--tta", "flip", "--rule", "clear",
-           "--scenario", "singular", "--objects", "household", "--grasps", str(args.grasps), "--seed",
-           str(args.seed), "--out", str(ev_pre), "--force"])
+          ["evaluate", "--policy", "network", "--checkpoint", "pretrained", *OWN_RULE, "--scenario", "singular",
+           "--objects", "household", "--grasps", str(args.grasps), "--seed", str(args.seed), "--out", str(ev_pre),
+           "--force"])
     _step("6/6 Rerun recordings: the dataset and the evaluation trials",
           ["view", *shards, "--limit", "200", "--save", str(out / "dataset.rrd"), "--force"])
     _step("   replay", ["replay", str(trials), "--trials", "30", "--save", str(out / "trials.rrd"),
@@ -131,7 +134,7 @@ def run_demo(args) -> int:
     table = json.loads((ev / "results.json").read_text())["table"]
     pretrained = json.loads((ev_pre / "results.json").read_text())["table"]
     table = (f"Trained here ({args.samples} episodes, {args.steps} steps):\n{table}\n\n"
-             f"The shipped pretrained network under its own rule (--tta flip --rule clear), same scenes:\n"
+             f"The shipped pretrained network under its own rule ({' '.join(OWN_RULE)}), same scenes:\n"
              f"{pretrained}")
     made = sorted([out / "contact_sheet.png", out / "affordance.png", run / "curves.png", ev / "success_rate.png",
                    ev / "results.json", ev_pre / "results.json", out / "dataset.rrd", out / "trials.rrd",

@@ -37,12 +37,10 @@ from mgdata.options import CONFIG_FILE, add_config_flag, add_options, check, opt
 from mgmodel.choices import INPUTS
 from mgmodel.options import CROP
 
-from metagrasp.demo import recorded, run_step
+from metagrasp.demo import OWN_RULE, recorded, run_step
 
 #: The fine-tuning learning rate of an on-policy round: half the training's.
 TUNE_LR = "0.005"
-#: How the network picks the grasps of an on-policy round: its own rule, as the headline evaluates it.
-OWN_RULE = ("--tta", "flip", "--rule", "clear")
 #: Objects in each scene of the pile collection (``collect --pile``).
 PILE = 8
 #: The pile collection's seed is the recipe's plus this (what was measured: seed 2 beside seed 0);
@@ -147,23 +145,28 @@ def _resume(done: Path) -> list[str]:
     return ["--resume"] if done.exists() else []
 
 
-def _picker(dest: Path, members: list[Path], commit: str, seed: int) -> Path:
-    """The ensemble of ``members``' best checkpoints as one network, for a round's collection to pick
-    with; written once, so a resumed round finds the same network its collection began with."""
-    from mgdata import __version__
+def _export(dest: Path, members: list[Path], provenance: dict) -> Path:
+    """``members``' best checkpoints as one network (the first alone where there is one) at ``dest``."""
     from mgmodel.pretrained import export_weights
 
+    return export_weights(_best(members[0]), dest, provenance, members=[_best(m) for m in members[1:]])
+
+
+def _picker(dest: Path, members: list[Path], commit: str, seed: int) -> Path:
+    """The ensemble of ``members`` as one network, for a round's collection to pick with; written
+    once, so a resumed round finds the same network its collection began with."""
+    from mgdata import __version__
+
     if not dest.exists():
-        export_weights(_best(members[0]), dest, {
+        _export(dest, members, {
             "command": f"metagrasp recipe: the ensemble that picks the grasps of {dest.stem}", "data_seed": seed,
-            "commit": commit, "software_version": __version__, "created": datetime.date.today().isoformat()},
-            members=[_best(m) for m in members[1:]])
+            "commit": commit, "software_version": __version__, "created": datetime.date.today().isoformat()})
     return dest
 
 
 def run_recipe(args) -> int:
     from mgdata import __version__
-    from mgmodel.pretrained import current_commit, export_weights
+    from mgmodel.pretrained import current_commit
 
     scale = SCALES[args.scale]
     samples, steps = args.samples or scale.samples, args.steps or scale.steps
@@ -214,8 +217,7 @@ def run_recipe(args) -> int:
                    str(max(1, scale.round_steps // 3)), "--input", args.input, *split,
                    *train_settings(lr=TUNE_LR), *_resume(fine / "last.pt")])
         members = tuned
-    run = members[0]
-    best = _best(run)
+    best = _best(members[0])
     command = (f"metagrasp recipe --scale {args.scale} --objects {shlex.quote(objects)} --samples {samples} "
                f"--pile-samples {piles} --steps {steps} --rounds {rounds} --ensemble {ensemble} "
                f"--input {args.input} --workers {args.workers} --seed {args.seed}")
@@ -226,7 +228,7 @@ def run_recipe(args) -> int:
                   "on_policy_rounds": rounds, "on_policy_samples": scale.round_samples * rounds,
                   "on_policy_steps": scale.round_steps * rounds, "ensemble": ensemble,
                   "ensemble_checkpoints": [str(_best(m).relative_to(out)) for m in members[1:]]}
-    weights = export_weights(best, out / "metagrasp.pt", provenance, members=[_best(m) for m in members[1:]])
+    weights = _export(out / "metagrasp.pt", members, provenance)
     print(f"\n== {total}/{total} exported {weights} ({weights.stat().st_size / 2**20:.1f} MB)", file=sys.stderr)
     if args.evaluate:
         _step("evaluate: network against antipodal on household (singular)",
