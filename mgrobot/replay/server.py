@@ -68,13 +68,8 @@ class Served:
     process: subprocess.Popen
 
     def wait(self) -> int:
-        """Block until the proxy ends. Ctrl-C raises KeyboardInterrupt here, and a SIGTERM SystemExit
-        (143), so that the proxy is stopped on the way out rather than left serving."""
-        previous = signal.signal(signal.SIGTERM, _exit_on_term)
-        try:
-            return self.process.wait()
-        finally:
-            signal.signal(signal.SIGTERM, previous)
+        """Block until the proxy ends (Ctrl-C and SIGTERM end it too: see ``serve``)."""
+        return self.process.wait()
 
 
 def _exit_on_term(signum, frame) -> None:
@@ -87,7 +82,21 @@ def _rerun_binary() -> str:
 
 @contextmanager
 def serve(memory_limit: str = "25%") -> Iterator[Served]:
-    """Start the web viewer and proxy on 127.0.0.1, yield once it accepts connections, stop it after."""
+    """Start the web viewer and proxy on 127.0.0.1, yield once it accepts connections, stop it after.
+
+    For as long as the proxy lives, a SIGTERM raises SystemExit (143) as Ctrl-C raises
+    KeyboardInterrupt, so that the proxy is stopped on the way out rather than left serving. The
+    handler is in place before the URL is printed: whoever reads it may stop us at once."""
+    previous = signal.signal(signal.SIGTERM, _exit_on_term)
+    try:
+        with _proxy(memory_limit) as served:
+            yield served
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+@contextmanager
+def _proxy(memory_limit: str) -> Iterator[Served]:
     grpc_port = _free(GRPC_PORT)
     web_port = _free(WEB_PORT if WEB_PORT != grpc_port else 0)
     argv = [_rerun_binary(), "--serve-web", "--bind", HOST, "--port", str(grpc_port),

@@ -164,6 +164,22 @@ def test_connect_without_a_url_is_rerun_default(verb):
     assert (plain.connect, plain.serve, plain.save) == (None, False, None)  # a spawned viewer, as before
 
 
+def test_sigterm_is_handled_for_as_long_as_the_proxy_lives():
+    """The handler is in place before the caller can print the URL (a supervisor may stop us as soon
+    as we speak), a SIGTERM inside stops the proxy, and the previous handler comes back after."""
+    from mgrobot.replay.server import serve
+
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(SystemExit) as stopped:
+        with serve() as served:
+            assert signal.getsignal(signal.SIGTERM) is not before
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)
+    assert stopped.value.code == 143
+    assert served.process.poll() is not None
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
 @pytest.mark.parametrize("stop, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_serve_until_stopped(shard, stop, code):
     proc = start_python("-m", "metagrasp.cli", "view", shard, "--serve", stdout=subprocess.PIPE,
