@@ -64,7 +64,7 @@ from mgmodel.choices import TTA
 
 from mgrobot.errors import FieldError
 from mgrobot.options import COLLISION_HELP, PROCEDURAL_HELP, RANDOMIZE_HELP, REST_HELP, UNITS_HELP
-from mgrobot.policy import RULES, GraspPlan, Policy, PolicyObservation, policy_names
+from mgrobot.policy import RULES, GraspPlan, NetworkPolicy, Policy, PolicyObservation, policy_names
 from mgrobot.sim.constants import COLLISIONS, PROFILES, RESTS, SET_NAMES, TEXTURES, UNITS
 from mgrobot.sim.randomize import parse_randomize, randomize
 from mgrobot.sim.sensor import SENSORS, Sensor, sensor_model
@@ -113,8 +113,9 @@ class ScenarioConfig:
     rule: str = option("argmax", choices=RULES,
                        help="network/mag decision rule over the 16 maps: argmax (the paper's eq. 1: the most "
                             "graspable of every grasp) or clear: the most graspable one centred on a perceived "
-                            "object whose open fingers come down on none, with a 2 px margin for the rim a depth edge "
-                            "loses, and not beyond the image (the antipodal baseline's finger footprint), "
+                            f"object whose open fingers come down on none, with a {NetworkPolicy.clear_margin_px} px "
+                            "margin for the rim a depth edge loses, and not beyond the image (the antipodal "
+                            "baseline's finger footprint), "
                             "or ranked: the antipodal baseline's feasible grasps with fingers clear, the network "
                             "choosing among them (Dex-Net's candidate-and-rank; README Evaluation)")
     sensor: str = option("realistic", choices=SENSORS,
